@@ -1,0 +1,298 @@
+"""Soft Actor-Critic with the semi-MDP target used by MoPA-SAC.
+
+Losses follow Haarnoja et al. (2018) with automatic temperature tuning; the critic target is the
+semi-MDP form of paper Alg. 1 / TASKS.md Sec. 5.2, where an option of H primitive steps
+(a motion-plan execution) is discounted by ``gamma**H``:
+
+    y = reward_scale * R + gamma**H * (1 - done) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')),
+    a' ~ pi(.|s'),
+
+with H = 1 for a direct step or a failed plan (the plain-SAC baselines store H = 1 always).
+
+One update follows the original's order (TASKS.md Sec. 6): the temperature step first, then the
+actor loss with the *new* alpha and the min of the two critics, then both critics (0.5 * MSE
+each) on the same batch, then a Polyak update of the target critics. As in the original, all
+losses are computed from the pre-update actor and critic parameters (it evaluates every loss
+before stepping any optimiser), and the actor and temperature losses share one action sample.
+The temperature loss is ``-log_alpha * (log pi + target_entropy)`` (gradient on log alpha).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mopa_jax import replay as replay_lib
+from mopa_jax.agents.networks import Params, SACNetworks, make_sac_networks
+from mopa_jax.replay import Transition
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """SAC hyperparameters (defaults: the original's values, TASKS.md Sec. 6).
+
+    ``target_entropy=None`` means ``-action_size``; ``policy_hidden=None`` means ``hidden``
+    (the original actor uses (256, 256, 256), its critics (256, 256)).
+    """
+
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    policy_hidden: tuple[int, ...] | None = None
+    init_alpha: float = 1.0
+    target_entropy: float | None = None
+    reward_scale: float = 1.0
+
+    def __post_init__(self):
+        # Keep the config hashable (it is a static jit argument) even if lists were passed.
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        if self.policy_hidden is not None:
+            object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha", "reward_scale"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        for name in ("hidden", "policy_hidden"):
+            widths = getattr(self, name)
+            if widths is not None and (not widths or any(w < 1 for w in widths)):
+                raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {widths}")
+
+    def resolved_target_entropy(self, action_size: int) -> float:
+        """The entropy target: ``target_entropy`` or ``-action_size``."""
+        return -float(action_size) if self.target_entropy is None else float(self.target_entropy)
+
+
+@struct.dataclass
+class SACState:
+    """All learner state. Params are flax variable dicts; ``log_alpha`` and ``step`` are scalars."""
+
+    policy_params: Params
+    q_params: Params
+    target_q_params: Params
+    log_alpha: jax.Array
+    policy_opt_state: optax.OptState
+    q_opt_state: optax.OptState
+    alpha_opt_state: optax.OptState
+    step: jax.Array
+
+
+@struct.dataclass
+class SACMetrics:
+    """Per-update scalars (averaged over updates by ``sac_update_many``)."""
+
+    critic_loss: jax.Array
+    actor_loss: jax.Array
+    alpha_loss: jax.Array
+    alpha: jax.Array
+    entropy: jax.Array  # -mean log pi(u|s) of fresh samples
+    q_mean: jax.Array  # mean of both critics on the batch
+    target_q_mean: jax.Array  # mean SMDP target y
+    finite: jax.Array  # bool, all losses finite (all updates, for sac_update_many)
+
+
+def make_networks(config: SACConfig, obs_size: int, action_size: int) -> SACNetworks:
+    """The networks described by ``config``."""
+    return make_sac_networks(obs_size, action_size, config.hidden, config.policy_hidden)
+
+
+def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
+    """(actor, critic, temperature) Adam optimisers."""
+    return optax.adam(config.actor_lr), optax.adam(config.critic_lr), optax.adam(config.alpha_lr)
+
+
+def init_sac_state(key: jax.Array, config: SACConfig, obs_size: int, action_size: int) -> SACState:
+    """Fresh learner state; target critics start as copies of the critics."""
+    networks = make_networks(config, obs_size, action_size)
+    key_policy, key_q = jax.random.split(key)
+    policy_params = networks.init_policy(key_policy)
+    q_params = networks.init_q(key_q)
+    log_alpha = jnp.asarray(jnp.log(config.init_alpha), jnp.float32)
+    policy_opt, q_opt, alpha_opt = _optimizers(config)
+    return SACState(
+        policy_params=policy_params,
+        q_params=q_params,
+        target_q_params=q_params,
+        log_alpha=log_alpha,
+        policy_opt_state=policy_opt.init(policy_params),
+        q_opt_state=q_opt.init(q_params),
+        alpha_opt_state=alpha_opt.init(log_alpha),
+        step=jnp.int32(0),
+    )
+
+
+def smdp_discount(gamma: float, steps: jax.Array) -> jax.Array:
+    """``gamma**H`` for option lengths ``steps`` (any shape, float or int; H = 1 is plain SAC)."""
+    return jnp.power(gamma, jnp.asarray(steps, jnp.float32))
+
+
+def smdp_target(
+    reward: jax.Array,
+    done: jax.Array,
+    steps: jax.Array,
+    next_q_min: jax.Array,
+    next_log_prob: jax.Array,
+    alpha: jax.Array,
+    gamma: float,
+    reward_scale: float,
+) -> jax.Array:
+    """Semi-MDP soft target ``scale * r + gamma**H * (1 - done) * (min Q' - alpha * log pi)``, shape ``(B,)``."""
+    soft_value = next_q_min - alpha * next_log_prob
+    return reward_scale * reward + smdp_discount(gamma, steps) * (1.0 - done) * soft_value
+
+
+def critic_loss(
+    q_params: Params,
+    target_q_params: Params,
+    policy_params: Params,
+    alpha: jax.Array,
+    batch: Transition,
+    key: jax.Array,
+    networks: SACNetworks,
+    config: SACConfig,
+) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """Sum over the two critics of ``0.5 * mean((Q_i(s, u) - y)^2)``; y is a constant.
+
+    Returns:
+      ``(loss, (q_mean, target_mean))``.
+    """
+    next_u, next_log_prob = networks.sample_action(policy_params, batch.next_obs, key)
+    next_q_min = jnp.min(networks.q_apply(target_q_params, batch.next_obs, next_u), axis=-1)
+    target = jax.lax.stop_gradient(
+        smdp_target(
+            batch.reward,
+            batch.done,
+            batch.steps,
+            next_q_min,
+            next_log_prob,
+            alpha,
+            config.gamma,
+            config.reward_scale,
+        )
+    )
+    q = networks.q_apply(q_params, batch.obs, batch.action)  # (B, 2)
+    loss = jnp.sum(0.5 * jnp.mean((q - target[:, None]) ** 2, axis=0))
+    return loss, (jnp.mean(q), jnp.mean(target))
+
+
+def actor_loss(
+    policy_params: Params,
+    q_params: Params,
+    alpha: jax.Array,
+    obs: jax.Array,
+    key: jax.Array,
+    networks: SACNetworks,
+) -> tuple[jax.Array, jax.Array]:
+    """``mean(alpha * log pi(u|s) - min_i Q_i(s, u))``, ``u ~ pi(s)`` reparameterised.
+
+    Returns:
+      ``(loss, log_prob)`` with ``log_prob`` of shape ``(B,)``.
+    """
+    u, log_prob = networks.sample_action(policy_params, obs, key)
+    q_min = jnp.min(networks.q_apply(q_params, obs, u), axis=-1)
+    return jnp.mean(alpha * log_prob - q_min), log_prob
+
+
+def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
+    """``-mean(log_alpha * (log pi + target_entropy))``; lowers alpha while entropy exceeds the target."""
+    return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
+
+
+def sac_update(
+    state: SACState, batch: Transition, key: jax.Array, config: SACConfig
+) -> tuple[SACState, SACMetrics]:
+    """One SAC update on ``batch`` (leading dim B). ``config`` is static under jit."""
+    obs_size, action_size = batch.obs.shape[-1], batch.action.shape[-1]
+    networks = make_networks(config, obs_size, action_size)
+    policy_opt, q_opt, alpha_opt = _optimizers(config)
+    key_actor, key_critic = jax.random.split(key)
+
+    # Temperature step; the actor loss reuses the same action sample (same key).
+    _, log_prob = networks.sample_action(state.policy_params, batch.obs, key_actor)
+    alpha_l, alpha_grad = jax.value_and_grad(alpha_loss)(
+        state.log_alpha, log_prob, config.resolved_target_entropy(action_size)
+    )
+    alpha_updates, alpha_opt_state = alpha_opt.update(alpha_grad, state.alpha_opt_state)
+    log_alpha = optax.apply_updates(state.log_alpha, alpha_updates)
+    alpha = jnp.exp(log_alpha)
+
+    # Actor and critic losses, both on the pre-update parameters, with the new alpha.
+    (actor_l, log_prob), policy_grad = jax.value_and_grad(actor_loss, has_aux=True)(
+        state.policy_params, state.q_params, alpha, batch.obs, key_actor, networks
+    )
+    (critic_l, (q_mean, target_mean)), q_grad = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.q_params,
+        state.target_q_params,
+        state.policy_params,
+        alpha,
+        batch,
+        key_critic,
+        networks,
+        config,
+    )
+    policy_updates, policy_opt_state = policy_opt.update(policy_grad, state.policy_opt_state)
+    q_updates, q_opt_state = q_opt.update(q_grad, state.q_opt_state)
+    q_params = optax.apply_updates(state.q_params, q_updates)
+    target_q_params = optax.incremental_update(q_params, state.target_q_params, config.tau)
+
+    new_state = state.replace(
+        policy_params=optax.apply_updates(state.policy_params, policy_updates),
+        q_params=q_params,
+        target_q_params=target_q_params,
+        log_alpha=log_alpha,
+        policy_opt_state=policy_opt_state,
+        q_opt_state=q_opt_state,
+        alpha_opt_state=alpha_opt_state,
+        step=state.step + 1,
+    )
+    losses = jnp.stack([critic_l, actor_l, alpha_l])
+    metrics = SACMetrics(
+        critic_loss=critic_l,
+        actor_loss=actor_l,
+        alpha_loss=alpha_l,
+        alpha=alpha,
+        entropy=-jnp.mean(log_prob),
+        q_mean=q_mean,
+        target_q_mean=target_mean,
+        finite=jnp.all(jnp.isfinite(losses)),
+    )
+    return new_state, metrics
+
+
+def sac_update_many(
+    state: SACState,
+    replay_state: replay_lib.ReplayState,
+    key: jax.Array,
+    config: SACConfig,
+    num_updates: int,
+) -> tuple[SACState, SACMetrics]:
+    """``num_updates`` updates, each on a fresh uniform replay batch, in one ``lax.scan``.
+
+    ``config`` and ``num_updates`` are static under jit. Returns the final state and metrics
+    averaged over the updates (``finite`` is the AND over all updates).
+    """
+    if num_updates < 1:
+        raise ValueError(f"num_updates must be >= 1, got {num_updates}")
+
+    def one_update(carry: SACState, step_key: jax.Array) -> tuple[SACState, SACMetrics]:
+        key_sample, key_update = jax.random.split(step_key)
+        batch = replay_lib.sample(replay_state, key_sample, config.batch_size)
+        return sac_update(carry, batch, key_update, config)
+
+    state, metrics = jax.lax.scan(one_update, state, jax.random.split(key, num_updates))
+    finite = jnp.all(metrics.finite)
+    metrics = jax.tree.map(partial(jnp.mean, axis=0), metrics).replace(finite=finite)
+    return state, metrics

@@ -1,0 +1,78 @@
+"""Task registry: `make(name, **overrides)` builds one of the paper's four tasks.
+
+Overrides are either `TaskPreset` fields (`dq_step`, `dq_mp`, `omega`, `reuse_m`, `reward_scale`,
+`horizon`, planner constants, ...) or options of the task's builder (e.g. `obstacles=False` where a
+task offers it). Unknown names raise a `ValueError` that lists what is accepted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import inspect
+from typing import Any, Callable
+
+from mopa_jax.config import TASK_PRESETS, TaskPreset
+from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset, batch_step
+
+# name -> "module:builder"; builders take (preset, **task_options) and are imported lazily.
+_REGISTRY: dict[str, str] = {
+    "push2d": "mopa_jax.envs.push2d:make_push2d",
+    "sawyer_push": "mopa_jax.envs.sawyer_push:make_sawyer_push",
+    "sawyer_lift": "mopa_jax.envs.sawyer_lift:make_sawyer_lift",
+    "sawyer_assembly": "mopa_jax.envs.sawyer_assembly:make_sawyer_assembly",
+}
+
+TASK_NAMES: tuple[str, ...] = tuple(_REGISTRY)
+
+
+def _builder(name: str) -> Callable[..., Env]:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASK_NAMES)}")
+    module, attr = _REGISTRY[name].split(":")
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as err:
+        if err.name == module:
+            raise ValueError(f"task {name!r} is registered but not implemented yet ({module})") from err
+        raise
+    return getattr(mod, attr)
+
+
+def default_preset(name: str) -> TaskPreset:
+    """The paper's preset for task `name`."""
+    _builder(name)
+    return TASK_PRESETS[name]()
+
+
+def make(name: str, **overrides: Any) -> Env:
+    """Build task `name` ("push2d", "sawyer_push", "sawyer_lift", "sawyer_assembly").
+
+    Args:
+      name: registry name.
+      **overrides: TaskPreset fields and task-builder options.
+    Returns:
+      The frozen `Env`.
+    """
+    builder = _builder(name)
+    preset_fields = {f.name for f in dataclasses.fields(TaskPreset)}
+    builder_options = set(inspect.signature(builder).parameters) - {"preset"}
+    unknown = sorted(set(overrides) - preset_fields - builder_options)
+    if unknown:
+        raise ValueError(
+            f"unknown option(s) {unknown} for task {name!r}; valid: preset fields {sorted(preset_fields)}"
+            + (f" and task options {sorted(builder_options)}" if builder_options else ""))
+    preset = TASK_PRESETS[name]().replace(**{k: v for k, v in overrides.items() if k in preset_fields})
+    options = {k: v for k, v in overrides.items() if k in builder_options}
+    return builder(preset=preset, **options)
+
+
+def render(env: Env, qpos, **kwargs):
+    """RGB image (H, W, 3) of `env` at `qpos`; see `mopa_jax.envs.render.render`."""
+    from mopa_jax.envs.render import render as _render
+
+    return _render(env, qpos, **kwargs)
+
+
+__all__ = ["Env", "EnvState", "TASK_NAMES", "autoreset_step", "batch_reset", "batch_step",
+           "default_preset", "make", "render"]

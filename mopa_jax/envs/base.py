@@ -1,0 +1,297 @@
+"""The task API shared by every MoPA task: `Env`, `EnvState`, contact force and auto-reset.
+
+An `Env` is a frozen object holding the MJX model and its CPU `mujoco.MjModel` twin (built from the
+same MJCF; the planner uses the CPU one). `reset(key)` and `step(state, target)` are pure functions
+of one environment; batch them with `jax.vmap` (see `batch_reset` / `batch_step`). `step` takes an
+absolute joint target for the robot joints (plus raw gripper commands for tasks with a gripper),
+runs the task's controller for `n_substeps` physics steps with `lax.scan`, hard-clips limited robot
+joints into their range as the original does after every env step (TASKS.md section 1), and
+computes reward, success and termination.
+
+Task modules subclass `Env` and implement the hooks `_init_qpos_qvel`, `_control`, `_observe` and
+`_reward` (plus `planner_spec`), each written for a single environment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from mopa_jax.config import TaskPreset
+from mopa_jax.planner.spec import PlannerSpec
+
+
+@struct.dataclass
+class EnvState:
+    """State of one environment (a pytree; batched states carry a leading batch axis).
+
+    Attributes:
+      mjx_data: the MJX physics state.
+      obs: (obs_size,) observation after the last step (after an auto-reset, the new episode's).
+      final_obs: (obs_size,) observation the last step produced, before any auto-reset.
+      reward: () reward of the last step.
+      done: () episode ended at the last step (success, time limit or instability).
+      truncated: () the episode ended by the time limit or a physics instability, not by success.
+      success: () the task's success condition held after the last step.
+      step_count: () env steps taken in this episode.
+      contact_force: () summed normal contact force on robot geoms at the end of the last step (N).
+      ctrl_state: (dof,) controller memory (the 2D Push integral term; zeros for other tasks).
+      reward_terms: named reward components of the last step (fixed keys per task).
+      key: PRNG key used by auto-reset.
+    """
+
+    mjx_data: mjx.Data
+    obs: jax.Array
+    final_obs: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    truncated: jax.Array
+    success: jax.Array
+    step_count: jax.Array
+    contact_force: jax.Array
+    ctrl_state: jax.Array
+    reward_terms: dict[str, jax.Array]
+    key: jax.Array
+
+
+@dataclass(frozen=True, eq=False)
+class Env:
+    """A MoPA task: models, ids looked up once, the task's preset, and pure reset/step.
+
+    Attributes:
+      name: registry name (e.g. "push2d").
+      mj_model: CPU MuJoCo twin of the MJX model (same MJCF).
+      mjx_model: the device model.
+      mjcf_xml: the MJCF source both models were compiled from.
+      preset: the task's MoPA preset (paper Table 2), with overrides applied.
+      robot_qpos_ids / robot_qvel_ids: (dof,) indices of the planned robot joints.
+      joint_limits: (dof, 2) limits of those joints; (-inf, inf) for an unlimited joint.
+      robot_geom_ids: geoms that belong to the robot (for contact force and collision rules).
+      gripper_dim: extra raw gripper entries in the action/target (1 for Sawyer Lift, else 0).
+      obs_size: length of the observation vector.
+      n_substeps: physics steps per env step.
+    """
+
+    name: str
+    mj_model: mujoco.MjModel
+    mjx_model: mjx.Model
+    mjcf_xml: str
+    preset: TaskPreset
+    robot_qpos_ids: np.ndarray
+    robot_qvel_ids: np.ndarray
+    joint_limits: np.ndarray
+    robot_geom_ids: np.ndarray
+    gripper_dim: int
+    obs_size: int
+    n_substeps: int
+
+    # ---- derived facts -------------------------------------------------------------------------
+    @property
+    def dof(self) -> int:
+        """Number of planned robot joints."""
+        return int(len(self.robot_qpos_ids))
+
+    @property
+    def action_size(self) -> int:
+        """Length of the policy action: robot joints plus gripper entries."""
+        return self.dof + self.gripper_dim
+
+    @property
+    def horizon(self) -> int:
+        return self.preset.horizon
+
+    @property
+    def dq_step(self) -> float:
+        return self.preset.dq_step
+
+    @property
+    def dq_mp(self) -> float:
+        return self.preset.dq_mp
+
+    @property
+    def omega(self) -> float:
+        return self.preset.omega
+
+    @property
+    def reuse_m(self) -> int:
+        return self.preset.reuse_m
+
+    @property
+    def reward_scale(self) -> float:
+        return self.preset.reward_scale
+
+    @property
+    def control_dt(self) -> float:
+        """Seconds of simulated time per env step."""
+        return float(self.mj_model.opt.timestep) * self.n_substeps
+
+    # ---- task hooks (single environment) ---------------------------------------------------------
+    def _init_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Initial (nq,) qpos and (nv,) qvel of a new episode."""
+        raise NotImplementedError
+
+    def _control(self, data: mjx.Data, target: jax.Array, ctrl_state: jax.Array,
+                 q_ref: jax.Array) -> tuple[mjx.Data, jax.Array]:
+        """Set ctrl / qfrc_applied for one physics substep; returns (data, ctrl_state)."""
+        raise NotImplementedError
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        """(obs_size,) observation of a forward-computed state."""
+        raise NotImplementedError
+
+    def _reward(self, data: mjx.Data) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
+        """(reward, success, named terms) of a forward-computed state; the reward includes the success bonus."""
+        raise NotImplementedError
+
+    def planner_spec(self) -> PlannerSpec:
+        """Plain data for the motion planner workers."""
+        raise NotImplementedError
+
+    # ---- pure API ------------------------------------------------------------------------------
+    def reset(self, key: jax.Array) -> EnvState:
+        """A new episode. `key`: PRNG key. Pure; jit/vmap it."""
+        key, init_key = jax.random.split(key)
+        qpos, qvel = self._init_qpos_qvel(init_key)
+        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+        data = mjx.kinematics(self.mjx_model, data)  # positions for obs/reward; the first step runs forward
+        obs = self._observe(data)
+        reward, success, terms = self._reward(data)
+        zero = jnp.zeros((), jnp.float32)
+        false = jnp.zeros((), bool)
+        return EnvState(
+            mjx_data=data, obs=obs, final_obs=obs, reward=zero, done=false, truncated=false,
+            success=false, step_count=jnp.zeros((), jnp.int32), contact_force=zero,
+            ctrl_state=jnp.zeros((self.dof,), jnp.float32),
+            reward_terms=jax.tree.map(jnp.zeros_like, terms), key=key,
+        )
+
+    def step(self, state: EnvState, target: jax.Array) -> EnvState:
+        """One env step towards `target` ((action_size,): absolute robot joint targets, then raw gripper commands)."""
+        target = jnp.asarray(target, jnp.float32)
+        data0 = state.mjx_data
+        q_ref = data0.qpos[self.robot_qpos_ids]
+
+        def substep(carry, _):
+            data, ctrl_state = carry
+            data, ctrl_state = self._control(data, target, ctrl_state, q_ref)
+            data = mjx.step(self.mjx_model, data)
+            return (data, ctrl_state), None
+
+        (data, ctrl_state), _ = jax.lax.scan(
+            substep, (data0, state.ctrl_state), None, length=self.n_substeps)
+        force = robot_contact_force(self.mjx_model, data, self.robot_geom_ids)
+        data = self._clip_robot_joints(data)
+        data = mjx.kinematics(self.mjx_model, data)
+
+        unstable = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
+        obs = self._observe(data)
+        reward, success, terms = self._reward(data)
+        step_count = state.step_count + 1
+        timeout = step_count >= self.horizon
+        truncated = (timeout & ~success) | unstable
+        done = success | truncated
+        # A NaN state ends the episode; keep finite numbers in the outputs so the learner is never poisoned.
+        obs = jnp.where(unstable, state.obs, obs)
+        reward = jnp.where(unstable, 0.0, reward)
+        success = success & ~unstable
+        return state.replace(
+            mjx_data=data, obs=obs, final_obs=obs, reward=reward.astype(jnp.float32), done=done,
+            truncated=truncated, success=success, step_count=step_count,
+            contact_force=jnp.where(unstable, 0.0, force), ctrl_state=ctrl_state,
+            reward_terms=jax.tree.map(lambda t: jnp.where(unstable, 0.0, t), terms),
+        )
+
+    def _clip_robot_joints(self, data: mjx.Data) -> mjx.Data:
+        """Hard-clip limited robot joints into range (the original does this after every env step)."""
+        lo, hi = self.joint_limits[:, 0], self.joint_limits[:, 1]
+        q = data.qpos[self.robot_qpos_ids]
+        return data.replace(qpos=data.qpos.at[self.robot_qpos_ids].set(jnp.clip(q, lo, hi)))
+
+    # ---- helpers for task modules ---------------------------------------------------------------
+    def body_id(self, name: str) -> int:
+        return _lookup(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
+
+    def site_id(self, name: str) -> int:
+        return _lookup(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, name)
+
+    def geom_id(self, name: str) -> int:
+        return _lookup(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+
+def _lookup(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
+    idx = mujoco.mj_name2id(model, obj, name)
+    if idx < 0:
+        raise ValueError(f"no {obj.name[6:].lower()} named {name!r} in model {model.names[:20]!r}...")
+    return int(idx)
+
+
+def robot_contact_force(m: mjx.Model, d: mjx.Data, robot_geom_ids: np.ndarray) -> jax.Array:
+    """Summed normal force (N) of the active contacts that involve a robot geom.
+
+    Reads the constraint forces of the last solver call (pyramidal cones: the normal force is the sum
+    of the pyramid edge forces; elliptic: the first row of the contact).
+    """
+    contact = d._impl.contact
+    if contact.geom.shape[0] == 0:
+        return jnp.zeros((), jnp.float32)
+    efc_force = d._impl.efc_force
+    is_robot = jnp.isin(contact.geom, jnp.asarray(robot_geom_ids)).any(axis=-1)
+    addr = contact.efc_address
+    if m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL:
+        n_rows = jnp.maximum(2 * (contact.dim - 1), 1)
+        max_rows = 2 * (int(np.max(np.asarray(m.geom_condim))) - 1) if m.ngeom else 1
+        max_rows = max(max_rows, 1)
+        offsets = jnp.arange(max_rows)
+        rows = addr[:, None] + offsets[None, :]
+        valid = (offsets[None, :] < n_rows[:, None]) & (addr[:, None] >= 0)
+        forces = jnp.where(valid, efc_force[jnp.clip(rows, 0, efc_force.shape[0] - 1)], 0.0)
+        normal = forces.sum(axis=-1)
+    else:
+        normal = jnp.where(addr >= 0, efc_force[jnp.clip(addr, 0, efc_force.shape[0] - 1)], 0.0)
+    active = (contact.dist <= 0.0) & (addr >= 0) & is_robot
+    return jnp.sum(jnp.where(active, normal, 0.0)).astype(jnp.float32)
+
+
+# ---- batching and auto-reset ------------------------------------------------------------------------
+def batch_reset(env: Env, key: jax.Array, num_envs: int) -> EnvState:
+    """Reset `num_envs` environments: an EnvState with a leading (num_envs,) axis."""
+    return jax.vmap(env.reset)(jax.random.split(key, num_envs))
+
+
+def autoreset_step(env: Env, state: EnvState, target: jax.Array) -> EnvState:
+    """`env.step`, then a fresh episode where the step ended one (single env; vmap it).
+
+    `final_obs` keeps the observation the step produced, for the transition's next_obs; `obs`,
+    `mjx_data`, `step_count` and `ctrl_state` belong to the new episode when `done`. Reward, done,
+    success and contact force describe the step that was taken.
+    """
+    stepped = env.step(state, target)
+    key, reset_key = jax.random.split(stepped.key)
+    fresh = env.reset(reset_key)
+
+    def pick(new, old):
+        return jnp.where(stepped.done, new, old)
+
+    data = jax.tree.map(pick, fresh.mjx_data, stepped.mjx_data)
+    return stepped.replace(
+        mjx_data=data, obs=pick(fresh.obs, stepped.obs), step_count=pick(fresh.step_count, stepped.step_count),
+        ctrl_state=pick(fresh.ctrl_state, stepped.ctrl_state), key=key,
+    )
+
+
+def batch_step(env: Env, state: EnvState, targets: jax.Array) -> EnvState:
+    """Auto-resetting step of a batch: `targets` is (num_envs, action_size)."""
+    return jax.vmap(lambda s, t: autoreset_step(env, s, t))(state, targets)
+
+
+def env_fields(env: Env) -> dict[str, Any]:
+    """The base-class field values of `env` (for building a modified copy of a task)."""
+    return {f.name: getattr(env, f.name) for f in dataclasses.fields(Env)}

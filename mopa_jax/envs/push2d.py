@@ -1,0 +1,159 @@
+"""2D Push (paper Sec. 4.1, Fig. 3a; original env `PusherObstacle-v0`, TASKS.md section 3.1).
+
+A 4-joint planar arm with a U-shaped pusher must push a small box onto a goal disc among seven
+box obstacles. Horizon 400 env steps of 1 s (100 RK4 substeps of 0.01 s).
+
+Choices where the paper and the original code disagree (task definition follows the code, which
+produced the paper's curves; see TASKS.md section 8):
+- Reward: `0.1 (1 - tanh(5 d_eb))` if d_eb < 0.1, `+ 0.3 (1 - tanh(5 d_bg))` if d_bg < 0.1, `+ 150` and
+  terminate if d_bg < 0.05; d_bg is the 3-D distance between the box body (z 0.02) and the target
+  body (z 0.005), so it carries the original's constant 1.5 cm vertical offset (success needs a
+  planar distance below ~4.77 cm). Reproduced on purpose.
+- Controller: velocity actuators (gear 10, kv 1, ctrl in [-1, 1]) driven by
+  `ctrl = 150 (q_des - q) - 20 qdot + I`, `I <- 0.95 I + 0.1 (q_ref - q)` each substep, with `q_ref` the
+  joint vector at the start of the env step (the original's direct-mode reference) and `I` reset only
+  at episode reset. The original's MP-mode lag compensation (reference = previous desired state) is
+  not reproduced: the caller hands `step` the waypoint itself as the target.
+- Action scaling: the original passes `q_des = q + a` unscaled and relies on actuator saturation
+  (~0.098 rad per step at most); here the caller passes `q + f(u)` with |f(u)| <= dq_step = 0.1 for
+  direct actions, which the same saturation turns into the same per-step motion.
+- Physics: timestep 0.01 and 100 substeps as the original, but the `implicitfast` integrator instead
+  of RK4 (a quarter of the dynamics evaluations and a much smaller MJX graph). Measured on CPU
+  MuJoCo over 40 random direct actions: joint trajectories within 8e-4 rad and box position within
+  2.2 mm of RK4; a box push moved the box identically to 0.1 mm. (Euler at 0.01 deviates 0.09
+  rad.) Newton solver with 30 iterations and tolerance 1e-6 instead of 100 / 1e-8 (float32 on MJX
+  never reaches 1e-8 and would always run the maximum; the contacts here are light planar pushes).
+- Reset: rejection sampling of (goal, box) in U([-0.35, -0.24] x [0.13, 0.20]) with
+  ||p_box - p_target|| > 0.1 and goal_x <= box_x, done as a vectorised draw of candidates (the
+  first accepted one is kept, which has the same distribution); arm qpos noise U(+-0.02), qvel
+  noise U(+-0.005) on the arm. Initial contacts cannot occur in that region, so the original's
+  no-contact test is asserted in the tests rather than re-checked on every reset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mopa_jax.config import TaskPreset, push2d_preset
+from mopa_jax.envs.base import Env
+from mopa_jax.planner.spec import PlannerSpec
+
+ASSET = Path(__file__).parent / "assets" / "push2d.xml"
+
+KP, KD, KI, I_DECAY = 150.0, 20.0, 0.1, 0.95
+SUCCESS_DISTANCE = 0.05
+SUCCESS_REWARD = 150.0
+REGION_LOW = np.array([-0.35, 0.13], np.float32)
+REGION_HIGH = np.array([-0.24, 0.20], np.float32)
+NUM_RESET_CANDIDATES = 512
+ROBOT_GEOMS = ("link0", "link1", "link2", "link3", "fingertip0", "fingertip1", "fingertip2")
+OBSTACLE_GEOMS = tuple(f"obstacle{i}_geom" for i in range(1, 8))
+
+
+@dataclass(frozen=True, eq=False)
+class Push2D(Env):
+    """The 2D Push task; build it with `make_push2d` or `mopa_jax.envs.make("push2d")`."""
+
+    box_body: int = -1
+    target_body: int = -1
+    fingertip_site: int = -1
+    fingertip_body: int = -1
+    box_qpos: tuple[int, int] = (6, 7)
+    target_qpos: tuple[int, int] = (4, 5)
+
+    def _init_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        k_goal, k_box, k_q, k_v = jax.random.split(key, 4)
+        goal = jax.random.uniform(k_goal, (NUM_RESET_CANDIDATES, 2), minval=REGION_LOW, maxval=REGION_HIGH)
+        box = jax.random.uniform(k_box, (NUM_RESET_CANDIDATES, 2), minval=REGION_LOW, maxval=REGION_HIGH)
+        # 3-D body distance, as the original: the bodies sit at z 0.02 (box) and 0.005 (target).
+        dist = jnp.sqrt(jnp.sum((box - goal) ** 2, axis=-1) + 0.015 ** 2)
+        ok = (dist > 0.1) & (goal[:, 0] <= box[:, 0])
+        first = jnp.argmax(ok)
+        # Fallback (probability ~1e-9): the region's far corners, which satisfy both conditions.
+        goal = jnp.where(ok[first], goal[first], REGION_LOW)
+        box = jnp.where(ok[first], box[first], REGION_HIGH)
+        nq, nv = self.mj_model.nq, self.mj_model.nv
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+        qpos = qpos + jax.random.uniform(k_q, (nq,), minval=-0.02, maxval=0.02)
+        qpos = qpos.at[np.array(self.target_qpos)].set(goal).at[np.array(self.box_qpos)].set(box)
+        qvel = jnp.zeros((nv,), jnp.float32)
+        qvel = qvel.at[self.robot_qvel_ids].set(
+            jax.random.uniform(k_v, (self.dof,), minval=-0.005, maxval=0.005))
+        return qpos, qvel
+
+    def _control(self, data, target, ctrl_state, q_ref):
+        q = data.qpos[self.robot_qpos_ids]
+        qd = data.qvel[self.robot_qvel_ids]
+        integral = I_DECAY * ctrl_state + KI * (q_ref - q)
+        ctrl = jnp.clip(KP * (target[: self.dof] - q) - KD * qd + integral, -1.0, 1.0)
+        return data.replace(ctrl=ctrl), integral
+
+    def _observe(self, data: mjx.Data) -> jax.Array:
+        q = data.qpos[self.robot_qpos_ids]
+        qd = data.qvel[self.robot_qvel_ids]
+        box_xy = data.qpos[np.array(self.box_qpos)]
+        box_v = data.qvel[np.array(self.box_qpos)]
+        return jnp.concatenate([
+            jnp.cos(q), jnp.sin(q), box_xy, qd, box_v,
+            data.xpos[self.fingertip_body, :2], data.qpos[np.array(self.target_qpos)],
+        ]).astype(jnp.float32)
+
+    def _reward(self, data: mjx.Data):
+        box = data.xpos[self.box_body]
+        d_eb = jnp.linalg.norm(box - data.site_xpos[self.fingertip_site])
+        d_bg = jnp.linalg.norm(box - data.xpos[self.target_body])
+        reach = jnp.where(d_eb < 0.1, 0.1 * (1.0 - jnp.tanh(5.0 * d_eb)), 0.0)
+        push = jnp.where(d_bg < 0.1, 0.3 * (1.0 - jnp.tanh(5.0 * d_bg)), 0.0)
+        success = d_bg < SUCCESS_DISTANCE
+        bonus = jnp.where(success, SUCCESS_REWARD, 0.0)
+        terms = {"reach": reach, "push": push, "success_bonus": bonus,
+                 "dist_fingertip_box": d_eb, "dist_box_goal": d_bg}
+        return reach + push + bonus, success, terms
+
+    def planner_spec(self) -> PlannerSpec:
+        return PlannerSpec(
+            mjcf_xml=self.mjcf_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
+            joint_limits=np.asarray(self.joint_limits), dq_step=self.preset.dq_step,
+            contact_threshold=self.preset.contact_threshold,
+            ignored_geom_pairs=tuple(("box", g) for g in OBSTACLE_GEOMS),
+            time_limit=self.preset.planner_time_limit, planner_range=self.preset.planner_range,
+            ith_step_size=self.preset.ith_step_size, ith_trials=self.preset.ith_trials,
+            joint_margin=self.preset.joint_margin,
+        )
+
+
+def make_push2d(preset: TaskPreset | None = None) -> Push2D:
+    """Build the 2D Push env (MJX model + CPU twin) with `preset` (default: the paper's)."""
+    preset = preset or push2d_preset()
+    xml = ASSET.read_text()
+    mj_model = mujoco.MjModel.from_xml_string(xml)
+    joints = ("joint0", "joint1", "joint2", "joint3")
+    jids = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
+    qpos_ids = np.array([mj_model.jnt_qposadr[j] for j in jids])
+    qvel_ids = np.array([mj_model.jnt_dofadr[j] for j in jids])
+    limits = np.array([
+        mj_model.jnt_range[j] if mj_model.jnt_limited[j] else (-np.inf, np.inf) for j in jids
+    ], np.float32)
+    geom_ids = np.array([mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ROBOT_GEOMS])
+
+    def qadr(name):
+        return int(mj_model.jnt_qposadr[mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, name)])
+
+    def bid(name):
+        return int(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, name))
+
+    return Push2D(
+        name="push2d", mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=xml, preset=preset,
+        robot_qpos_ids=qpos_ids, robot_qvel_ids=qvel_ids, joint_limits=limits, robot_geom_ids=geom_ids,
+        gripper_dim=0, obs_size=20, n_substeps=100,
+        box_body=bid("box"), target_body=bid("target"), fingertip_body=bid("fingertip"),
+        fingertip_site=int(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "fingertip")),
+        box_qpos=(qadr("box_x"), qadr("box_y")), target_qpos=(qadr("target_x"), qadr("target_y")),
+    )
