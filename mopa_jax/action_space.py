@@ -106,7 +106,7 @@ def inverse_rescale_action(a: jax.Array, space: ActionSpace) -> jax.Array:
     """Exact inverse of ``rescale_action`` on joint entries; gripper entries pass through.
 
     Joint displacements beyond ``dq_mp`` map to ``|u| > 1`` (callers filter on that). With
-    ``omega == 0`` the open band ``0 < |a| < dq_step`` is outside the image of f and maps to 0.
+    ``omega == 0`` the band ``0 < |a| <= dq_step`` is outside the image of f and maps to 0.
 
     Args:
       a: ``(..., action_dim)`` joint displacements (rad) then gripper entries.

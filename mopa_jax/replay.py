@@ -45,7 +45,7 @@ class Transition:
 
 @struct.dataclass
 class ReplayState:
-    """Replay contents: ``data`` fields have leading dim ``capacity``; rows ``[0, size)`` are stored."""
+    """``data`` fields have leading dim ``capacity``; rows ``[0, size)`` are filled."""
 
     data: Transition
     insert_pos: jax.Array  # () int32, next row to write

@@ -65,7 +65,7 @@ def _output_dense(features: int, name: str) -> nn.Dense:
 
 
 class PolicyModule(nn.Module):
-    """Gaussian parameters of the pre-tanh action: ``obs (..., obs) -> (mean, log_std)``, each ``(..., act)``."""
+    """Pre-tanh Gaussian parameters: ``obs (..., obs) -> (mean, log_std)``, each ``(..., act)``."""
 
     action_size: int
     hidden: Sequence[int]
@@ -99,7 +99,7 @@ def tanh_log_det(pre_tanh: jax.Array) -> jax.Array:
 
 
 def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, pre_tanh: jax.Array) -> jax.Array:
-    """Log-density of ``u = tanh(pre_tanh)`` under the tanh-squashed Gaussian, ``(..., act) -> (...)``."""
+    """Log-density of ``u = tanh(pre_tanh)`` under the squashed Gaussian, ``(..., act)->(...)``."""
     z = (pre_tanh - mean) * jnp.exp(-log_std)
     gauss = -0.5 * z**2 - log_std - 0.5 * math.log(2.0 * math.pi)
     return jnp.sum(gauss - tanh_log_det(pre_tanh), axis=-1)
@@ -108,7 +108,7 @@ def tanh_gaussian_log_prob(mean: jax.Array, log_std: jax.Array, pre_tanh: jax.Ar
 def tanh_gaussian_sample(
     mean: jax.Array, log_std: jax.Array, key: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
-    """Reparameterised sample ``u = tanh(mean + std * eps)`` and its log-prob, ``(..., act), (...)``."""
+    """Reparameterised ``u = tanh(mean + std * eps)``, ``(..., act)``, and log-prob ``(...)``."""
     pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
     return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(mean, log_std, pre_tanh)
 
@@ -157,7 +157,7 @@ def make_sac_networks(
     hidden: Sequence[int] = (256, 256),
     policy_hidden: Sequence[int] | None = None,
 ) -> SACNetworks:
-    """Build the SAC networks; ``policy_hidden`` defaults to ``hidden`` (the original actor uses 3 x 256)."""
+    """Build the SAC networks; ``policy_hidden`` defaults to ``hidden`` (original: 3 x 256)."""
     policy_hidden = hidden if policy_hidden is None else policy_hidden
     return SACNetworks(
         policy=PolicyModule(action_size=action_size, hidden=tuple(policy_hidden)),

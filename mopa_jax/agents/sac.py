@@ -149,7 +149,10 @@ def smdp_target(
     gamma: float,
     reward_scale: float,
 ) -> jax.Array:
-    """Semi-MDP soft target ``scale * r + gamma**H * (1 - done) * (min Q' - alpha * log pi)``, shape ``(B,)``."""
+    """Semi-MDP soft target ``scale * r + gamma**H * (1 - done) * (min Q' - alpha * log pi)``.
+
+    All inputs broadcast (typically ``(B,)``); returns their broadcast shape.
+    """
     soft_value = next_q_min - alpha * next_log_prob
     return reward_scale * reward + smdp_discount(gamma, steps) * (1.0 - done) * soft_value
 
@@ -207,7 +210,7 @@ def actor_loss(
 
 
 def alpha_loss(log_alpha: jax.Array, log_prob: jax.Array, target_entropy: float) -> jax.Array:
-    """``-mean(log_alpha * (log pi + target_entropy))``; lowers alpha while entropy exceeds the target."""
+    """``-mean(log_alpha * (log pi + target_entropy))``: lowers alpha while entropy > target."""
     return -jnp.mean(log_alpha * jax.lax.stop_gradient(log_prob + target_entropy))
 
 
