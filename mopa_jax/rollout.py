@@ -1,0 +1,271 @@
+"""The batched MoPA collector on the device (paper Alg. 1, TASKS.md section 5).
+
+Every env is in one of three modes: `ACT` (waiting for a policy decision), `WAIT` (a planner request
+is out on the host pool) or `FOLLOW` (executing a path, one waypoint per env step). A direct action
+is a path of one waypoint computed on the device; a planner action gets its path from the host; a
+failed plan is a one-waypoint path that holds the current joints. So one mechanism covers all three
+kinds of decision: when a path ends (or the episode does) the option's semi-MDP transition is
+emitted with `H` = executed waypoints and reward `sum_k gamma^k r_k`, plus up to M reused
+sub-segments for planner paths.
+
+One iteration on the host is `decide` -> (planner requests out) -> `receive_plans` -> `advance`;
+each is a pure function of `RolloutState` that the trainer jits.
+
+Differences from the original, on purpose:
+- A failed plan executes one env step that holds the current joint targets (the original advanced
+  the episode counter without simulating); the stored transition is the same (s, u, r, s', H = 1).
+- Sawyer Lift's gripper command of the decision is applied on every waypoint of a planned path (the
+  original held the fingers at their plan-start positions, which drops a grasped can; with
+  grasp-aware planning the paper intends the object to be carried).
+- Time-limit truncation bootstraps (`done` = success only) unless `timeout_terminal` reproduces the
+  original's terminal timeouts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_command, needs_planner,
+                                   rescale_action)
+from mopa_jax.agents.networks import Params, SACNetworks
+from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
+from mopa_jax.replay import Transition, reuse_segments
+
+ACT, WAIT, FOLLOW = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """Static settings of the collector.
+
+    Attributes:
+      space: the MoPA action space (rescaling and routing).
+      gamma: discount inside options.
+      max_path_len: longest path (waypoints) an env can hold; longer plans are cut (the option ends early).
+      reuse_m: reused sub-segments per planner path (M).
+      use_planner: False for the plain SAC baseline (every action is direct).
+      direct_scale_by_omega: True for MoPA (direct step = f(u) = dq_step u / omega); False for SAC,
+        whose direct step is dq_step * u over the whole [-1, 1] range.
+      timeout_terminal: store time-limit ends as terminal (the original's quirk).
+    """
+
+    space: ActionSpace
+    gamma: float = 0.99
+    max_path_len: int = 64
+    reuse_m: int = 15
+    use_planner: bool = True
+    direct_scale_by_omega: bool = True
+    timeout_terminal: bool = False
+
+
+@struct.dataclass
+class RolloutState:
+    """Per-env collector state; every field has a leading (num_envs,) axis except `key`."""
+
+    env: EnvState
+    mode: jax.Array            # (N,) int32: ACT / WAIT / FOLLOW
+    path: jax.Array            # (N, L + 1, dof): row 0 = start joints, rows 1.. = waypoints
+    path_len: jax.Array        # (N,) int32 waypoints to execute (>= 1)
+    path_pos: jax.Array        # (N,) int32 waypoints executed so far
+    from_planner: jax.Array    # (N,) bool: the current path came from the planner
+    gripper: jax.Array         # (N, gripper_dim) raw gripper command of the current decision
+    option_obs: jax.Array      # (N, obs) observation at the decision
+    option_action: jax.Array   # (N, A) the policy output u
+    option_return: jax.Array   # (N,) sum_k gamma^k r_k so far
+    seg_obs: jax.Array         # (N, L + 1, obs): obs before / after each waypoint
+    seg_reward: jax.Array      # (N, L)
+    seg_done: jax.Array        # (N, L) terminal flag of each step
+    ep_return: jax.Array       # (N,) undiscounted episode return so far
+    ep_contact: jax.Array      # (N,) summed per-step contact force
+    ep_length: jax.Array       # (N,) env steps
+    ep_decisions: jax.Array    # (N,) policy decisions
+    ep_planner: jax.Array      # (N,) decisions that went to the planner
+    key: jax.Array
+
+
+@struct.dataclass
+class PlanRequests:
+    """Planner requests of one `decide`, fixed shape: rows where `mask` is set are real."""
+
+    mask: jax.Array    # (N,) bool
+    qpos: jax.Array    # (N, nq) full qpos of the env
+    goal: jax.Array    # (N, dof) goal robot joints (clipped into limits)
+    attach: jax.Array  # (N,) bool: the task's object is held (grasp-aware planning)
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Episodes that ended in one `advance` (rows where `mask` is set)."""
+
+    mask: jax.Array
+    success: jax.Array
+    ret: jax.Array
+    length: jax.Array
+    contact_force: jax.Array   # mean per-step contact force of the episode
+    planner_fraction: jax.Array
+
+
+@struct.dataclass
+class StepOutput:
+    """What one `advance` produced: transitions (with validity masks) and counters."""
+
+    option: Transition          # (N,) option transitions
+    option_mask: jax.Array      # (N,)
+    reused: Transition          # (N * M,) reused sub-segments
+    reused_mask: jax.Array      # (N * M,)
+    episodes: EpisodeStats
+    env_steps: jax.Array        # () envs that stepped
+    stored: jax.Array           # () transitions stored
+
+
+def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
+    """Reset `num_envs` envs, all waiting for a decision."""
+    key, reset_key = jax.random.split(key)
+    env_state = batch_reset(env, reset_key, num_envs)
+    n, length = num_envs, spec.max_path_len
+    zeros_f = jnp.zeros((n,), jnp.float32)
+    zeros_i = jnp.zeros((n,), jnp.int32)
+    return RolloutState(
+        env=env_state, mode=zeros_i, path=jnp.zeros((n, length + 1, env.dof), jnp.float32),
+        path_len=jnp.ones((n,), jnp.int32), path_pos=zeros_i, from_planner=jnp.zeros((n,), bool),
+        gripper=jnp.zeros((n, env.gripper_dim), jnp.float32),
+        option_obs=jnp.zeros((n, env.obs_size), jnp.float32),
+        option_action=jnp.zeros((n, env.action_size), jnp.float32), option_return=zeros_f,
+        seg_obs=jnp.zeros((n, length + 1, env.obs_size), jnp.float32),
+        seg_reward=jnp.zeros((n, length), jnp.float32), seg_done=jnp.zeros((n, length), jnp.float32),
+        ep_return=zeros_f, ep_contact=zeros_f, ep_length=zeros_i, ep_decisions=zeros_i, ep_planner=zeros_i,
+        key=key,
+    )
+
+
+def robot_q(env: Env, env_state: EnvState) -> jax.Array:
+    """(N, dof) robot joint positions of a batch."""
+    return env_state.mjx_data.qpos[:, env.robot_qpos_ids]
+
+
+def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState, policy_params: Params,
+           key: jax.Array, random_actions: bool = False, deterministic: bool = False
+           ) -> tuple[RolloutState, PlanRequests]:
+    """Sample u for every env in ACT mode; direct actions become one-waypoint paths, the rest requests.
+
+    `random_actions` (static) draws u ~ U[-1, 1] (the warm-up); `deterministic` uses tanh(mean).
+    """
+    obs = rs.env.obs
+    if random_actions:
+        u = jax.random.uniform(key, (obs.shape[0], env.action_size), minval=-1.0, maxval=1.0)
+    elif deterministic:
+        u = networks.deterministic_action(policy_params, obs)
+    else:
+        u, _ = networks.sample_action(policy_params, obs, key)
+    acting = rs.mode == ACT
+    planner = acting & needs_planner(u, spec.space) if spec.use_planner else jnp.zeros_like(acting)
+    direct = acting & ~planner
+    q = robot_q(env, rs.env)
+    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
+    if spec.direct_scale_by_omega:
+        delta = direct_joint_delta(u, spec.space)
+    else:
+        delta = env.dq_step * jnp.clip(u[:, : env.dof], -1.0, 1.0)
+    direct_target = jnp.clip(q + delta, lo, hi)
+    goal = jnp.clip(q + rescale_action(u, spec.space)[:, : env.dof], lo, hi)
+
+    path = rs.path.at[:, 0].set(jnp.where(acting[:, None], q, rs.path[:, 0]))
+    path = path.at[:, 1].set(jnp.where(direct[:, None], direct_target, path[:, 1]))
+    sel = acting[:, None]
+    rs = rs.replace(
+        mode=jnp.where(direct, FOLLOW, jnp.where(planner, WAIT, rs.mode)),
+        path=path,
+        path_len=jnp.where(acting, 1, rs.path_len),
+        path_pos=jnp.where(acting, 0, rs.path_pos),
+        from_planner=jnp.where(acting, planner, rs.from_planner),
+        gripper=jnp.where(sel, gripper_command(u, spec.space), rs.gripper),
+        option_obs=jnp.where(sel, obs, rs.option_obs),
+        option_action=jnp.where(sel, u, rs.option_action),
+        option_return=jnp.where(acting, 0.0, rs.option_return),
+        seg_obs=rs.seg_obs.at[:, 0].set(jnp.where(sel, obs, rs.seg_obs[:, 0])),
+        ep_decisions=rs.ep_decisions + acting.astype(jnp.int32),
+        ep_planner=rs.ep_planner + planner.astype(jnp.int32),
+    )
+    attach = rs.env.reward_terms.get("grasp", jnp.zeros_like(acting)).astype(bool)
+    return rs, PlanRequests(mask=planner, qpos=rs.env.mjx_data.qpos, goal=goal, attach=attach)
+
+
+def receive_plans(rs: RolloutState, env_ids: jax.Array, paths: jax.Array, lengths: jax.Array) -> RolloutState:
+    """Install planner paths: `env_ids` (P,) (rows with id >= N are padding), `paths` (P, L + 1, dof), `lengths` (P,)."""
+    n = rs.mode.shape[0]
+    valid = env_ids < n
+    idx = jnp.where(valid, env_ids, n)
+    return rs.replace(
+        mode=rs.mode.at[idx].set(FOLLOW, mode="drop"),
+        path=rs.path.at[idx].set(paths.astype(jnp.float32), mode="drop"),
+        path_len=rs.path_len.at[idx].set(jnp.maximum(lengths, 1).astype(jnp.int32), mode="drop"),
+        path_pos=rs.path_pos.at[idx].set(0, mode="drop"),
+    )
+
+
+def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tuple[RolloutState, StepOutput]:
+    """One env step for every env in FOLLOW mode; emits finished options, reused segments and episodes."""
+    n = rs.mode.shape[0]
+    stepping = rs.mode == FOLLOW
+    rows = jnp.arange(n)
+    waypoint = rs.path[rows, jnp.minimum(rs.path_pos + 1, spec.max_path_len)]
+    target = jnp.concatenate([waypoint, rs.gripper], axis=-1)
+    stepped = jax.vmap(lambda s, t: autoreset_step(env, s, t))(rs.env, target)
+    env_state = jax.tree.map(
+        lambda new, old: jnp.where(stepping.reshape((n,) + (1,) * (new.ndim - 1)), new, old), stepped, rs.env)
+
+    reward = jnp.where(stepping, stepped.reward, 0.0)
+    ended = stepping & stepped.done
+    terminal = ended if spec.timeout_terminal else ended & ~stepped.truncated
+    pos = rs.path_pos
+    option_return = rs.option_return + jnp.where(stepping, spec.gamma ** pos.astype(jnp.float32) * reward, 0.0)
+    slot = jnp.minimum(pos, spec.max_path_len - 1)
+    seg_obs = rs.seg_obs.at[rows, slot + 1].set(
+        jnp.where(stepping[:, None], stepped.final_obs, rs.seg_obs[rows, slot + 1]))
+    seg_reward = rs.seg_reward.at[rows, slot].set(jnp.where(stepping, reward, rs.seg_reward[rows, slot]))
+    seg_done = rs.seg_done.at[rows, slot].set(
+        jnp.where(stepping, terminal.astype(jnp.float32), rs.seg_done[rows, slot]))
+    pos = pos + stepping.astype(jnp.int32)
+    finished = stepping & ((pos >= rs.path_len) | stepped.done)
+
+    option = Transition(obs=rs.option_obs, action=rs.option_action, reward=option_return,
+                        next_obs=stepped.final_obs, done=terminal.astype(jnp.float32),
+                        steps=jnp.maximum(pos, 1).astype(jnp.float32))
+    key, reuse_key = jax.random.split(key)
+    if spec.reuse_m > 0 and spec.use_planner:
+        reused, reused_mask = jax.vmap(
+            lambda o, r, d, w, k, kk: reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma)
+        )(seg_obs, seg_reward, seg_done, rs.path, pos, jax.random.split(reuse_key, n))
+        reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
+        reused = jax.tree.map(lambda x: x.reshape((n * spec.reuse_m,) + x.shape[2:]), reused)
+        reused_mask = reused_mask.reshape(-1)
+    else:
+        reused = jax.tree.map(lambda x: x[:0], option)
+        reused_mask = jnp.zeros((0,), bool)
+
+    ep_return = rs.ep_return + reward
+    ep_contact = rs.ep_contact + jnp.where(stepping, stepped.contact_force, 0.0)
+    ep_length = rs.ep_length + stepping.astype(jnp.int32)
+    episodes = EpisodeStats(
+        mask=ended, success=stepped.success & ended, ret=ep_return, length=ep_length,
+        contact_force=ep_contact / jnp.maximum(ep_length, 1),
+        planner_fraction=rs.ep_planner / jnp.maximum(rs.ep_decisions, 1),
+    )
+
+    def restart(x):
+        return jnp.where(ended, jnp.zeros_like(x), x)
+
+    rs = rs.replace(
+        env=env_state, mode=jnp.where(finished, ACT, rs.mode), path_pos=pos, option_return=option_return,
+        seg_obs=seg_obs, seg_reward=seg_reward, seg_done=seg_done,
+        ep_return=restart(ep_return), ep_contact=restart(ep_contact), ep_length=restart(ep_length),
+        ep_decisions=restart(rs.ep_decisions), ep_planner=restart(rs.ep_planner), key=key,
+    )
+    option_mask = finished
+    stored = jnp.sum(option_mask) + jnp.sum(reused_mask)
+    return rs, StepOutput(option=option, option_mask=option_mask, reused=reused, reused_mask=reused_mask,
+                          episodes=episodes, env_steps=jnp.sum(stepping), stored=stored)

@@ -1,0 +1,395 @@
+"""Train MoPA-SAC (or the SAC baseline): `python -m mopa_jax.train --env push2d`.
+
+The loop (DESIGN.md): `decide` on the device -> planner requests to the host `PlannerPool` (async)
+-> finished plans back to the device -> `advance` one env step for every executing env -> insert the
+transitions into the replay -> SAC updates (`lax.scan` chunks) while the pool plans. The host syncs
+with the device once per iteration, to read the requests and the number of stored transitions.
+One gradient update per stored transition after `start_steps` random warm-up transitions, as the
+original (TASKS.md section 6).
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax import envs
+from mopa_jax import replay as replay_lib
+from mopa_jax.action_space import ActionSpace
+from mopa_jax.agents import sac as sac_lib
+from mopa_jax.rollout import RolloutSpec, StepOutput, advance, decide, init_rollout, receive_plans
+from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
+
+METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "updates", "success_rate", "return", "contact_force",
+                 "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
+                 "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
+                 "plan_goal_adjusted", "plan_failed", "mean_path_len")
+
+
+EVAL_ID_OFFSET = 1_000_000
+
+
+class TrainingError(RuntimeError):
+    """A run stopped on purpose (NaN losses, bad log dir)."""
+
+
+@dataclass
+class Counters:
+    """Host-side run counters; saved in checkpoints."""
+
+    env_steps: int = 0
+    transitions: int = 0
+    updates: int = 0
+    update_debt: float = 0.0
+    next_eval: int = 0
+    next_ckpt: int = 0
+    wall_s: float = 0.0
+    plan_status: Counter = field(default_factory=Counter)
+    path_len_sum: int = 0
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["plan_status"] = dict(self.plan_status)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Counters":
+        d = dict(d)
+        d["plan_status"] = Counter(d.get("plan_status", {}))
+        return cls(**d)
+
+
+class Trainer:
+    """Builds env, agent, replay, planner pool and the jitted steps from a `TrainConfig`, and runs them."""
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        preset = config.preset
+        self.env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__})
+        env = self.env
+        use_planner = config.algo == "mopa_sac"
+        space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
+                            dq_mp=preset.dq_mp, omega=preset.omega)
+        self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.max_path_len,
+                                reuse_m=preset.reuse_m if use_planner else 0, use_planner=use_planner,
+                                direct_scale_by_omega=use_planner, timeout_terminal=config.timeout_terminal)
+        self.networks = sac_lib.make_networks(config.sac, env.obs_size, env.action_size)
+        self.buffer = replay_lib.ReplayBuffer(capacity=config.replay_capacity, obs_size=env.obs_size,
+                                              action_size=env.action_size)
+        self._decide = jax.jit(functools.partial(decide, env, self.spec, self.networks),
+                               static_argnames=("random_actions", "deterministic"))
+        self._receive = jax.jit(receive_plans)
+        self._advance = jax.jit(self._advance_and_store)
+        self._advance_eval = jax.jit(functools.partial(advance, env, self.spec))
+        self._update = jax.jit(functools.partial(sac_lib.sac_update_many, config=config.sac,
+                                                 num_updates=config.update_chunk))
+        self.pool = None
+        self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
+        if use_planner:
+            from mopa_jax.planner import PlannerPool
+
+            workers = config.planner_workers or os.cpu_count() or 1
+            self.pool = PlannerPool(env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
+                                    seed=config.seed)
+
+    # ---- device steps -----------------------------------------------------------------------------
+    def _advance_and_store(self, rs, replay, key):
+        rs, out = advance(self.env, self.spec, rs, key)
+        replay = replay_lib.insert(replay, out.option, out.option_mask)
+        if out.reused_mask.shape[0]:
+            replay = replay_lib.insert(replay, out.reused, out.reused_mask)
+        return rs, replay, out
+
+    # ---- planner round trip -----------------------------------------------------------------------
+    def _submit(self, requests, waiting: set, id_offset: int) -> None:
+        """Send the masked requests to the pool; request id = env index + `id_offset` (train 0, eval 1e6)."""
+        ids = np.flatnonzero(np.asarray(requests.mask))
+        if len(ids) == 0:
+            return
+        self.pool.submit(ids + id_offset, np.asarray(requests.qpos)[ids], np.asarray(requests.goal)[ids],
+                         np.asarray(requests.attach)[ids])
+        waiting.update(int(i) + id_offset for i in ids)
+
+    def _collect(self, waiting: set, block: bool) -> list:
+        """Finished plans whose request id is in `waiting` (others are kept for their rollout)."""
+        mine = [(i, self._stash.pop(i)) for i in list(self._stash) if i in waiting]
+        if not mine:
+            got = self.pool.collect(timeout=0.0)
+            if not got and block:
+                got = self.pool.collect(timeout=5.0 * self.config.preset.planner_time_limit + 5.0, min_results=1)
+            for i, result in got:
+                if i in waiting:
+                    mine.append((i, result))
+                else:
+                    self._stash[i] = result
+        return mine
+
+    def _deliver(self, rs, waiting: set, counters: Counters | None, block: bool, id_offset: int = 0):
+        """Collect finished plans for this rollout and install them on the device."""
+        if self.pool is None or not waiting:
+            return rs
+        results = [(i - id_offset, r) for i, r in self._collect(waiting, block)]
+        if not results:
+            return rs
+        n, length = rs.mode.shape[0], self.config.max_path_len
+        ids = np.full((n,), n, np.int32)
+        paths = np.zeros((n, length + 1, self.env.dof), np.float32)
+        lens = np.ones((n,), np.int32)
+        for row, (env_id, result) in enumerate(results[:n]):
+            path = np.asarray(result.path, np.float32)
+            if len(path) < 2:  # failed: hold the start for one step
+                path = np.concatenate([path[:1], path[:1]], axis=0)
+            path = path[: length + 1]
+            ids[row], lens[row] = env_id, len(path) - 1
+            paths[row, : len(path)] = path
+            waiting.discard(int(env_id) + id_offset)
+            if counters is not None:
+                counters.plan_status[str(getattr(result.status, "name", result.status)).lower()] += 1
+                counters.path_len_sum += len(path) - 1
+        return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
+
+    # ---- evaluation -------------------------------------------------------------------------------
+    def evaluate(self, sac_state, key) -> dict:
+        """Run `eval_episodes` episodes (one per eval env, stochastic policy as the MoPA scripts)."""
+        n = self.config.eval_episodes
+        key, init_key = jax.random.split(key)
+        rs = init_rollout(self.env, self.spec, init_key, n)
+        done = np.zeros(n, bool)
+        stats = {k: np.zeros(n) for k in ("success", "ret", "length", "contact_force", "planner_fraction")}
+        waiting: set = set()
+        max_iters = 4 * self.config.preset.horizon * 4
+        for _ in range(max_iters):
+            key, k1, k2 = jax.random.split(key, 3)
+            # MoPA scripts evaluate the stochastic policy; the SAC baselines the deterministic one (TASKS.md 6).
+            rs, requests = self._decide(rs, sac_state.policy_params, k1, deterministic=self.pool is None)
+            if self.pool is not None:
+                self._submit(jax.device_get(requests), waiting, EVAL_ID_OFFSET)
+                rs = self._deliver(rs, waiting, None, block=len(waiting) == n,
+                                   id_offset=EVAL_ID_OFFSET)
+            rs, out = self._advance_eval(rs, k2)
+            ep = jax.device_get(out.episodes)
+            new = np.asarray(ep.mask) & ~done
+            for k in stats:
+                stats[k][new] = np.asarray(getattr(ep, k))[new]
+            done |= new
+            if done.all():
+                break
+        while self.pool is not None and waiting:  # drain this rollout's outstanding plans
+            waiting.difference_update(i for i, _ in self._collect(waiting, block=True))
+        sel = done if done.any() else np.ones(n, bool)
+        return {"success_rate": float(stats["success"][sel].mean()), "return": float(stats["ret"][sel].mean()),
+                "contact_force": float(stats["contact_force"][sel].mean()),
+                "episode_length": float(stats["length"][sel].mean()),
+                "mp_fraction": float(stats["planner_fraction"][sel].mean())}
+
+    # ---- the run ----------------------------------------------------------------------------------
+    def run(self) -> Path:
+        cfg = self.config
+        log_dir = Path(cfg.log_dir)
+        ckpt_dir = log_dir / "checkpoint"
+        key = jax.random.PRNGKey(cfg.seed)
+        key, sac_key, roll_key = jax.random.split(key, 3)
+        sac_state = sac_lib.init_sac_state(sac_key, cfg.sac, self.env.obs_size, self.env.action_size)
+        replay = replay_lib.init(self.buffer)
+        counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
+        if cfg.resume:
+            restored = ckpt_lib.load(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key})
+            sac_state, replay, key = restored["tree"]["sac"], restored["tree"]["replay"], restored["tree"]["key"]
+            counters = Counters.from_dict(restored["meta"]["counters"])
+        rs = init_rollout(self.env, self.spec, roll_key if not cfg.resume else jax.random.fold_in(key, 1),
+                          cfg.num_envs)
+        metrics_path = log_dir / "metrics.csv"
+        writer = _TensorBoard(log_dir)
+        total = cfg.steps
+        start_wall = time.time() - counters.wall_s  # wall-clock continues across --resume
+        self._start_wall = start_wall
+        last_metrics = None
+        interrupted = {"flag": False}
+
+        def on_sigint(signum, frame):
+            interrupted["flag"] = True
+
+        old_handler = signal.signal(signal.SIGINT, on_sigint)
+        bar = _progress(total, counters.env_steps, cfg.progress)
+        train_success = []
+        waiting: set = set()
+        t_rate, s_rate = time.time(), counters.env_steps
+        try:
+            while counters.env_steps < total and not interrupted["flag"]:
+                key, k_act, k_adv, k_upd = jax.random.split(key, 4)
+                warmup = counters.transitions < cfg.start_steps
+                rs, requests = self._decide(rs, sac_state.policy_params, k_act, random_actions=warmup)
+                if self.pool is not None:
+                    self._submit(jax.device_get(requests), waiting, 0)
+                    rs = self._deliver(rs, waiting, counters, block=len(waiting) == cfg.num_envs)
+                rs, replay, out = self._advance(rs, replay, k_adv)
+                small = jax.device_get((out.env_steps, out.stored, out.episodes.mask, out.episodes.success))
+                steps, stored, ep_mask, ep_succ = small
+                counters.env_steps += int(steps)
+                counters.transitions += int(stored)
+                train_success.extend(np.asarray(ep_succ)[np.asarray(ep_mask)].tolist())
+                bar.update(int(steps))
+                # One update per stored transition after the warm-up, in fixed-size scan chunks.
+                if counters.transitions >= cfg.start_steps and cfg.updates_per_transition > 0:
+                    counters.update_debt += cfg.updates_per_transition * int(stored)
+                    while counters.update_debt >= cfg.update_chunk:
+                        key, k = jax.random.split(key)
+                        sac_state, last_metrics = self._update(sac_state, replay, k)
+                        counters.update_debt -= cfg.update_chunk
+                        counters.updates += cfg.update_chunk
+                    if last_metrics is not None and not bool(last_metrics.finite):
+                        self._save(ckpt_dir, sac_state, replay, key, counters)
+                        raise TrainingError(
+                            f"non-finite SAC loss at env step {counters.env_steps} (update {counters.updates}); "
+                            f"checkpoint saved in {ckpt_dir}")
+                if counters.env_steps >= counters.next_eval or counters.env_steps >= total:
+                    key, k = jax.random.split(key)
+                    row = self._eval_row(k, sac_state, counters, last_metrics, start_wall, t_rate, s_rate,
+                                         train_success)
+                    t_rate, s_rate, train_success = time.time(), counters.env_steps, []
+                    _append_csv(metrics_path, row)
+                    writer.write(row)
+                    bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
+                    counters.next_eval += cfg.eval_interval
+                if counters.env_steps >= counters.next_ckpt:
+                    self._save(ckpt_dir, sac_state, replay, key, counters)
+                    counters.next_ckpt += cfg.ckpt_interval
+        finally:
+            signal.signal(signal.SIGINT, old_handler)
+            bar.close()
+            writer.close()
+        self._save(ckpt_dir, sac_state, replay, key, counters)
+        if interrupted["flag"]:
+            print(f"interrupted at env step {counters.env_steps}; checkpoint saved in {ckpt_dir}; "
+                  f"continue with --resume", file=sys.stderr)
+        self.counters = counters
+        return log_dir
+
+    def _eval_row(self, key, sac_state, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
+        now = time.time()
+        sps = (counters.env_steps - s_rate) / max(now - t_rate, 1e-9)
+        ev = self.evaluate(sac_state, key)
+        status = counters.plan_status
+        plans = sum(status.values())
+        row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
+               "transitions": counters.transitions, "updates": counters.updates, **ev, "steps_per_s": round(sps, 1),
+               "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
+               "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
+        for s in ("interpolated", "planned", "goal_adjusted", "failed"):
+            row[f"plan_{s}"] = status.get(s, 0)
+        for name in ("critic_loss", "actor_loss", "alpha", "entropy"):
+            row[name] = float(getattr(last_metrics, name)) if last_metrics is not None else float("nan")
+        return row
+
+    def _save(self, ckpt_dir, sac_state, replay, key, counters):
+        counters.wall_s = time.time() - self._start_wall
+        ckpt_lib.save(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key},
+                      meta={"counters": counters.to_dict(), "config": json.loads(self.config.to_json())})
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
+
+
+def _append_csv(path: Path, row: dict) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+class _TensorBoard:
+    """TensorBoard scalars via tensorboardX (skipped with a note if it is not installed)."""
+
+    def __init__(self, log_dir: Path):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:  # pragma: no cover - tensorboardx is a dependency
+            self._w = None
+            return
+        self._w = SummaryWriter(str(log_dir / "tb"))
+
+    def write(self, row: dict) -> None:
+        if self._w is None:
+            return
+        for k, v in row.items():
+            if k != "env_steps" and isinstance(v, (int, float)) and math.isfinite(v):
+                self._w.add_scalar(k, v, row["env_steps"])
+        self._w.flush()
+
+    def close(self) -> None:
+        if self._w is not None:
+            self._w.close()
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", disable=not enabled, dynamic_ncols=True,
+                mininterval=2.0, file=sys.stderr)
+
+
+def prepare_log_dir(config: TrainConfig) -> TrainConfig:
+    """Check the log dir (it must not hold another run unless --resume) and save the resolved config."""
+    log_dir = Path(config.log_dir)
+    cfg_path = log_dir / "config.json"
+    if config.resume:
+        if not cfg_path.exists():
+            raise TrainingError(f"--resume: no run in {log_dir} (config.json missing)")
+        saved = config_from_json(cfg_path)
+        if saved.env != config.env or saved.algo != config.algo:
+            raise TrainingError(f"--resume: {log_dir} holds a {saved.algo} run on {saved.env}, "
+                                f"not {config.algo} on {config.env}")
+        return config
+    if log_dir.exists() and any(log_dir.iterdir()):
+        raise TrainingError(f"log dir {log_dir} already holds a run; pass --resume to continue it or choose "
+                            f"another --log-dir")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    cfg_path.write_text(config.to_json())
+    return config
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        config = resolve_config(sys.argv[1:] if argv is None else argv)
+        config = prepare_log_dir(config)
+    except (ValueError, TrainingError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"training {config.algo} on {config.env} for {config.steps} env steps with {config.num_envs} envs "
+          f"on {jax.devices()[0].platform}; logs in {config.log_dir}", file=sys.stderr)
+    trainer = Trainer(config)
+    try:
+        trainer.run()
+    except TrainingError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    finally:
+        trainer.close()
+    rows = list(csv.DictReader((Path(config.log_dir) / "metrics.csv").open()))
+    if rows:
+        last = rows[-1]
+        print(f"done: {last['env_steps']} env steps in {last['wall_s']} s; eval success {last['success_rate']}, "
+              f"return {float(last['return']):.2f}, planner fraction {float(last['mp_fraction']):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
