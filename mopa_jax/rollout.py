@@ -120,6 +120,8 @@ class StepOutput:
     episodes: EpisodeStats
     env_steps: jax.Array        # () envs that stepped
     stored: jax.Array           # () transitions stored
+    stored_planner: jax.Array   # () of which planner options (successful or failed plans)
+    stored_reused: jax.Array    # () of which reused sub-segments
 
 
 def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
@@ -256,6 +258,8 @@ def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tu
         planner_fraction=rs.ep_planner / jnp.maximum(rs.ep_decisions, 1),
     )
 
+    rs_from_planner = rs.from_planner
+
     def restart(x):
         return jnp.where(ended, jnp.zeros_like(x), x)
 
@@ -268,4 +272,5 @@ def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tu
     option_mask = finished
     stored = jnp.sum(option_mask) + jnp.sum(reused_mask)
     return rs, StepOutput(option=option, option_mask=option_mask, reused=reused, reused_mask=reused_mask,
-                          episodes=episodes, env_steps=jnp.sum(stepping), stored=stored)
+                          episodes=episodes, env_steps=jnp.sum(stepping), stored=stored,
+                          stored_planner=jnp.sum(option_mask & rs_from_planner), stored_reused=jnp.sum(reused_mask))

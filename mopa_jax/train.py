@@ -31,13 +31,14 @@ from mopa_jax import envs
 from mopa_jax import replay as replay_lib
 from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import sac as sac_lib
-from mopa_jax.rollout import RolloutSpec, StepOutput, advance, decide, init_rollout, receive_plans
+from mopa_jax.rollout import RolloutSpec, advance, decide, init_rollout, receive_plans
 from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
 
-METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "updates", "success_rate", "return", "contact_force",
-                 "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
+METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
+                 "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
                  "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
-                 "plan_goal_adjusted", "plan_failed", "mean_path_len")
+                 "plan_goal_adjusted", "plan_failed", "mean_path_len", "time_decide", "time_planner_wait",
+                 "time_env_step", "time_update", "time_eval")
 
 
 EVAL_ID_OFFSET = 1_000_000
@@ -53,6 +54,8 @@ class Counters:
 
     env_steps: int = 0
     transitions: int = 0
+    planner_transitions: int = 0
+    reused_transitions: int = 0
     updates: int = 0
     update_debt: float = 0.0
     next_eval: int = 0
@@ -93,36 +96,49 @@ class Trainer:
         self._decide = jax.jit(functools.partial(decide, env, self.spec, self.networks),
                                static_argnames=("random_actions", "deterministic"))
         self._receive = jax.jit(receive_plans)
-        self._advance = jax.jit(self._advance_and_store)
-        self._advance_eval = jax.jit(functools.partial(advance, env, self.spec))
+        # The replay is donated so the insert updates it in place; evaluation reuses the same compiled
+        # step with `store=False` (one compile of the env step per run, not two).
+        self._advance = jax.jit(self._advance_and_store, donate_argnums=(1,))
+        self._init_rollout = jax.jit(functools.partial(init_rollout, env, self.spec, num_envs=config.num_envs))
         self._update = jax.jit(functools.partial(sac_lib.sac_update_many, config=config.sac,
                                                  num_updates=config.update_chunk))
         self.pool = None
+        self.timing: Counter = Counter()  # host seconds per loop phase (see _lap)
+        self._serial = 0
         self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
         if use_planner:
             from mopa_jax.planner import PlannerPool
 
             workers = config.planner_workers or os.cpu_count() or 1
             self.pool = PlannerPool(env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
-                                    seed=config.seed)
+                                    time_limit=preset.planner_time_limit, seed=config.seed)
 
     # ---- device steps -----------------------------------------------------------------------------
-    def _advance_and_store(self, rs, replay, key):
+    def _advance_and_store(self, rs, replay, key, store=True):
         rs, out = advance(self.env, self.spec, rs, key)
-        replay = replay_lib.insert(replay, out.option, out.option_mask)
+        replay = replay_lib.insert(replay, out.option, out.option_mask & store)
         if out.reused_mask.shape[0]:
-            replay = replay_lib.insert(replay, out.reused, out.reused_mask)
+            replay = replay_lib.insert(replay, out.reused, out.reused_mask & store)
         return rs, replay, out
 
     # ---- planner round trip -----------------------------------------------------------------------
     def _submit(self, requests, waiting: set, id_offset: int) -> None:
-        """Send the masked requests to the pool; request id = env index + `id_offset` (train 0, eval 1e6)."""
-        ids = np.flatnonzero(np.asarray(requests.mask))
-        if len(ids) == 0:
+        """Send the masked requests to the pool.
+
+        A request id is `(env index + id_offset, serial)`: unique per request (so every request gets its own
+        planner seed), with the env recoverable from it; train envs use offset 0, eval envs EVAL_ID_OFFSET.
+        """
+        rows = np.flatnonzero(np.asarray(requests.mask))
+        if len(rows) == 0:
             return
-        self.pool.submit(ids + id_offset, np.asarray(requests.qpos)[ids], np.asarray(requests.goal)[ids],
-                         np.asarray(requests.attach)[ids])
-        waiting.update(int(i) + id_offset for i in ids)
+        qpos, goal, attach = np.asarray(requests.qpos), np.asarray(requests.goal), np.asarray(requests.attach)
+        batch = []
+        for i in rows:
+            self._serial += 1
+            rid = (int(i) + id_offset, self._serial)
+            batch.append((rid, qpos[i], goal[i], bool(attach[i])))
+            waiting.add(rid)
+        self.pool.submit(batch)
 
     def _collect(self, waiting: set, block: bool) -> list:
         """Finished plans whose request id is in `waiting` (others are kept for their rollout)."""
@@ -142,59 +158,62 @@ class Trainer:
         """Collect finished plans for this rollout and install them on the device."""
         if self.pool is None or not waiting:
             return rs
-        results = [(i - id_offset, r) for i, r in self._collect(waiting, block)]
+        results = [(rid[0] - id_offset, rid, r) for rid, r in self._collect(waiting, block)]
         if not results:
             return rs
         n, length = rs.mode.shape[0], self.config.max_path_len
         ids = np.full((n,), n, np.int32)
         paths = np.zeros((n, length + 1, self.env.dof), np.float32)
         lens = np.ones((n,), np.int32)
-        for row, (env_id, result) in enumerate(results[:n]):
+        for row, (env_id, rid, result) in enumerate(results[:n]):
             path = np.asarray(result.path, np.float32)
             if len(path) < 2:  # failed: hold the start for one step
                 path = np.concatenate([path[:1], path[:1]], axis=0)
             path = path[: length + 1]
             ids[row], lens[row] = env_id, len(path) - 1
             paths[row, : len(path)] = path
-            waiting.discard(int(env_id) + id_offset)
+            waiting.discard(rid)
             if counters is not None:
                 counters.plan_status[str(getattr(result.status, "name", result.status)).lower()] += 1
                 counters.path_len_sum += len(path) - 1
         return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
 
     # ---- evaluation -------------------------------------------------------------------------------
-    def evaluate(self, sac_state, key) -> dict:
-        """Run `eval_episodes` episodes (one per eval env, stochastic policy as the MoPA scripts)."""
-        n = self.config.eval_episodes
-        key, init_key = jax.random.split(key)
-        rs = init_rollout(self.env, self.spec, init_key, n)
-        done = np.zeros(n, bool)
-        stats = {k: np.zeros(n) for k in ("success", "ret", "length", "contact_force", "planner_fraction")}
-        waiting: set = set()
-        max_iters = 4 * self.config.preset.horizon * 4
-        for _ in range(max_iters):
-            key, k1, k2 = jax.random.split(key, 3)
-            # MoPA scripts evaluate the stochastic policy; the SAC baselines the deterministic one (TASKS.md 6).
-            rs, requests = self._decide(rs, sac_state.policy_params, k1, deterministic=self.pool is None)
-            if self.pool is not None:
-                self._submit(jax.device_get(requests), waiting, EVAL_ID_OFFSET)
-                rs = self._deliver(rs, waiting, None, block=len(waiting) == n,
-                                   id_offset=EVAL_ID_OFFSET)
-            rs, out = self._advance_eval(rs, k2)
-            ep = jax.device_get(out.episodes)
-            new = np.asarray(ep.mask) & ~done
+    def evaluate(self, sac_state, replay, key):
+        """`eval_episodes` episodes on fresh envs (the first episode of each env, in rounds of `num_envs`).
+
+        MoPA scripts evaluate the stochastic policy, the SAC baselines the deterministic one (TASKS.md 6).
+        Returns (metrics dict, replay) — the replay passes through the donated step unchanged.
+        """
+        n = self.config.num_envs
+        stats = {k: [] for k in ("success", "ret", "length", "contact_force", "planner_fraction")}
+        rounds = math.ceil(self.config.eval_episodes / n)
+        for _ in range(rounds):
+            key, init_key = jax.random.split(key)
+            rs = self._init_rollout(init_key)
+            done = np.zeros(n, bool)
+            first = {k: np.zeros(n) for k in stats}
+            waiting: set = set()
+            while not done.all():
+                key, k1, k2 = jax.random.split(key, 3)
+                rs, requests = self._decide(rs, sac_state.policy_params, k1, deterministic=self.pool is None)
+                if self.pool is not None:
+                    self._submit(jax.device_get(requests), waiting, EVAL_ID_OFFSET)
+                    rs = self._deliver(rs, waiting, None, block=len(waiting) == n, id_offset=EVAL_ID_OFFSET)
+                rs, replay, out = self._advance(rs, replay, k2, False)
+                ep = jax.device_get(out.episodes)
+                new = np.asarray(ep.mask) & ~done
+                for k in first:
+                    first[k][new] = np.asarray(getattr(ep, k))[new]
+                done |= new
+            while self.pool is not None and waiting:  # drain this round's outstanding plans
+                waiting.difference_update(i for i, _ in self._collect(waiting, block=True))
             for k in stats:
-                stats[k][new] = np.asarray(getattr(ep, k))[new]
-            done |= new
-            if done.all():
-                break
-        while self.pool is not None and waiting:  # drain this rollout's outstanding plans
-            waiting.difference_update(i for i, _ in self._collect(waiting, block=True))
-        sel = done if done.any() else np.ones(n, bool)
-        return {"success_rate": float(stats["success"][sel].mean()), "return": float(stats["ret"][sel].mean()),
-                "contact_force": float(stats["contact_force"][sel].mean()),
-                "episode_length": float(stats["length"][sel].mean()),
-                "mp_fraction": float(stats["planner_fraction"][sel].mean())}
+                stats[k].extend(first[k].tolist())
+        take = self.config.eval_episodes
+        mean = {k: float(np.mean(v[:take])) for k, v in stats.items()}
+        return {"success_rate": mean["success"], "return": mean["ret"], "contact_force": mean["contact_force"],
+                "episode_length": mean["length"], "mp_fraction": mean["planner_fraction"]}, replay
 
     # ---- the run ----------------------------------------------------------------------------------
     def run(self) -> Path:
@@ -210,8 +229,7 @@ class Trainer:
             restored = ckpt_lib.load(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key})
             sac_state, replay, key = restored["tree"]["sac"], restored["tree"]["replay"], restored["tree"]["key"]
             counters = Counters.from_dict(restored["meta"]["counters"])
-        rs = init_rollout(self.env, self.spec, roll_key if not cfg.resume else jax.random.fold_in(key, 1),
-                          cfg.num_envs)
+        rs = self._init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         metrics_path = log_dir / "metrics.csv"
         writer = _TensorBoard(log_dir)
         total = cfg.steps
@@ -230,17 +248,24 @@ class Trainer:
         t_rate, s_rate = time.time(), counters.env_steps
         try:
             while counters.env_steps < total and not interrupted["flag"]:
-                key, k_act, k_adv, k_upd = jax.random.split(key, 4)
+                key, k_act, k_adv = jax.random.split(key, 3)
                 warmup = counters.transitions < cfg.start_steps
+                tick = time.perf_counter()
                 rs, requests = self._decide(rs, sac_state.policy_params, k_act, random_actions=warmup)
                 if self.pool is not None:
                     self._submit(jax.device_get(requests), waiting, 0)
+                    tick = self._lap("decide", tick)
                     rs = self._deliver(rs, waiting, counters, block=len(waiting) == cfg.num_envs)
+                    tick = self._lap("planner_wait", tick)
                 rs, replay, out = self._advance(rs, replay, k_adv)
-                small = jax.device_get((out.env_steps, out.stored, out.episodes.mask, out.episodes.success))
-                steps, stored, ep_mask, ep_succ = small
+                small = jax.device_get((out.env_steps, out.stored, out.stored_planner, out.stored_reused,
+                                        out.episodes.mask, out.episodes.success))
+                tick = self._lap("env_step", tick)
+                steps, stored, stored_planner, stored_reused, ep_mask, ep_succ = small
                 counters.env_steps += int(steps)
                 counters.transitions += int(stored)
+                counters.planner_transitions += int(stored_planner)
+                counters.reused_transitions += int(stored_reused)
                 train_success.extend(np.asarray(ep_succ)[np.asarray(ep_mask)].tolist())
                 bar.update(int(steps))
                 # One update per stored transition after the warm-up, in fixed-size scan chunks.
@@ -251,6 +276,9 @@ class Trainer:
                         sac_state, last_metrics = self._update(sac_state, replay, k)
                         counters.update_debt -= cfg.update_chunk
                         counters.updates += cfg.update_chunk
+                    if cfg.profile and last_metrics is not None:
+                        jax.block_until_ready(last_metrics)
+                    tick = self._lap("update", tick)
                     if last_metrics is not None and not bool(last_metrics.finite):
                         self._save(ckpt_dir, sac_state, replay, key, counters)
                         raise TrainingError(
@@ -258,9 +286,10 @@ class Trainer:
                             f"checkpoint saved in {ckpt_dir}")
                 if counters.env_steps >= counters.next_eval or counters.env_steps >= total:
                     key, k = jax.random.split(key)
-                    row = self._eval_row(k, sac_state, counters, last_metrics, start_wall, t_rate, s_rate,
-                                         train_success)
+                    row, replay = self._eval_row(k, sac_state, replay, counters, last_metrics, start_wall,
+                                                 t_rate, s_rate, train_success)
                     t_rate, s_rate, train_success = time.time(), counters.env_steps, []
+                    tick = self._lap("eval", tick)
                     _append_csv(metrics_path, row)
                     writer.write(row)
                     bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
@@ -279,21 +308,32 @@ class Trainer:
         self.counters = counters
         return log_dir
 
-    def _eval_row(self, key, sac_state, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
+    def _lap(self, phase: str, tick: float) -> float:
+        """Add the host time since `tick` to `phase`; returns now. Device work that was only dispatched
+        is counted where the host next waits for it, unless `profile` blocks after each phase."""
+        now = time.perf_counter()
+        self.timing[phase] += now - tick
+        return now
+
+    def _eval_row(self, key, sac_state, replay, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
         now = time.time()
         sps = (counters.env_steps - s_rate) / max(now - t_rate, 1e-9)
-        ev = self.evaluate(sac_state, key)
+        ev, replay = self.evaluate(sac_state, replay, key)
         status = counters.plan_status
         plans = sum(status.values())
         row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
-               "transitions": counters.transitions, "updates": counters.updates, **ev, "steps_per_s": round(sps, 1),
+               "transitions": counters.transitions, "planner_transitions": counters.planner_transitions,
+               "reused_transitions": counters.reused_transitions, "updates": counters.updates, **ev, "steps_per_s": round(sps, 1),
                "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
                "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
         for s in ("interpolated", "planned", "goal_adjusted", "failed"):
             row[f"plan_{s}"] = status.get(s, 0)
+        busy = sum(self.timing.values()) or 1.0
+        for phase in ("decide", "planner_wait", "env_step", "update", "eval"):
+            row[f"time_{phase}"] = round(self.timing[phase] / busy, 4)
         for name in ("critic_loss", "actor_loss", "alpha", "entropy"):
             row[name] = float(getattr(last_metrics, name)) if last_metrics is not None else float("nan")
-        return row
+        return row, replay
 
     def _save(self, ckpt_dir, sac_state, replay, key, counters):
         counters.wall_s = time.time() - self._start_wall

@@ -34,7 +34,7 @@ class TrainConfig:
       planner_workers: planner processes (0 = one per CPU core).
       planner_algorithm: "rrt_connect" or "rrt_star".
       eval_interval: env steps between evaluations.
-      eval_episodes: episodes per evaluation (one per eval env).
+      eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
       start_steps: random-action transitions stored before the first update (the original's 10,000).
       updates_per_transition: gradient updates per stored transition (the original: 1).
@@ -44,6 +44,7 @@ class TrainConfig:
       timeout_terminal: store time-limit ends as terminal (the original's quirk); default bootstraps.
       resume: continue the run in `log_dir`.
       progress: show a progress bar.
+      profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
       preset: the task preset after overrides (filled in by `resolve_config`).
       sac: SAC hyperparameters (reward scale comes from the preset for mopa_sac, 10 for sac).
     """
@@ -67,6 +68,7 @@ class TrainConfig:
     timeout_terminal: bool = False
     resume: bool = False
     progress: bool = True
+    profile: bool = False
     preset: TaskPreset | None = None
     sac: SACConfig = field(default_factory=SACConfig)
 
