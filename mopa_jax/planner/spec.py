@@ -14,7 +14,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class AttachedObject:
-    """An object that moves rigidly with a robot body while grasped (paper Sec. 3.4, grasp-aware planning).
+    """An object that moves rigidly with a robot body while grasped (paper Sec. 3.5, grasp-aware planning).
 
     Attributes:
       object_body: name of the object's body (it must have a free joint).
@@ -47,6 +47,9 @@ class PlannerSpec:
       ith_trials: maximum number of back-off steps.
       joint_margin: a start outside limits is clipped to [lo + margin, hi - margin].
       interp_spacing: max per-joint spacing of the straight-line check (the original uses 0.8 * dq_step).
+      check_resolution: largest joint-space step (rad, Euclidean over the robot joints) between two
+        validity checks along any motion: the straight-line shortcut, RRT edges and shortcuts alike
+        (`resolution`; 0 = dq_step / 10). It is finer than `spacing`, which it therefore subsumes.
     """
 
     mjcf_xml: str
@@ -63,6 +66,7 @@ class PlannerSpec:
     ith_trials: int = 100
     joint_margin: float = 0.0
     interp_spacing: float = field(default=0.0)
+    check_resolution: float = 0.0
 
     @property
     def dof(self) -> int:
@@ -72,3 +76,15 @@ class PlannerSpec:
     def spacing(self) -> float:
         """Straight-line check spacing: `interp_spacing` if set, else 0.8 * dq_step (the original's)."""
         return self.interp_spacing if self.interp_spacing > 0 else 0.8 * self.dq_step
+
+    @property
+    def resolution(self) -> float:
+        """Motion-check resolution (rad, Euclidean): `check_resolution` if set, else dq_step / 10.
+
+        dq_step / 10 is 0.01 rad on 2D Push: a 0.01 rad joint-space step moves any point of that arm by at
+        most sqrt(sum_j r_j^2) * 0.01 ~ 6.4 mm (r_j = 0.45, 0.35, 0.25, 0.15 m, the reach beyond joint j),
+        far less than the 20 mm thickness of its thinnest obstacle or of its links, so no motion can jump
+        across an obstacle between two checks, and an undetected penetration between checks is at most
+        ~3 mm beyond `contact_threshold`. On the Sawyer tasks it is 0.005 rad.
+        """
+        return self.check_resolution if self.check_resolution > 0 else 0.1 * self.dq_step
