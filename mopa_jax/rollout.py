@@ -192,7 +192,8 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
         ep_decisions=rs.ep_decisions + acting.astype(jnp.int32),
         ep_planner=rs.ep_planner + planner.astype(jnp.int32),
     )
-    attach = rs.env.reward_terms.get("grasp", jnp.zeros_like(acting)).astype(bool)
+    # Grasp-aware planning: tasks with a graspable object report a "grasped" term (Sawyer Lift).
+    attach = rs.env.reward_terms.get("grasped", jnp.zeros(acting.shape, jnp.float32)) > 0.5
     return rs, PlanRequests(mask=planner, qpos=rs.env.mjx_data.qpos, goal=goal, attach=attach)
 
 

@@ -37,8 +37,8 @@ from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
                  "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
                  "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
-                 "plan_goal_adjusted", "plan_failed", "mean_path_len", "time_decide", "time_planner_wait",
-                 "time_env_step", "time_update", "time_eval")
+                 "plan_goal_adjusted", "plan_failed", "mean_path_len", "decisions_per_s", "time_decide",
+                 "time_planner_wait", "time_env_step", "time_update")
 
 
 EVAL_ID_OFFSET = 1_000_000
@@ -103,7 +103,8 @@ class Trainer:
         self._update = jax.jit(functools.partial(sac_lib.sac_update_many, config=config.sac,
                                                  num_updates=config.update_chunk))
         self.pool = None
-        self.timing: Counter = Counter()  # host seconds per loop phase (see _lap)
+        self.timing: Counter = Counter()  # host seconds per loop phase since the last eval (see _lap)
+        self._window_decisions = 0
         self._serial = 0
         self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
         if use_planner:
@@ -231,6 +232,7 @@ class Trainer:
             counters = Counters.from_dict(restored["meta"]["counters"])
         rs = self._init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         metrics_path = log_dir / "metrics.csv"
+        self._window_decisions = counters.transitions - counters.reused_transitions
         writer = _TensorBoard(log_dir)
         total = cfg.steps
         start_wall = time.time() - counters.wall_s  # wall-clock continues across --resume
@@ -289,7 +291,7 @@ class Trainer:
                     row, replay = self._eval_row(k, sac_state, replay, counters, last_metrics, start_wall,
                                                  t_rate, s_rate, train_success)
                     t_rate, s_rate, train_success = time.time(), counters.env_steps, []
-                    tick = self._lap("eval", tick)
+                    tick = time.perf_counter()
                     _append_csv(metrics_path, row)
                     writer.write(row)
                     bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
@@ -328,9 +330,14 @@ class Trainer:
                "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
         for s in ("interpolated", "planned", "goal_adjusted", "failed"):
             row[f"plan_{s}"] = status.get(s, 0)
+        # Time split of the window since the last row (the previous eval is not part of it).
         busy = sum(self.timing.values()) or 1.0
-        for phase in ("decide", "planner_wait", "env_step", "update", "eval"):
+        for phase in ("decide", "planner_wait", "env_step", "update"):
             row[f"time_{phase}"] = round(self.timing[phase] / busy, 4)
+        row["decisions_per_s"] = round((counters.transitions - counters.reused_transitions - self._window_decisions)
+                                       / max(now - t_rate, 1e-9), 1)
+        self._window_decisions = counters.transitions - counters.reused_transitions
+        self.timing.clear()
         for name in ("critic_loss", "actor_loss", "alpha", "entropy"):
             row[name] = float(getattr(last_metrics, name)) if last_metrics is not None else float("nan")
         return row, replay

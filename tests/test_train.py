@@ -151,3 +151,40 @@ def test_config_resolves_presets_and_overrides():
     assert cfg.steps == 1_500_000 and cfg.sac.reward_scale == 0.5
     assert resolve_config(["--algo", "sac"]).sac.reward_scale == 10.0
     assert resolve_config(["--total-steps", "123"]).steps == 123
+
+
+def test_nan_losses_stop_the_run_with_a_checkpoint(tmp_path, capsys):
+    log_dir = tmp_path / "nan"
+    # Learning rates of 1e30 blow the networks up within a few updates: a genuine non-finite loss.
+    rc = train.main(TINY + ["--algo", "sac", "--total-steps", "2000", "--log-dir", str(log_dir),
+                            "--actor-lr", "1e30", "--critic-lr", "1e30"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "non-finite SAC loss at env step" in err
+    assert (log_dir / "checkpoint" / "meta.json").exists()
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resume_picks_it_up(tmp_path, capsys):
+    import json
+    import os
+    import signal
+    import threading
+
+    log_dir = tmp_path / "interrupted"
+    config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "1000000",
+                                                          "--log-dir", str(log_dir)]))
+    trainer = train.Trainer(config)
+    timer = threading.Timer(45.0, lambda: os.kill(os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        trainer.run()
+    finally:
+        timer.cancel()
+        trainer.close()
+    assert "interrupted at env step" in capsys.readouterr().err
+    meta = json.loads((log_dir / "checkpoint" / "meta.json").read_text())
+    steps = meta["counters"]["env_steps"]
+    assert 0 < steps < 1_000_000
+    rc = train.main(TINY + ["--algo", "sac", "--total-steps", str(steps + 100), "--log-dir", str(log_dir), "--resume"])
+    assert rc == 0
+    assert int(_rows(log_dir)[-1]["env_steps"]) >= steps + 100

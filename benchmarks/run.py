@@ -1,0 +1,121 @@
+"""Run the benchmarks and write `benchmarks/results/<date>-<device>.json`.
+
+`python -m benchmarks.run [--quick] [--only NAME ...] [--tasks ...]` runs, on whatever device JAX sees:
+`env_step` (batched env steps/s), `planner` (collision checks/s, plans/s of the pool), `sac_update`
+(updates/s, single vs scan), `train` (end-to-end env steps/s of mopa_sac and sac) and `reference`
+(the original unbatched design rebuilt from our parts), prints a summary and saves every figure
+with its spread over repeats. `--quick` uses tiny sizes (for the test suite).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable
+
+RESULTS_DIR = Path(__file__).parent / "results"
+
+
+def _env_step(tasks: list[str], quick: bool) -> dict:
+    from benchmarks import env_throughput
+
+    sizes = [1, 4] if quick else [1, 64, 512, 4096]
+    return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else 20)
+
+
+def _planner(tasks: list[str], quick: bool) -> dict:
+    from benchmarks import planner_throughput
+
+    return {t: planner_throughput.run(task=t, quick=quick) for t in tasks}
+
+
+def _sac_update(tasks: list[str], quick: bool) -> dict:
+    from benchmarks import sac_update
+
+    return sac_update.run(task=tasks[-1], scan_length=8 if quick else 64, repeats=2 if quick else 5,
+                          calls=2 if quick else 20)
+
+
+def _train(tasks: list[str], quick: bool) -> dict:
+    from benchmarks import train_throughput
+
+    out = {}
+    for task in tasks:
+        for algo in ("mopa_sac", "sac"):
+            if quick:
+                out[f"{task}/{algo}"] = train_throughput.run(
+                    task, algo, steps=80, num_envs=2, planner_workers=1,
+                    extra=["--horizon", "20", "--start-steps", "20", "--update-chunk", "8", "--batch-size", "16",
+                           "--replay-capacity", "1000", "--eval-episodes", "2"])
+            else:
+                out[f"{task}/{algo}"] = train_throughput.run(task, algo, steps=100_000, num_envs=512)
+    return out
+
+
+def _reference(tasks: list[str], quick: bool) -> dict:
+    from benchmarks import reference
+
+    return {t: reference.run(task=t, seconds=3.0 if quick else 30.0) for t in tasks}
+
+
+BENCHMARKS: dict[str, Callable[[list[str], bool], dict]] = {
+    "env_step": _env_step, "planner": _planner, "sac_update": _sac_update, "train": _train,
+    "reference": _reference,
+}
+
+
+def _versions() -> dict:
+    import jax
+    import mujoco
+
+    try:
+        from importlib.metadata import version
+
+        ompl_version = version("ompl")
+    except Exception:  # noqa: BLE001 - report, don't fail
+        ompl_version = "unknown"
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                                cwd=Path(__file__).parent).stdout.strip() or "unknown"
+    except OSError:
+        commit = "unknown"
+    dev = jax.devices()[0]
+    return {"device": getattr(dev, "device_kind", str(dev)), "platform": dev.platform, "jax": jax.__version__,
+            "mujoco": mujoco.__version__, "ompl": ompl_version, "python": platform.python_version(),
+            "commit": commit}
+
+
+def main(argv: list[str] | None = None) -> Path:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, for tests")
+    parser.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
+    parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: all four; push2d with --quick)")
+    parser.add_argument("--out-dir", default=str(RESULTS_DIR))
+    args = parser.parse_args(argv)
+    tasks = args.tasks or (["push2d"] if args.quick else ["push2d", "sawyer_push", "sawyer_lift", "sawyer_assembly"])
+    info = _versions()
+    record = {"date": datetime.date.today().isoformat(), **info, "quick": args.quick, "tasks": tasks,
+              "argv": sys.argv[1:] if argv is None else argv, "results": {}}
+    for name in args.only or list(BENCHMARKS):
+        t0 = time.perf_counter()
+        print(f"== {name}", flush=True)
+        record["results"][name] = BENCHMARKS[name](tasks, args.quick)
+        record["results"][name + "_wall_s"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(record["results"][name], indent=1, default=str)[:4000], flush=True)
+    out_dir = Path(args.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    device = str(info["device"]).replace(" ", "_").replace("/", "_")
+    path = out_dir / f"{record['date']}-{device}{'-quick' if args.quick else ''}.json"
+    path.write_text(json.dumps(record, indent=2, default=str))
+    print(path)
+    return path
+
+
+if __name__ == "__main__":
+    main()
