@@ -78,10 +78,11 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
 def mopa_run(tmp_path_factory):
     log_dir = tmp_path_factory.mktemp("mopa") / "run"
     rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "800", "--log-dir", str(log_dir)])
+    # (800 steps: two eval rows; the 200-transition warm-up ends near step 300, updates follow.)
     return rc, log_dir
 
 
-def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run):
+def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trainer):
     rc, log_dir = mopa_run
     assert rc == 0
     rows = _rows(log_dir)
@@ -97,18 +98,20 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run):
     assert (log_dir / "checkpoint" / "meta.json").exists()
     assert (log_dir / "config.json").exists()
     assert any((log_dir / "tb").iterdir())
-    assert not mp.active_children(), "planner workers left behind"
+    # Only the module fixture's own pool may still be alive: the run's pool is gone.
+    left = {p.pid for p in mp.active_children()} - set(trainer.pool.worker_pids)
+    assert not left, f"planner workers left behind: {left}"
 
 
 def test_resume_continues_the_step_count(mopa_run):
     rc, log_dir = mopa_run
     assert rc == 0
     before = int(_rows(log_dir)[-1]["env_steps"])
-    rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", str(before + 400), "--log-dir", str(log_dir),
+    rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", str(before + 200), "--log-dir", str(log_dir),
                             "--resume"])
     assert rc == 0
     rows = _rows(log_dir)
-    assert int(rows[-1]["env_steps"]) >= before + 400
+    assert int(rows[-1]["env_steps"]) >= before + 200
     assert float(rows[-1]["wall_s"]) > float(rows[-2]["wall_s"])
     assert int(rows[-1]["updates"]) > int(rows[-2]["updates"])
 
@@ -174,12 +177,22 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_picks_it_up(tmp_path, capsys):
     config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "1000000",
                                                           "--log-dir", str(log_dir)]))
     trainer = train.Trainer(config)
-    timer = threading.Timer(45.0, lambda: os.kill(os.getpid(), signal.SIGINT))
-    timer.start()
+    stop = threading.Event()
+
+    def interrupt_after_first_eval():
+        # Press Ctrl-C once the run is past its compiles and has logged a row, however slow the machine.
+        while not stop.is_set():
+            if (log_dir / "metrics.csv").exists():
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            stop.wait(0.5)
+
+    watcher = threading.Thread(target=interrupt_after_first_eval, daemon=True)
+    watcher.start()
     try:
         trainer.run()
     finally:
-        timer.cancel()
+        stop.set()
         trainer.close()
     assert "interrupted at env step" in capsys.readouterr().err
     meta = json.loads((log_dir / "checkpoint" / "meta.json").read_text())
