@@ -25,8 +25,8 @@ RESULTS_DIR = Path(__file__).parent / "results"
 def _env_step(tasks: list[str], quick: bool) -> dict:
     from benchmarks import env_throughput
 
-    sizes = [1, 4] if quick else [1, 64, 512, 4096]
-    return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else 20)
+    sizes = [4] if quick else [1, 64, 512, 4096]
+    return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else 20, repeats=1 if quick else 3)
 
 
 def _planner(tasks: list[str], quick: bool) -> dict:
@@ -48,11 +48,11 @@ def _train(tasks: list[str], quick: bool) -> dict:
     out = {}
     for task in tasks:
         for algo in ("mopa_sac", "sac"):
-            if quick:
+            if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared
                 out[f"{task}/{algo}"] = train_throughput.run(
-                    task, algo, steps=80, num_envs=2, planner_workers=1,
-                    extra=["--horizon", "20", "--start-steps", "20", "--update-chunk", "8", "--batch-size", "16",
-                           "--replay-capacity", "1000", "--eval-episodes", "2"])
+                    task, algo, steps=240, num_envs=4, planner_workers=1,
+                    extra=["--horizon", "60", "--start-steps", "200", "--update-chunk", "32", "--batch-size", "64",
+                           "--replay-capacity", "20000", "--eval-episodes", "4"])
             else:
                 out[f"{task}/{algo}"] = train_throughput.run(task, algo, steps=100_000, num_envs=512)
     return out

@@ -138,6 +138,14 @@ class Env:
         """Initial (nq,) qpos and (nv,) qvel of a new episode."""
         raise NotImplementedError
 
+    def _step_target(self, data: mjx.Data, target: jax.Array) -> jax.Array:
+        """Turn the step's target into the per-substep control target, once per env step (default: as is).
+
+        Sawyer Lift uses it to add the raw gripper command to the finger positions at the start of the
+        step, as the original does.
+        """
+        return target
+
     def _control(self, data: mjx.Data, target: jax.Array, ctrl_state: jax.Array,
                  q_ref: jax.Array) -> tuple[mjx.Data, jax.Array]:
         """Set ctrl / qfrc_applied for one physics substep; returns (data, ctrl_state)."""
@@ -175,8 +183,8 @@ class Env:
 
     def step(self, state: EnvState, target: jax.Array) -> EnvState:
         """One env step towards `target` ((action_size,): absolute robot joint targets, then raw gripper commands)."""
-        target = jnp.asarray(target, jnp.float32)
         data0 = state.mjx_data
+        target = self._step_target(data0, jnp.asarray(target, jnp.float32))
         q_ref = data0.qpos[self.robot_qpos_ids]
 
         def substep(carry, _):

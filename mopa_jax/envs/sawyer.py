@@ -1,0 +1,169 @@
+"""Shared Sawyer task pieces: controller, reset noise, robot observation, planner spec, CPU twin step.
+
+The three Sawyer tasks (paper Sec. 4.1, Fig. 3b-d; TASKS.md sections 1 and 3.2) drive the 7 arm joints
+with MuJoCo position actuators (ctrl = q_des, held for the whole 0.15 s env step = 75 Euler substeps of
+0.002 s) and add full bias compensation: before each substep `qfrc_applied[arm dofs] = qfrc_bias[arm
+dofs]` of the last computed state (one substep stale, as the original). The MJCF comes from
+`mopa_jax.envs.sawyer_mjcf`; each task module adds its scene, observation tail and reward.
+
+`cpu_step` runs the same controller on the CPU `mujoco.MjData` twin (tests, scripted policies, render).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mopa_jax.config import TaskPreset
+from mopa_jax.envs.base import Env
+from mopa_jax.envs.sawyer_mjcf import ARM, ARM_JOINTS, BASE
+from mopa_jax.planner.spec import AttachedObject, PlannerSpec
+
+N_SUBSTEPS = 75  # 0.15 s control step / 0.002 s timestep
+INIT_NOISE = 0.02  # std of the N(0, 0.02^2) noise on the initial arm joints
+FINGER_JOINTS = ("rc_close", "lc_close")
+ROBOT_OBS_SIZE = 25  # joint_pos 7, joint_vel 7, gripper_qpos 2, gripper_qvel 2, eef_pos 3, eef_quat 4
+
+
+def xyzw(q_wxyz: jax.Array) -> jax.Array:
+    """MuJoCo's (w, x, y, z) quaternion in the (x, y, z, w) order of the original observations."""
+    return jnp.concatenate([q_wxyz[1:], q_wxyz[:1]])
+
+
+@dataclass(frozen=True, eq=False)
+class SawyerEnv(Env):
+    """Base of the Sawyer tasks. Subclasses add `_observe`, `_reward`, `planner_spec` and ids.
+
+    Attributes (beyond `Env`):
+      init_arm_qpos: (7,) arm joint angles of the original XML's initial pose.
+      finger_qpos_ids / finger_qvel_ids: (2,) the two finger slides (passive claws for Push/Assembly).
+      grip_site: site id of `grip_site`.
+      ee_body: body id of `right_ee_attchment` (its quaternion is the eef_quat observation).
+      n_ctrl: actuators driven by `_control` (7, or 9 with the Lift fingers).
+    """
+
+    init_arm_qpos: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    finger_qpos_ids: np.ndarray = field(default_factory=lambda: np.zeros(2, int))
+    finger_qvel_ids: np.ndarray = field(default_factory=lambda: np.zeros(2, int))
+    grip_site: int = -1
+    ee_body: int = -1
+    n_ctrl: int = 7
+
+    # ---- hooks -------------------------------------------------------------------------------------
+    def _init_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        k_arm, k_task = jax.random.split(key)
+        qpos = jnp.asarray(self.mj_model.qpos0, jnp.float32)
+        noise = INIT_NOISE * jax.random.normal(k_arm, (self.dof,))
+        qpos = qpos.at[self.robot_qpos_ids].set(jnp.asarray(self.init_arm_qpos, jnp.float32) + noise)
+        qpos = self._init_task_qpos(k_task, qpos)
+        return qpos, jnp.zeros((self.mj_model.nv,), jnp.float32)
+
+    def _init_task_qpos(self, key: jax.Array, qpos: jax.Array) -> jax.Array:
+        """Task-specific reset randomisation of non-arm qpos entries (default: none)."""
+        return qpos
+
+    def _control(self, data, target, ctrl_state, q_ref):
+        dofs = self.robot_qvel_ids
+        applied = jnp.zeros_like(data.qfrc_applied).at[dofs].set(data.qfrc_bias[dofs])
+        return data.replace(ctrl=target[: self.n_ctrl], qfrc_applied=applied), ctrl_state
+
+    # ---- shared pieces ---------------------------------------------------------------------------
+    def robot_obs(self, data: mjx.Data) -> jax.Array:
+        """(25,) joint_pos, joint_vel, gripper_qpos, gripper_qvel, eef_pos (grip_site), eef_quat (xyzw)."""
+        return jnp.concatenate([
+            data.qpos[self.robot_qpos_ids], data.qvel[self.robot_qvel_ids],
+            data.qpos[self.finger_qpos_ids], data.qvel[self.finger_qvel_ids],
+            data.site_xpos[self.grip_site], xyzw(data.xquat[self.ee_body]),
+        ])
+
+    def make_planner_spec(self, ignored_body_pairs: tuple[tuple[str, str], ...],
+                          attached: AttachedObject | None = None) -> PlannerSpec:
+        p = self.preset
+        return PlannerSpec(
+            mjcf_xml=self.mjcf_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
+            joint_limits=np.asarray(self.joint_limits), dq_step=p.dq_step,
+            contact_threshold=p.contact_threshold, ignored_body_pairs=ignored_body_pairs,
+            attached=attached, time_limit=p.planner_time_limit, planner_range=p.planner_range,
+            ith_step_size=p.ith_step_size, ith_trials=p.ith_trials, joint_margin=p.joint_margin,
+        )
+
+    def cpu_ctrl(self, d: mujoco.MjData, target: np.ndarray) -> np.ndarray:
+        """The per-substep control target of the CPU twin (mirrors `_step_target`)."""
+        return np.asarray(target, np.float64)[: self.n_ctrl]
+
+
+def cpu_step(env: SawyerEnv, d: mujoco.MjData, target: np.ndarray) -> None:
+    """One env step of the CPU twin `d` towards `target` ((action_size,)), same controller as `env.step`."""
+    m = env.mj_model
+    ctrl = env.cpu_ctrl(d, target)
+    dofs = env.robot_qvel_ids
+    for _ in range(env.n_substeps):
+        d.ctrl[: env.n_ctrl] = ctrl
+        d.qfrc_applied[:] = 0.0
+        d.qfrc_applied[dofs] = d.qfrc_bias[dofs]
+        mujoco.mj_step(m, d)
+    q = d.qpos[env.robot_qpos_ids]
+    d.qpos[env.robot_qpos_ids] = np.clip(q, env.joint_limits[:, 0], env.joint_limits[:, 1])
+    mujoco.mj_kinematics(m, d)
+
+
+def cpu_reward(env: SawyerEnv, d: mujoco.MjData) -> dict:
+    """The env's own reward/success/terms evaluated on CPU twin data `d` (after `cpu_step`; eager JAX)."""
+    reward, success, terms = env._reward(mjx.put_data(env.mj_model, d))
+    return {"reward": float(reward), "success": bool(success), **{k: float(v) for k, v in terms.items()}}
+
+
+def name_id(m: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
+    """Id of the named object; raises a ValueError naming what is missing."""
+    idx = mujoco.mj_name2id(m, obj, name)
+    if idx < 0:
+        raise ValueError(f"no {obj.name[6:].lower()} named {name!r} in the Sawyer model")
+    return int(idx)
+
+
+def cpu_reset(env: SawyerEnv, qpos: np.ndarray | None = None) -> mujoco.MjData:
+    """A CPU twin MjData at `qpos` (default: the noise-free initial state), zero velocity, kinematics run."""
+    d = mujoco.MjData(env.mj_model)
+    if qpos is None:
+        qpos = env.mj_model.qpos0.copy()
+        qpos[env.robot_qpos_ids] = env.init_arm_qpos
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(env.mj_model, d)
+    return d
+
+
+def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPreset, init_arm_qpos,
+                 obs_size: int, gripper_dim: int = 0, n_ctrl: int = 7,
+                 task_ids: Callable[[mujoco.MjModel], dict] = lambda m: {}) -> SawyerEnv:
+    """Compile `xml` into the CPU twin and the MJX model and fill the shared ids of a Sawyer task.
+
+    `task_ids(mj_model)` returns the task's own dataclass fields (object body/site/geom ids).
+    """
+    mj_model = mujoco.MjModel.from_xml_string(xml)
+
+    def jid(n):
+        return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
+
+    arm = [jid(j) for j in ARM_JOINTS]
+    fingers = [jid(j) for j in FINGER_JOINTS]
+    robot_geoms = np.array([g for g in range(mj_model.ngeom)
+                            if mj_model.geom_contype[g] in (ARM, BASE)], np.int32)
+    return cls(
+        name=name, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=xml, preset=preset,
+        robot_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in arm]),
+        robot_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in arm]),
+        joint_limits=np.array([mj_model.jnt_range[j] for j in arm], np.float32),
+        robot_geom_ids=robot_geoms, gripper_dim=gripper_dim, obs_size=obs_size, n_substeps=N_SUBSTEPS,
+        init_arm_qpos=np.asarray(init_arm_qpos, np.float32),
+        finger_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in fingers]),
+        finger_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in fingers]),
+        grip_site=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "grip_site"),
+        ee_body=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "right_ee_attchment"),
+        n_ctrl=n_ctrl, **task_ids(mj_model),
+    )

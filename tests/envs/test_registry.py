@@ -1,0 +1,58 @@
+"""One parameterised smoke test over the env registry: build, jit vmapped reset/step, shapes, NaNs, determinism."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mopa_jax.envs import TASK_NAMES, make
+
+OBS_SIZES = {"push2d": 20, "sawyer_push": 40, "sawyer_lift": 35, "sawyer_assembly": 38}
+ACTION_SIZES = {"push2d": 4, "sawyer_push": 7, "sawyer_lift": 8, "sawyer_assembly": 7}
+
+
+@pytest.mark.parametrize("name", TASK_NAMES)
+def test_registry_smoke(name, get_compiled):
+    c = get_compiled(name)
+    env = c.env
+    assert env.obs_size == OBS_SIZES[name] and env.action_size == ACTION_SIZES[name]
+    s0 = c.reset_seed(0)
+    assert s0.obs.shape == (c.batch, env.obs_size) and s0.obs.dtype == jnp.float32
+    # Determinism: the same key gives the same episode start, the same targets the same next state.
+    again = c.reset_seed(0)
+    np.testing.assert_array_equal(np.asarray(s0.obs), np.asarray(again.obs))
+    assert not np.array_equal(np.asarray(s0.obs), np.asarray(c.reset_seed(1).obs))
+
+    key = jax.random.PRNGKey(1)
+    q = s0.mjx_data.qpos[:, env.robot_qpos_ids]
+    u = jax.random.uniform(key, (c.batch, env.action_size), minval=-1.0, maxval=1.0)
+    targets = jnp.concatenate([q + env.dq_step * u[:, : env.dof], u[:, env.dof:]], axis=1)
+    s1 = c.step(s0, targets)
+    s1b = c.step(s0, targets)
+    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s1b)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    s2 = c.step(s1, targets)
+    for s in (s1, s2):
+        assert s.obs.shape == (c.batch, env.obs_size)
+        assert s.reward.shape == (c.batch,) and s.done.shape == (c.batch,)
+        for leaf in jax.tree.leaves(s):
+            if jnp.issubdtype(leaf.dtype, jnp.floating):
+                assert np.all(np.isfinite(np.asarray(leaf))), name
+    np.testing.assert_array_equal(np.asarray(s2.step_count), 2)
+    assert c.traces == {"reset": 1, "step": 1}, f"{name} retraced: {c.traces}"
+
+
+def test_unknown_task_raises_listing_valid_names():
+    with pytest.raises(ValueError) as err:
+        make("nope")
+    for name in TASK_NAMES:
+        assert name in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["sawyer_push", "sawyer_lift", "sawyer_assembly"])
+def test_preset_matches_paper_table(name):
+    env = make(name)
+    assert env.horizon == 250 and env.dq_step == 0.05 and env.dq_mp == 0.5
+    assert env.n_substeps == 75 and abs(env.control_dt - 0.15) < 1e-9
