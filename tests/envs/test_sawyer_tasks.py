@@ -12,6 +12,9 @@ from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
 from mopa_jax.envs.scripted import (ASSEMBLY_AXES, LIFT_AXES, colliding_pairs, dense_path, run_cpu,
                                     scripted_solution, solve_ik, solve_ik_free)
 
+# Sawyer task tests (#4, in progress): minutes of MJX compiles each on 2 cores; run with `pytest -m slow`.
+pytestmark = pytest.mark.slow
+
 SAWYER = ("sawyer_push", "sawyer_lift", "sawyer_assembly")
 DOWN = (("clawGripper", [1, 0, 0], [0.0, 0.0, -1.0]),)  # claws pointing down (Push / Assembly grippers)
 
