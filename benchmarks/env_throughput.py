@@ -5,18 +5,29 @@ on whatever device JAX sees, one jitted `mopa_jax.envs.batch_step` (vmapped, wit
 and batch size on random direct actions (|dq| <= dq_step), and prints env steps/s (= batch x calls / s,
 median over repeats) with the first call's compile time. `run()` returns the same numbers as a dict for
 `benchmarks.run`.
+
+On XLA:CPU the new fusion emitters make MJX very slow (MJX's many-operand concatenates become slow
+kernels: a vmapped Sawyer Lift substep at batch 4 took 3.4 s with them, 35 ms without), so run as a script
+this module adds `--xla_cpu_use_fusion_emitters=false` to XLA_FLAGS unless `--keep-xla-flags` is given;
+the flags in use are printed and returned. GPU runs are unaffected (the flag is XLA:CPU's).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if __name__ == "__main__" and "--keep-xla-flags" not in sys.argv and CPU_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_FLAG).strip()
 
-from mopa_jax.envs import TASK_NAMES, batch_step, make
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mopa_jax.envs import TASK_NAMES, batch_step, make  # noqa: E402
 
 
 def _direct_targets(env, state, key: jax.Array) -> jax.Array:
@@ -56,7 +67,8 @@ def run(tasks: list[str] | None = None, batch_sizes: list[int] | None = None, st
     """{task: {batch_size: measure(...)}} plus the device description."""
     tasks = list(tasks or TASK_NAMES)
     batch_sizes = list(batch_sizes or [1, 8, 64])
-    out = {"device": str(jax.devices()[0]), "steps": steps, "repeats": repeats, "tasks": {}}
+    out = {"device": str(jax.devices()[0]), "xla_flags": os.environ.get("XLA_FLAGS", ""), "steps": steps,
+           "repeats": repeats, "tasks": {}}
     for name in tasks:
         out["tasks"][name] = {str(b): measure(name, b, steps=steps, repeats=repeats) for b in batch_sizes}
     return out
@@ -68,8 +80,9 @@ def main() -> None:
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--steps", type=int, default=20, help="timed calls per repeat")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--keep-xla-flags", action="store_true", help=f"do not add {CPU_FLAG} on CPU")
     args = parser.parse_args()
-    print(f"device: {jax.devices()[0]}")
+    print(f"device: {jax.devices()[0]}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"{'task':<16} {'batch':>6} {'env steps/s':>12} {'(min-max)':>18} {'compile s':>10}")
     for name in args.tasks:
         for b in args.batch_sizes:

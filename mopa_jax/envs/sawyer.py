@@ -7,6 +7,18 @@ dofs]` of the last computed state (one substep stale, as the original). The MJCF
 `mopa_jax.envs.sawyer_mjcf`; each task module adds its scene, observation tail and reward.
 
 `cpu_step` runs the same controller on the CPU `mujoco.MjData` twin (tests, scripted policies, render).
+
+Physics settings (shared by the three tasks; `sawyer_mjcf.scene_xml`). Euler at 0.002 s with 75 substeps
+as the original. Pyramidal friction cones instead of the original's elliptic ones: for elliptic cones
+MJX's Newton solver assembles a dense (nefc, nefc) cone Hessian with a Python loop over contacts, for
+pyramidal cones a (nv, nv) one. Newton with 10 iterations and 10 line-search iterations at tolerance 1e-8
+instead of 50 / 50 / 1e-10, and no noslip iterations (MJX has none). Measured on CPU MuJoCo with this
+MJCF, replaying the scripted solutions (`scripted.py`) under both settings: every task succeeds at the
+same env step (Push 68, Lift 91, Assembly 95), final cube-target distance 6.6 vs 6.7 mm, can height
+1.2546 vs 1.2551 m, peg-head-to-hole-bottom 2.1 vs 2.1 mm; arm joints along the solutions within 0.007 rad
+(Push, Assembly) and 0.10 rad (Lift, where the arm brushes a bin wall on the way in); 20 random direct
+steps from the initial pose within 2e-3 rad. 10 vs 50 Newton iterations alone change nothing to 1e-4.
+Free-space tracking equals the original model's to 1e-4 rad per step once l4-l6 carry the same masses.
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ Geometry: the peg and leg cylinders are capsules with the same end points (half-
 radius); the tabletop's mesh is visual-only in the original, so its collision boxes are kept as they are.
 Masses follow TASKS.md section 9.3 (tabletop 1.59 kg: the collision boxes' share plus a 2-cm slab standing in
 for the mesh). `obstacles=False` removes the three mounted legs (the paper's uncluttered variant).
+Physics settings (pyramidal cones, 10 Newton iterations, no noslip): see `mopa_jax.envs.sawyer`.
 """
 
 from __future__ import annotations

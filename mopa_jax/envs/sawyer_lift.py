@@ -9,8 +9,9 @@ Task definition follows the original code where the paper disagrees (TASKS.md se
   z_target = z(bin1) + 0.45 = 1.25; success iff grasp and |z_can - 1.25| < 0.05 (paper: "lifted above the
   box"). Grasp = some contact between the can and a left-finger geom (`l_finger_g0`, `l_finger_g1`,
   `l_fingertip_g0`) and some contact with a right-finger geom, read from the MJX contact list of the last
-  substep. As in the original (which scans MuJoCo's contact list), a contact counts once it is inside the
-  pair's margin (1 mm for the finger geoms), i.e. `dist < includemargin`.
+  substep: a contact counts when `dist < includemargin`, as MuJoCo lists contacts (the original scans
+  MuJoCo's contact list). Our geoms have margin 0 (see `sawyer_mjcf`), so that is touching or penetrating;
+  the original's 1-mm robot margin counted contacts up to 1 mm apart.
 - Gripper: the 8th action entry is added to both current finger positions at the start of the env step
   and the finger targets are clipped to the actuator range [-0.0115, 0.020833] (a saturating open/close
   command). Fingers start at 0, which is not open enough for the can (the policy must open first).
@@ -27,6 +28,10 @@ rounded end and topple. Because a can is rotationally symmetric its yaw carries 
 for the box we pick the yaw that aligns its faces with the finger closing axis of a top-down grasp from the
 initial pose (`CAN_YAW`), so the natural grasp meets flat faces as it met the can's round side.
 `obstacles=False` removes the four bin walls (the paper's uncluttered variant; the floor stays).
+
+Also: after each env step only the 7 arm joints are hard-clipped into range (the original clips every
+limited joint, fingers included; the finger limits are enforced by their joint-limit constraints).
+Physics settings (pyramidal cones, 10 Newton iterations, no noslip): see `mopa_jax.envs.sawyer`.
 """
 
 from __future__ import annotations

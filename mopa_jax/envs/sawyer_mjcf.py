@@ -14,14 +14,30 @@ collision primitives of the original and write every dimension ourselves:
   Coriolis forces are compensated exactly anyway, because the controller feeds back this model's own bias
   force).
 - No ghost robots, no meshes, no textures.
+- Contact margin 0 on every geom (the original gives the robot geoms 1 mm). MJX's box-box collider reports
+  only penetrating points (dist = 1 otherwise) while the solver pushes a pair to `dist = margin`, so with a
+  margin every box contact (fingers/claws vs can, cube, bin, table) switches off as soon as it works and
+  chatters: measured on Sawyer Lift, a can squeezed by the fingers slipped 1.5 mm per env step and the grasp
+  flag read false in 7 of 8 steps; with margin 0 the can stays within 0.1 mm, the grasp holds in every step
+  and MJX equals the CPU twin (1.2496 m). MJX also sums the two geoms' margins where MuJoCo takes the
+  larger. The planner's validity rule (dist <= -2 mm) is unaffected.
 
 Collision filtering. Every colliding geom belongs to one of four classes, encoded in contype/conaffinity:
 ARM (links l1..l6, gripper, peg), BASE (parts fixed to the world or turned only by right_j0: base link,
 pedestal, controller box, l0, head, screen), WORLD (static scene: table, bins, ground) and OBJECT (the
 manipulated body). ARM collides with everything, BASE only with ARM, WORLD with ARM and OBJECT, OBJECT with
-all but BASE. Body-pair `<exclude>`s (computed per task by `tests/envs/test_sawyer_mjcf.py`'s reachability
-rule: pairs that never come within 3 cm over random joint configurations) remove the rest. MuJoCo's own
-filters add parent/child and static/static exclusion.
+all but BASE. Body-pair `<exclude>`s then remove robot-robot and robot-scene pairs that stay more than 3 cm
+apart over the whole joint box (found offline with 1e5 uniform joint samples at a 10 cm contact margin plus
+local refinement of the closest samples; `tests/envs/test_sawyer_mjcf.py` re-checks them with 2e4 fresh
+samples at 1 cm), and the claw/finger pairs of one hand. MuJoCo's own filters add parent/child and
+static/static exclusion. The planner sees the same pairs (it compiles the same MJCF).
+
+Candidate geom pairs MJX evaluates every substep (`contact_budget`; contact slots / pyramidal rows):
+  Push      250 (525 / 3610) if every colliding geom collided with every other, as in the original's
+            filter; 205 (445 / 3262) with the classes; 147 (346 / 2650) with the excludes;
+  Lift      284 (675 / 5276) -> 248 -> 195 (501 / 4120); 139 without bin walls;
+  Assembly  524 (1155 / 7452) -> 395 -> 346 (819 / 5892); 266 without the mounted legs.
+The original scenes (with ghost robots) have 250 / 301 / 524 (TASKS.md section 9.6).
 """
 
 from __future__ import annotations
@@ -60,7 +76,7 @@ DEFAULTS = f"""
     <geom contype="0" conaffinity="0" group="1" friction="1 0.005 0.0001"/>
     <default class="arm">
       <joint limited="true" damping="10" armature="0.1"/>
-      <geom contype="{ARM}" conaffinity="{_ARM_AFFINITY}" group="0" margin="0.001" solref="0.008 1"
+      <geom contype="{ARM}" conaffinity="{_ARM_AFFINITY}" group="0" solref="0.008 1"
             solimp="0.95 0.95 0.01" rgba="0.55 0.08 0.08 1"/>
       <position ctrllimited="true" forcelimited="true"/>
       <default class="gripper">
@@ -72,7 +88,7 @@ DEFAULTS = f"""
       </default>
     </default>
     <default class="base">
-      <geom contype="{BASE}" conaffinity="{ARM}" group="0" margin="0.001" solref="0.008 1"
+      <geom contype="{BASE}" conaffinity="{ARM}" group="0" solref="0.008 1"
             solimp="0.95 0.95 0.01" rgba="0.15 0.15 0.15 1"/>
     </default>
     <default class="world">

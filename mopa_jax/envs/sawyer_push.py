@@ -15,9 +15,8 @@ Task definition follows the original code where the paper disagrees (TASKS.md se
   gripper_to_cube 3 (grip_site - cube), cube_to_target 2 (cube xy - target xy).
 - Arm reset: q_init + N(0, 0.02^2) per joint, zero velocities, no collision check.
 
-Physics differences from the original (see `sawyer_mjcf`): primitive-only collision (the four table legs are
-capsules), pyramidal friction cones (MJX's Newton solver builds a dense nefc x nefc matrix for elliptic
-cones), 10 Newton iterations instead of 50, no noslip iterations (MJX has none).
+Physics: primitive-only collision (the four table legs are capsules); pyramidal cones, 10 Newton
+iterations, no noslip: see `mopa_jax.envs.sawyer` for the settings and the numbers behind them.
 """
 
 from __future__ import annotations

@@ -101,8 +101,8 @@ def test_push_reward_and_success():
     assert r["reward"] == pytest.approx(0.1 * (1 - np.tanh(10 * r["dist_claw_cube"])), abs=1e-5)
 
 
-# Fingertip pads touch the 5-cm can box at finger qpos -0.00625; -0.0066 presses 0.35 mm in.
-FINGER_ON_CAN, FINGER_OPEN = -0.0066, -0.0115
+# Fingertip pads touch the 5-cm can box at finger qpos -0.00625; -0.0059 presses them 0.35 mm in.
+FINGER_ON_CAN, FINGER_OPEN = -0.0059, -0.0115
 
 
 def _lift_state(env, can_z: float, finger: float):
