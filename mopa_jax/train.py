@@ -248,8 +248,13 @@ class Trainer:
         train_success = []
         waiting: set = set()
         t_rate, s_rate = time.time(), counters.env_steps
+        deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else math.inf
+        out_of_time = False
         try:
             while counters.env_steps < total and not interrupted["flag"]:
+                if time.time() >= deadline:
+                    out_of_time = True
+                    break
                 key, k_act, k_adv = jax.random.split(key, 3)
                 warmup = counters.transitions < cfg.start_steps
                 tick = time.perf_counter()
@@ -286,7 +291,8 @@ class Trainer:
                         raise TrainingError(
                             f"non-finite SAC loss at env step {counters.env_steps} (update {counters.updates}); "
                             f"checkpoint saved in {ckpt_dir}")
-                if counters.env_steps >= counters.next_eval or counters.env_steps >= total:
+                if (counters.env_steps >= counters.next_eval or counters.env_steps >= total
+                        or time.time() >= deadline):
                     key, k = jax.random.split(key)
                     row, replay = self._eval_row(k, sac_state, replay, counters, last_metrics, start_wall,
                                                  t_rate, s_rate, train_success)
@@ -304,6 +310,9 @@ class Trainer:
             bar.close()
             writer.close()
         self._save(ckpt_dir, sac_state, replay, key, counters)
+        if out_of_time:
+            print(f"--max-minutes {cfg.max_minutes} reached at env step {counters.env_steps}; checkpoint saved in "
+                  f"{ckpt_dir}; continue with --resume", file=sys.stderr)
         if interrupted["flag"]:
             print(f"interrupted at env step {counters.env_steps}; checkpoint saved in {ckpt_dir}; "
                   f"continue with --resume", file=sys.stderr)

@@ -42,6 +42,8 @@ class TrainConfig:
       replay_capacity: replay size in transitions.
       max_path_len: longest executable path in waypoints (longer plans are cut).
       timeout_terminal: store time-limit ends as terminal (the original's quirk); default bootstraps.
+      max_minutes: wall-clock budget in minutes (0 = none): the run stops at the first loop iteration past it,
+        writes a final eval row and a checkpoint, and can be continued with --resume.
       resume: continue the run in `log_dir`.
       progress: show a progress bar.
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
@@ -66,6 +68,7 @@ class TrainConfig:
     replay_capacity: int = 1_000_000
     max_path_len: int = 64
     timeout_terminal: bool = False
+    max_minutes: float = 0.0
     resume: bool = False
     progress: bool = True
     profile: bool = False
@@ -86,6 +89,8 @@ class TrainConfig:
                      "replay_capacity", "max_path_len"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.max_minutes >= 0:
+            raise ValueError(f"max_minutes must be >= 0, got {self.max_minutes}")
         if not self.updates_per_transition >= 0:
             raise ValueError(f"updates_per_transition must be >= 0, got {self.updates_per_transition}")
 

@@ -132,6 +132,7 @@ def test_sac_baseline_never_plans(tmp_path):
     (["--omega", "1.5"], "omega must be in [0, 1)"),
     (["--dq-mp", "0.05"], "dq_mp must be > dq_step"),
     (["--num-envs", "0"], "num_envs must be >= 1"),
+    (["--max-minutes", "-1"], "max_minutes must be >= 0"),
 ])
 def test_cli_rejects_bad_input(argv, message, tmp_path, capsys):
     rc = train.main(argv + ["--log-dir", str(tmp_path / "x")])
@@ -201,3 +202,17 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_picks_it_up(tmp_path, capsys):
     rc = train.main(TINY + ["--algo", "sac", "--total-steps", str(steps + 100), "--log-dir", str(log_dir), "--resume"])
     assert rc == 0
     assert int(_rows(log_dir)[-1]["env_steps"]) >= steps + 100
+
+
+def test_max_minutes_stops_with_a_final_row_and_checkpoint(tmp_path, capsys):
+    import json
+
+    log_dir = tmp_path / "budget"
+    # 0.6 s of budget: the deadline passes during the first loop iteration (compiles take longer).
+    rc = train.main(TINY + ["--algo", "sac", "--total-steps", "1000000", "--log-dir", str(log_dir),
+                            "--max-minutes", "0.01"])
+    assert rc == 0
+    assert "--max-minutes 0.01 reached at env step" in capsys.readouterr().err
+    rows = _rows(log_dir)
+    steps = json.loads((log_dir / "checkpoint" / "meta.json").read_text())["counters"]["env_steps"]
+    assert 0 < steps < 1_000_000 and int(rows[-1]["env_steps"]) == steps
