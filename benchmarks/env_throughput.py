@@ -6,28 +6,22 @@ and batch size on random direct actions (|dq| <= dq_step), and prints env steps/
 median over repeats) with the first call's compile time. `run()` returns the same numbers as a dict for
 `benchmarks.run`.
 
-On XLA:CPU the new fusion emitters make MJX very slow (MJX's many-operand concatenates become slow
-kernels: a vmapped Sawyer Lift substep at batch 4 took 3.4 s with them, 35 ms without), so run as a script
-this module adds `--xla_cpu_use_fusion_emitters=false` to XLA_FLAGS unless `--keep-xla-flags` is given;
-the flags in use are printed and returned. GPU runs are unaffected (the flag is XLA:CPU's).
+On CPU, `import mopa_jax` (first, before JAX initialises) adds `--xla_cpu_use_fusion_emitters=false` to
+XLA_FLAGS (see `mopa_jax/__init__.py`); the flags in use are printed and returned.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
-CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if __name__ == "__main__" and "--keep-xla-flags" not in sys.argv and CPU_FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_FLAG).strip()
+import mopa_jax  # noqa: F401  (first: sets the XLA:CPU flag before JAX initialises)
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mopa_jax.envs import TASK_NAMES, batch_step, make  # noqa: E402
+from mopa_jax.envs import TASK_NAMES, batch_step, make
 
 
 def _direct_targets(env, state, key: jax.Array) -> jax.Array:
@@ -80,7 +74,6 @@ def main() -> None:
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--steps", type=int, default=20, help="timed calls per repeat")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--keep-xla-flags", action="store_true", help=f"do not add {CPU_FLAG} on CPU")
     args = parser.parse_args()
     print(f"device: {jax.devices()[0]}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
     print(f"{'task':<16} {'batch':>6} {'env steps/s':>12} {'(min-max)':>18} {'compile s':>10}")

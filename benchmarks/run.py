@@ -22,49 +22,50 @@ from typing import Callable
 RESULTS_DIR = Path(__file__).parent / "results"
 
 
-def _env_step(tasks: list[str], quick: bool) -> dict:
+def _env_step(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import env_throughput
 
-    sizes = [4] if quick else [1, 64, 512, 4096]
+    sizes = [4] if quick else opts.batch_sizes
     return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else 20, repeats=1 if quick else 3)
 
 
-def _planner(tasks: list[str], quick: bool) -> dict:
+def _planner(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import planner_throughput
 
     return {t: planner_throughput.run(task=t, quick=quick) for t in tasks}
 
 
-def _sac_update(tasks: list[str], quick: bool) -> dict:
+def _sac_update(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import sac_update
 
     return sac_update.run(task=tasks[-1], scan_length=8 if quick else 64, repeats=2 if quick else 5,
                           calls=2 if quick else 20)
 
 
-def _train(tasks: list[str], quick: bool) -> dict:
+def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import train_throughput
 
     out = {}
     for task in tasks:
-        for algo in ("mopa_sac", "sac"):
+        for algo in opts.algos:
             if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared
                 out[f"{task}/{algo}"] = train_throughput.run(
                     task, algo, steps=240, num_envs=4, planner_workers=1,
                     extra=["--horizon", "60", "--start-steps", "200", "--update-chunk", "32", "--batch-size", "64",
                            "--replay-capacity", "20000", "--eval-episodes", "4"])
             else:
-                out[f"{task}/{algo}"] = train_throughput.run(task, algo, steps=100_000, num_envs=512)
+                out[f"{task}/{algo}"] = train_throughput.run(task, algo, steps=opts.train_steps,
+                                                             num_envs=opts.train_envs)
     return out
 
 
-def _reference(tasks: list[str], quick: bool) -> dict:
+def _reference(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import reference
 
-    return {t: reference.run(task=t, seconds=3.0 if quick else 30.0) for t in tasks}
+    return {t: reference.run(task=t, seconds=3.0 if quick else opts.reference_seconds) for t in tasks}
 
 
-BENCHMARKS: dict[str, Callable[[list[str], bool], dict]] = {
+BENCHMARKS: dict[str, Callable[[list[str], bool, argparse.Namespace], dict]] = {
     "env_step": _env_step, "planner": _planner, "sac_update": _sac_update, "train": _train,
     "reference": _reference,
 }
@@ -97,22 +98,27 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--only", nargs="+", choices=sorted(BENCHMARKS), help="run only these benchmarks")
     parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: all four; push2d with --quick)")
     parser.add_argument("--out-dir", default=str(RESULTS_DIR))
+    parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 64, 512, 4096], help="env_step batch sizes")
+    parser.add_argument("--train-steps", type=int, default=100_000, help="env steps per train benchmark run")
+    parser.add_argument("--train-envs", type=int, default=512, help="envs per train benchmark run")
+    parser.add_argument("--algos", nargs="+", default=["mopa_sac", "sac"], help="algos of the train benchmark")
+    parser.add_argument("--reference-seconds", type=float, default=30.0, help="timed seconds of the reference")
     args = parser.parse_args(argv)
     tasks = args.tasks or (["push2d"] if args.quick else ["push2d", "sawyer_push", "sawyer_lift", "sawyer_assembly"])
     info = _versions()
     record = {"date": datetime.date.today().isoformat(), **info, "quick": args.quick, "tasks": tasks,
               "argv": sys.argv[1:] if argv is None else argv, "results": {}}
-    for name in args.only or list(BENCHMARKS):
-        t0 = time.perf_counter()
-        print(f"== {name}", flush=True)
-        record["results"][name] = BENCHMARKS[name](tasks, args.quick)
-        record["results"][name + "_wall_s"] = round(time.perf_counter() - t0, 1)
-        print(json.dumps(record["results"][name], indent=1, default=str)[:4000], flush=True)
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     device = str(info["device"]).replace(" ", "_").replace("/", "_")
     path = out_dir / f"{record['date']}-{device}{'-quick' if args.quick else ''}.json"
-    path.write_text(json.dumps(record, indent=2, default=str))
+    for name in args.only or list(BENCHMARKS):
+        t0 = time.perf_counter()
+        print(f"== {name}", flush=True)
+        record["results"][name] = BENCHMARKS[name](tasks, args.quick, args)
+        record["results"][name + "_wall_s"] = round(time.perf_counter() - t0, 1)
+        print(json.dumps(record["results"][name], indent=1, default=str)[:4000], flush=True)
+        path.write_text(json.dumps(record, indent=2, default=str))  # after each one: a cut-off run keeps the rest
     print(path)
     return path
 

@@ -6,6 +6,7 @@ import pathlib
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import mopa_jax  # noqa: E402,F401  (first: adds the XLA:CPU fusion-emitter flag, see mopa_jax/__init__.py)
 import jax  # noqa: E402
 
 _CACHE = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"

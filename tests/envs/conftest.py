@@ -6,24 +6,15 @@ batch step are traced and compiled once per session, always with the same batch 
 
 from __future__ import annotations
 
-import os
+from dataclasses import dataclass
+from typing import Callable
 
-# XLA:CPU's new fusion emitters turn MJX's many-operand concatenates (body-tree bookkeeping in kinematics)
-# into very slow kernels: measured on this machine, one vmapped Sawyer Lift substep (batch 4) takes 3.4 s
-# with them and 35 ms without. Must be set before JAX initialises its CPU backend (ideally tests/conftest.py).
-_FLAG = "--xla_cpu_use_fusion_emitters=false"
-if _FLAG not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-from dataclasses import dataclass  # noqa: E402
-from typing import Callable  # noqa: E402
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from mopa_jax.envs import Env, EnvState, batch_step, make  # noqa: E402
+from mopa_jax.envs import Env, EnvState, batch_step, make
 
 # One batch shape per task, used by every test (a different shape would compile again).
 BATCH = {"push2d": 8, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
