@@ -182,6 +182,7 @@ CLAW_TIP = 0.015 + 0.004  # claw boxes reach 1.5 cm past the right_eef site
 def _hand_built_batch(env):
     """Per task: 4 (qpos, target) pairs; what each should show is asserted in the tests below."""
     d = cpu_reset(env)
+    m = env.mj_model
     free = (d.qpos.copy(), _targets(env, env.init_arm_qpos, 0.0))
     if env.name == "sawyer_push":
         from mopa_jax.envs.scripted import PUSH_AXES
@@ -201,10 +202,11 @@ def _hand_built_batch(env):
                 (loose, _targets(env, loose[env.robot_qpos_ids], -1.0)),
                 (table[0], _targets(env, table[1], 0.0)), free]
     at_bottom = _assembly_state(env, [0.0, 0.0, 0.0])
-    leg = d.geom("2_part2_top").xpos  # upper part of a mounted leg (capsule r 0.027)
-    # Thin end of the vertical peg (r 0.022) 4 mm beside the leg, then pushed 3 cm into it.
-    side = _pressing(env, "pegHead", [leg[0] + 0.049, leg[1], 1.13], ASSEMBLY_AXES, normal=(1.0, 0.0, 0.0),
-                     clearance=0.0)
+    # Peg head on the upper end of a mounted leg (capsule), pressed 3 cm down into it. (Pressing a leg from
+    # the side pushes the free-standing furniture away within the step, so the contact is gone at its end.)
+    leg = m.geom("2_part2_top")
+    top = d.geom("2_part2_top").xpos + d.geom("2_part2_top").xmat.reshape(3, 3)[:, 2] * (leg.size[1] + leg.size[0])
+    side = _pressing(env, "pegHead", top, ASSEMBLY_AXES, clearance=0.0)
     table = _pressing(env, "pegHead", [0.45, 0.35, 0.82], ASSEMBLY_AXES, clearance=0.0)
     return [(at_bottom, _targets(env, at_bottom[env.robot_qpos_ids], 0.0)),
             (side[0], _targets(env, side[1], 0.0)), (table[0], _targets(env, table[1], 0.0)), free]
