@@ -13,12 +13,7 @@ OBS_SIZES = {"push2d": 20, "sawyer_push": 40, "sawyer_lift": 35, "sawyer_assembl
 ACTION_SIZES = {"push2d": 4, "sawyer_push": 7, "sawyer_lift": 8, "sawyer_assembly": 7}
 
 
-# The Sawyer tasks (#4) are not yet verified within the default run's budget: each 75-substep step compiles in
-# minutes on 2 cores. They run with `pytest -m slow`; push2d stays in the default run.
-_SAWYER_SLOW = [n if n == "push2d" else pytest.param(n, marks=pytest.mark.slow) for n in TASK_NAMES]
-
-
-@pytest.mark.parametrize("name", _SAWYER_SLOW)
+@pytest.mark.parametrize("name", TASK_NAMES)
 def test_registry_smoke(name, get_compiled):
     c = get_compiled(name)
     env = c.env

@@ -12,20 +12,12 @@ from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
 from mopa_jax.envs.scripted import (ASSEMBLY_AXES, LIFT_AXES, colliding_pairs, dense_path, run_cpu,
                                     scripted_solution, solve_ik, solve_ik_free)
 
-# Sawyer task tests (#4, in progress): minutes of MJX compiles each on 2 cores; run with `pytest -m slow`.
-pytestmark = pytest.mark.slow
+# One MJX batch step compiles per task (1-2 min on 2 cores, shared through tests/envs/conftest.py and the
+# persistent cache); only the 100-step MJX replay of the scripted solutions is `slow` (`pytest -m slow`): the
+# same solutions are replayed on the CPU twin in the default run, and MJX agrees with the twin step by step.
 
 SAWYER = ("sawyer_push", "sawyer_lift", "sawyer_assembly")
 DOWN = (("clawGripper", [1, 0, 0], [0.0, 0.0, -1.0]),)  # claws pointing down (Push / Assembly grippers)
-
-try:
-    from mopa_jax.planner import MotionPlanner  # noqa: F401
-
-    PLANNER_ERROR = ""
-except Exception as err:  # the planner module is written in parallel; skip its tests until it imports
-    PLANNER_ERROR = f"mopa_jax.planner.MotionPlanner not importable yet: {err!r}"
-needs_planner = pytest.mark.skipif(bool(PLANNER_ERROR), reason=PLANNER_ERROR)
-
 
 def _targets(env, q: np.ndarray, gripper: float) -> np.ndarray:
     return np.concatenate([q, [gripper] * env.gripper_dim]).astype(np.float32)
@@ -288,7 +280,6 @@ def solutions():
     return get
 
 
-@needs_planner
 @pytest.mark.parametrize("name", SAWYER)
 def test_planner_path_to_object_is_collision_free(name, solutions):
     env, qpos, _, plan = solutions(name)
@@ -303,7 +294,6 @@ def test_planner_path_to_object_is_collision_free(name, solutions):
         assert not bad, (name, bad)
 
 
-@needs_planner
 @pytest.mark.parametrize("name", SAWYER)
 def test_scripted_solution_succeeds_on_cpu_twin(name, solutions):
     env, qpos, targets, _ = solutions(name)
@@ -313,7 +303,6 @@ def test_scripted_solution_succeeds_on_cpu_twin(name, solutions):
 
 
 @pytest.mark.slow
-@needs_planner
 @pytest.mark.parametrize("name", SAWYER)
 def test_scripted_solution_succeeds_in_mjx(name, solutions, get_compiled):
     """The same targets through the MJX env (about 100 batched steps per task: slow on CPU)."""
