@@ -158,3 +158,22 @@ def make_push2d(preset: TaskPreset | None = None) -> Push2D:
         fingertip_site=int(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "fingertip")),
         box_qpos=(qadr("box_x"), qadr("box_y")), target_qpos=(qadr("target_x"), qadr("target_y")),
     )
+
+
+def cpu_step(env: Push2D, d: mujoco.MjData, target: np.ndarray, integral: np.ndarray) -> np.ndarray:
+    """One env step of the CPU twin `d` towards `target` ((dof,)), same controller as `Push2D._control`.
+
+    `integral` (dof,) is the controller memory (`EnvState.ctrl_state`); returns its new value.
+    """
+    m, qi, vi = env.mj_model, env.robot_qpos_ids, env.robot_qvel_ids
+    target = np.asarray(target, np.float64)[: env.dof]
+    q_ref = d.qpos[qi].copy()
+    integral = np.asarray(integral, np.float64).copy()
+    for _ in range(env.n_substeps):
+        q, qd = d.qpos[qi], d.qvel[vi]
+        integral = I_DECAY * integral + KI * (q_ref - q)
+        d.ctrl[:] = np.clip(KP * (target - q) - KD * qd + integral, -1.0, 1.0)
+        mujoco.mj_step(m, d)
+    d.qpos[qi] = np.clip(d.qpos[qi], env.joint_limits[:, 0], env.joint_limits[:, 1])
+    mujoco.mj_kinematics(m, d)
+    return integral

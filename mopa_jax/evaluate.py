@@ -1,0 +1,180 @@
+"""Evaluate a trained agent: `python -m mopa_jax.evaluate --checkpoint runs/x [--episodes N] [--video out.mp4]`.
+
+Loads the run's `config.json` and the agent from its checkpoint (written by `Trainer._save`), rebuilds the
+trainer's env, jitted rollout steps and planner pool from the config, and runs `Trainer.evaluate` (the
+same code as the evaluation rows of metrics.csv: the first episode of each of `num_envs` fresh envs, in
+rounds; MoPA-SAC samples the stochastic policy and routes large actions to the planner, the baselines act
+deterministically). Prints success rate, return, contact force, episode length and planner use. With
+`--video`, the first episode of env 0 is rendered offscreen (EGL or OSMesa) with the goal of each planned
+path drawn as a translucent ghost of the robot, and written as an MP4 (imageio + ffmpeg); without a
+headless GL backend the video is skipped with a message and the metrics are still printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import zipfile
+from pathlib import Path
+
+import mopa_jax
+
+# metrics.csv column -> description
+METRICS = (("success_rate", "episodes that succeeded"), ("return", "mean undiscounted episode return"),
+           ("contact_force", "mean per-step robot contact force (N)"), ("episode_length", "mean env steps"),
+           ("mp_fraction", "planner use: fraction of decisions sent to the planner"))
+
+
+class CheckpointError(RuntimeError):
+    """The --checkpoint argument does not point at a usable training run."""
+
+
+def find_run(path: str | Path) -> tuple[Path, Path]:
+    """(run dir holding config.json, checkpoint dir) for a run dir or its `checkpoint/` folder."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path} does not exist")
+    if not path.is_dir():
+        raise CheckpointError(f"{path} is not a directory (pass a training run's log dir)")
+    if (path / "meta.json").exists() and not (path / "config.json").exists():
+        path = path.parent  # the checkpoint folder itself
+    if not (path / "config.json").exists():
+        raise CheckpointError(f"{path} has no config.json: not a training run dir (python -m mopa_jax.train "
+                              f"--log-dir DIR writes one)")
+    ckpt = path / "checkpoint"
+    if not (ckpt / "meta.json").exists() or not (ckpt / "arrays.npz").exists():
+        raise CheckpointError(f"{path} has no checkpoint ({ckpt}/meta.json and arrays.npz); the run saves one "
+                              f"every --ckpt-interval env steps, at the end and on Ctrl-C")
+    return path, ckpt
+
+
+def load_config(run_dir: Path, **overrides):
+    """The run's `TrainConfig` from config.json, with `overrides` applied."""
+    from mopa_jax.train_config import config_from_json
+
+    try:
+        config = config_from_json(run_dir / "config.json")
+    except (json.JSONDecodeError, TypeError, KeyError, ValueError) as err:
+        raise CheckpointError(f"{run_dir / 'config.json'} is not a valid training config: {err}") from err
+    return dataclasses.replace(config, **overrides)
+
+
+def load_agent(trainer, ckpt_dir: Path):
+    """(agent state, replay, meta) restored from `ckpt_dir` in the structure `trainer` builds."""
+    import jax
+
+    from mopa_jax import checkpoint as ckpt_lib
+    from mopa_jax import replay as replay_lib
+
+    key = jax.random.PRNGKey(0)
+    template = {"sac": jax.eval_shape(trainer._init_agent, key),
+                "replay": jax.eval_shape(lambda: replay_lib.init(trainer.buffer)), "key": key}
+    try:
+        restored = ckpt_lib.load(ckpt_dir, template)
+    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as err:
+        # shape mismatch (another config), missing arrays, an unreadable, truncated or corrupt file
+        raise CheckpointError(f"cannot load the checkpoint in {ckpt_dir}: {type(err).__name__}: {err}") from err
+    return restored["tree"]["sac"], restored["tree"]["replay"], restored["meta"]
+
+
+def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | Path | None = None, seed: int = 0,
+             planner_workers: int | None = None, width: int = 480, height: int = 360, fps: int = 10,
+             log=print) -> dict:
+    """Evaluate the agent of run `checkpoint`; returns the metrics (plus "video": path or None, "video_skipped").
+
+    Args:
+      checkpoint: the training run's log dir (or its checkpoint/ folder).
+      episodes: episodes to run (default: the run's eval_episodes).
+      video: MP4 path for the first episode of env 0 (None: no video).
+      seed: PRNG seed of the evaluation episodes.
+      planner_workers: planner processes (default: the run's setting).
+      width / height / fps: video settings.
+      log: where progress lines go.
+    Raises:
+      CheckpointError: no run / config / checkpoint, or the checkpoint does not fit the config.
+    """
+    run_dir, ckpt_dir = find_run(checkpoint)
+    # One device, whatever the run trained on (--devices): the policy does not depend on it.
+    overrides = {"progress": False, "resume": False, "devices": 1}
+    if episodes is not None:
+        overrides["eval_episodes"] = episodes
+    if planner_workers is not None:
+        overrides["planner_workers"] = planner_workers
+    try:
+        config = load_config(run_dir, **overrides)
+    except ValueError as err:
+        raise CheckpointError(str(err)) from err
+
+    import jax
+
+    from mopa_jax.train import Trainer
+    from mopa_jax.video import EpisodeRecorder, write_video
+
+    trainer = Trainer(config)
+    try:
+        agent, replay, meta = load_agent(trainer, ckpt_dir)
+        steps = meta.get("counters", {}).get("env_steps", "?")
+        log(f"evaluating {config.algo} on {config.env} from {ckpt_dir} (env step {steps}): "
+            f"{config.eval_episodes} episodes, {config.num_envs} envs")
+        recorder = EpisodeRecorder() if video is not None else None
+        metrics, _ = trainer.evaluate(agent, replay, jax.random.PRNGKey(seed), on_step=recorder)
+    finally:
+        trainer.close()
+    metrics = {**metrics, "episodes": config.eval_episodes, "env_steps": steps, "video": None, "video_skipped": None}
+    if recorder is not None:
+        from mopa_jax.envs.render import RenderUnavailable
+
+        try:
+            metrics["video"] = str(write_video(trainer.env, recorder, video, fps=fps, width=width, height=height))
+        except RenderUnavailable as err:
+            metrics["video_skipped"] = f"video skipped: {err} (set MUJOCO_GL=egl or osmesa; Debian packages " \
+                                       f"libegl1 / libosmesa6)"
+        metrics["video_frames"] = len(recorder.qpos)
+    return metrics
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m mopa_jax.evaluate", description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", required=True, help="the training run's log dir (or its checkpoint/)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's --eval-episodes)")
+    parser.add_argument("--video", default=None, help="write the first episode of env 0 to this MP4")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
+    parser.add_argument("--planner-workers", type=int, default=None, help="planner processes (default: the run's)")
+    parser.add_argument("--width", type=int, default=480, help="video width (even; default 480)")
+    parser.add_argument("--height", type=int, default=360, help="video height (even; default 360)")
+    parser.add_argument("--fps", type=int, default=10, help="video frames per second (default 10)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    mopa_jax.enable_compilation_cache()
+    if args.episodes is not None and args.episodes < 1:
+        print(f"error: --episodes must be >= 1, got {args.episodes}", file=sys.stderr)
+        return 2
+    if args.width < 2 or args.height < 2 or args.width % 2 or args.height % 2:
+        print(f"error: --width and --height must be even and >= 2, got {args.width}x{args.height}", file=sys.stderr)
+        return 2
+
+    def log(msg):
+        print(msg, file=sys.stderr)
+
+    try:
+        metrics = evaluate(args.checkpoint, args.episodes, args.video, args.seed, args.planner_workers,
+                           args.width, args.height, args.fps, log=log)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    for key, label in METRICS:
+        print(f"{key:15s} {metrics[key]:10.4f}   {label}")
+    if metrics["video"]:
+        print(f"video: {metrics['video']} ({metrics['video_frames']} frames)")
+    elif metrics["video_skipped"]:
+        print(metrics["video_skipped"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""`python -m mopa_jax.evaluate` on a tiny push2d MoPA-SAC run (real MJX, real OMPL pool), and the trainer's videos."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from mopa_jax import evaluate, train
+from tests.test_train import TINY
+
+# imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
+pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A 400-step run with the TINY shapes (compiles shared with tests/test_train.py) and a video every eval."""
+    log_dir = tmp_path_factory.mktemp("eval") / "run"
+    rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "400", "--log-dir", str(log_dir),
+                            "--video-every", "1"])
+    assert rc == 0
+    return log_dir
+
+
+def _skip_without_gl(text: str) -> None:
+    if "video skipped" in text or "eval videos skipped" in text:
+        pytest.skip(f"no headless OpenGL backend: {text.strip().splitlines()[-1]}")
+
+
+def test_evaluate_prints_the_metrics_and_writes_an_mp4(tiny_run, tmp_path, capsys):
+    out = tmp_path / "eval.mp4"
+    rc = evaluate.main(["--checkpoint", str(tiny_run), "--episodes", "2", "--video", str(out), "--width", "160",
+                        "--height", "120", "--planner-workers", "1"])
+    text = capsys.readouterr()
+    assert rc == 0, text.err
+    for key in ("success_rate", "return", "contact_force", "episode_length", "mp_fraction"):
+        line = next(ln for ln in text.out.splitlines() if ln.startswith(key))
+        assert float(line.split()[1]) == float(line.split()[1])  # a number, not nan
+    _skip_without_gl(text.out)
+    assert out.exists() and out.stat().st_size > 1000
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(out, memtest=False)
+    assert len(frames) > 1 and frames[0].shape == (120, 160, 3)
+
+
+def test_evaluate_accepts_the_checkpoint_folder_and_uses_the_planner(tiny_run):
+    metrics = evaluate.evaluate(tiny_run / "checkpoint", episodes=1, planner_workers=1, log=lambda _: None)
+    assert metrics["episodes"] == 1 and 0.0 <= metrics["success_rate"] <= 1.0
+    assert 0.0 <= metrics["mp_fraction"] <= 1.0 and metrics["episode_length"] > 0
+    assert metrics["video"] is None
+
+
+def test_the_trainer_writes_an_eval_video_every_k_evals(tiny_run, capsys):
+    videos = sorted((tiny_run / "videos").glob("*.mp4")) if (tiny_run / "videos").exists() else []
+    if not videos:
+        pytest.skip("no eval video written (no headless OpenGL backend?)")
+    assert len(videos) == 1 and videos[0].name.startswith("eval_00000040")  # the one eval, at ~400 env steps
+    assert videos[0].stat().st_size > 1000
+
+
+def test_evaluate_rejects_bad_checkpoints(tiny_run, tmp_path, capsys):
+    assert evaluate.main(["--checkpoint", str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert evaluate.main(["--checkpoint", str(tmp_path / "empty")]) == 2
+    assert "no config.json" in capsys.readouterr().err
+    no_ckpt = tmp_path / "no_ckpt"
+    no_ckpt.mkdir()
+    shutil.copy(tiny_run / "config.json", no_ckpt / "config.json")
+    assert evaluate.main(["--checkpoint", str(no_ckpt)]) == 2
+    assert "has no checkpoint" in capsys.readouterr().err
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_run, broken, ignore=shutil.ignore_patterns("tb", "videos"))
+    (broken / "checkpoint" / "arrays.npz").write_bytes(b"not a zip file")
+    assert evaluate.main(["--checkpoint", str(broken), "--planner-workers", "1"]) == 2
+    assert "cannot load the checkpoint" in capsys.readouterr().err
+    (broken / "config.json").write_text("{not json")
+    assert evaluate.main(["--checkpoint", str(broken)]) == 2
+    assert "not a valid training config" in capsys.readouterr().err
+    assert evaluate.main(["--checkpoint", str(tiny_run), "--episodes", "0"]) == 2
