@@ -145,6 +145,7 @@ def reuse_segments(
     space: ActionSpace,
     gamma: float,
     include_pre_plan_start: bool = True,
+    require_planner: bool = True,
 ) -> tuple[Transition, jax.Array]:
     """Up to ``m`` reused sub-segment transitions of one executed motion plan (paper Sec. 3.3).
 
@@ -178,6 +179,8 @@ def reuse_segments(
       space: the action space (``inverse_rescale_action``, routing).
       gamma: discount factor.
       include_pre_plan_start: allow ``n = 0`` (see above).
+      require_planner: keep only draws whose action would call the planner; False (every action is planned,
+        the no-direct ablation) keeps any draw with ``all |u'| <= 1``.
     Returns:
       ``(transitions, mask)``: a ``Transition`` batch of leading dim ``m`` and ``(m,)`` bool.
     """
@@ -208,7 +211,7 @@ def reuse_segments(
         (n_exec > 3)
         & (draw < jnp.minimum(n_exec, m))
         & ~duplicate
-        & needs_planner(action, space)
+        & (needs_planner(action, space) if require_planner else True)
         & jnp.all(jnp.abs(action) <= 1.0, axis=-1)
     )
     transitions = Transition(

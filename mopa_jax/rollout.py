@@ -19,6 +19,24 @@ Differences from the original, on purpose:
   grasp-aware planning the paper intends the object to be carried).
 - Time-limit truncation bootstraps (`done` = success only) unless `timeout_terminal` reproduces the
   original's terminal timeouts.
+
+The other systems are static switches of `RolloutSpec` on the same mechanism:
+- `direct=False` (the "w/o direct action execution" ablation): every decision goes to the planner
+  (goal q + f(u), or the IK target with `ik`); reused segments then need not exceed omega.
+- `split_large` (SAC Large): the goal q + u * dq_mp (joint limits applied) becomes a device path of
+  ceil(max_j |dq_j| / dq_step) equal sub-steps executed directly (no planner, collisions possible), one
+  SMDP transition with its true H (`store_h1` keeps the original's H = 1, TASKS.md section 6 quirk).
+- `discrete` (MoPA-SAC Discrete, TASKS.md 5.5): the action is u ⊕ one_hot(k); k = 1 plans to
+  q + f(u) (the trainer gives it the linear map u * dq_mp, the original's `normal`; its Push script
+  used `piecewise` with omega = 0), k = 0 executes
+  dq_step * u directly. Reused segments get k = 1 and are kept when the displacement exceeds dq_step
+  (the original compared with omega = 1, so no segment ever passed: a quirk).
+- `ik` (SAC IK, MoPA-SAC IK; paper Sec. 4.2, TASKS.md section 6): u is an end-effector displacement
+  (`mopa_jax.ik`); the device IK gives the joint target q_ik. With the planner, an env plans to q_ik iff
+  some |q_ik - q| > dq_step, else it steps to q_ik directly (the scripts' omega equals dq_step; the
+  original passed (q_ik - q) / omega through the env's action scaling, TASKS.md section 6); without the
+  planner it steps to q + clip(q_ik - q, +-dq_step). No reuse: a reused segment would need the end-effector
+  displacement between waypoints (the original's Push IK script had reuse off, Lift and Assembly on).
 """
 
 from __future__ import annotations
@@ -33,9 +51,11 @@ from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_comm
                                    rescale_action)
 from mopa_jax.agents.networks import Params, SACNetworks
 from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
+from mopa_jax.ik import IKSpace, ik_joint_target
 from mopa_jax.replay import Transition, reuse_segments
 
 ACT, WAIT, FOLLOW = 0, 1, 2
+DISCRETE_SIZE = 2  # MoPA-SAC Discrete's choice: one_hot index 0 = direct, 1 = planner
 
 
 @dataclass(frozen=True)
@@ -51,6 +71,11 @@ class RolloutSpec:
       direct_scale_by_omega: True for MoPA (direct step = f(u) = dq_step u / omega); False for SAC,
         whose direct step is dq_step * u over the whole [-1, 1] range.
       timeout_terminal: store time-limit ends as terminal (the original's quirk).
+      direct: MoPA executes actions with max |u_j| <= omega directly; False sends every action to the planner.
+      split_large: SAC Large (see the module docstring); needs use_planner=False.
+      store_h1: with split_large, store H = 1 (the original) instead of the number of sub-steps.
+      discrete: MoPA-SAC Discrete (see the module docstring).
+      ik: end-effector actions (SAC IK / MoPA-SAC IK, see the module docstring); None for joint actions.
     """
 
     space: ActionSpace
@@ -60,6 +85,17 @@ class RolloutSpec:
     use_planner: bool = True
     direct_scale_by_omega: bool = True
     timeout_terminal: bool = False
+    direct: bool = True
+    split_large: bool = False
+    store_h1: bool = False
+    discrete: bool = False
+    ik: IKSpace | None = None
+
+    @property
+    def action_size(self) -> int:
+        """Length of the policy output: the action space's (or `ik`'s) entries, plus the one-hot choice if `discrete`."""
+        base = self.ik.action_dim if self.ik is not None else self.space.action_dim
+        return base + (DISCRETE_SIZE if self.discrete else 0)
 
 
 @struct.dataclass
@@ -136,7 +172,7 @@ def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> 
         path_len=jnp.ones((n,), jnp.int32), path_pos=zeros_i, from_planner=jnp.zeros((n,), bool),
         gripper=jnp.zeros((n, env.gripper_dim), jnp.float32),
         option_obs=jnp.zeros((n, env.obs_size), jnp.float32),
-        option_action=jnp.zeros((n, env.action_size), jnp.float32), option_return=zeros_f,
+        option_action=jnp.zeros((n, spec.action_size), jnp.float32), option_return=zeros_f,
         seg_obs=jnp.zeros((n, length + 1, env.obs_size), jnp.float32),
         seg_reward=jnp.zeros((n, length), jnp.float32), seg_done=jnp.zeros((n, length), jnp.float32),
         ep_return=zeros_f, ep_contact=zeros_f, ep_length=zeros_i, ep_decisions=zeros_i, ep_planner=zeros_i,
@@ -157,34 +193,56 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
     `random_actions` (static) draws u ~ U[-1, 1] (the warm-up); `deterministic` uses tanh(mean).
     """
     obs = rs.env.obs
-    if random_actions:
-        u = jax.random.uniform(key, (obs.shape[0], env.action_size), minval=-1.0, maxval=1.0)
+    if random_actions and spec.discrete:
+        key_u, key_k = jax.random.split(key)
+        u = jnp.concatenate([
+            jax.random.uniform(key_u, (obs.shape[0], spec.space.action_dim), minval=-1.0, maxval=1.0),
+            jax.nn.one_hot(jax.random.randint(key_k, (obs.shape[0],), 0, DISCRETE_SIZE), DISCRETE_SIZE)], axis=-1)
+    elif random_actions:
+        u = jax.random.uniform(key, (obs.shape[0], spec.action_size), minval=-1.0, maxval=1.0)
     elif deterministic:
         u = networks.deterministic_action(policy_params, obs)
     else:
         u, _ = networks.sample_action(policy_params, obs, key)
+    # u_env: the continuous part (joints, gripper) that the action space maps.
+    u_env = u[:, : spec.space.action_dim] if spec.discrete else u
     acting = rs.mode == ACT
-    planner = acting & needs_planner(u, spec.space) if spec.use_planner else jnp.zeros_like(acting)
-    direct = acting & ~planner
-    q = robot_q(env, rs.env)
-    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
-    if spec.direct_scale_by_omega:
-        delta = direct_joint_delta(u, spec.space)
+    if spec.ik is not None:
+        q = robot_q(env, rs.env)
+        planner, direct_target, goal, gripper = _ik_routing(env, spec, rs.env.mjx_data, u, acting, q)
     else:
-        delta = env.dq_step * jnp.clip(u[:, : env.dof], -1.0, 1.0)
-    direct_target = jnp.clip(q + delta, lo, hi)
-    goal = jnp.clip(q + rescale_action(u, spec.space)[:, : env.dof], lo, hi)
+        if not spec.use_planner:
+            planner = jnp.zeros_like(acting)
+        elif spec.discrete:
+            planner = acting & (u[:, -1] > 0.5)
+        elif not spec.direct:
+            planner = acting
+        else:
+            planner = acting & needs_planner(u, spec.space)
+        q = robot_q(env, rs.env)
+        lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
+        if spec.direct_scale_by_omega:
+            delta = direct_joint_delta(u_env, spec.space)
+        else:
+            delta = env.dq_step * jnp.clip(u_env[:, : env.dof], -1.0, 1.0)
+        direct_target = jnp.clip(q + delta, lo, hi)
+        goal = jnp.clip(q + rescale_action(u_env, spec.space)[:, : env.dof], lo, hi)
+        gripper = gripper_command(u_env, spec.space)
+    direct = acting & ~planner
 
     path = rs.path.at[:, 0].set(jnp.where(acting[:, None], q, rs.path[:, 0]))
     path = path.at[:, 1].set(jnp.where(direct[:, None], direct_target, path[:, 1]))
+    path_len = jnp.where(acting, 1, rs.path_len)
+    if spec.split_large:
+        path, path_len = _split_large(path, path_len, acting, q, goal, env.dq_step)
     sel = acting[:, None]
     rs = rs.replace(
         mode=jnp.where(direct, FOLLOW, jnp.where(planner, WAIT, rs.mode)),
         path=path,
-        path_len=jnp.where(acting, 1, rs.path_len),
+        path_len=path_len,
         path_pos=jnp.where(acting, 0, rs.path_pos),
         from_planner=jnp.where(acting, planner, rs.from_planner),
-        gripper=jnp.where(sel, gripper_command(u, spec.space), rs.gripper),
+        gripper=jnp.where(sel, gripper, rs.gripper),
         option_obs=jnp.where(sel, obs, rs.option_obs),
         option_action=jnp.where(sel, u, rs.option_action),
         option_return=jnp.where(acting, 0.0, rs.option_return),
@@ -195,6 +253,40 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
     # Grasp-aware planning: tasks with a graspable object report a "grasped" term (Sawyer Lift).
     attach = rs.env.reward_terms.get("grasped", jnp.zeros(acting.shape, jnp.float32)) > 0.5
     return rs, PlanRequests(mask=planner, qpos=rs.env.mjx_data.qpos, goal=goal, attach=attach)
+
+
+def _ik_routing(env: Env, spec: RolloutSpec, data, u: jax.Array, acting: jax.Array, q: jax.Array
+                ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """SAC IK / MoPA-SAC IK: end-effector actions `u` (N, A) -> (planner (N,), direct target (N, dof),
+    planner goal (N, dof), gripper (N, gripper_dim)) through the device IK from the current joints `q`."""
+    q_ik = jax.vmap(lambda d, a: ik_joint_target(env, spec.ik, d, a).q)(data, u)
+    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
+    dq = q_ik - q
+    if not spec.use_planner:
+        planner = jnp.zeros_like(acting)
+    elif not spec.direct:
+        planner = acting
+    else:
+        planner = acting & (jnp.max(jnp.abs(dq), axis=-1) > env.dq_step)
+    direct_target = jnp.clip(q + jnp.clip(dq, -env.dq_step, env.dq_step), lo, hi)
+    return planner, direct_target, jnp.clip(q_ik, lo, hi), u[:, spec.ik.pos_dims + spec.ik.rot_dims:]
+
+
+def _split_large(path: jax.Array, path_len: jax.Array, acting: jax.Array, q: jax.Array, goal: jax.Array,
+                 dq_step: float) -> tuple[jax.Array, jax.Array]:
+    """SAC Large: for acting envs, waypoints q + (k / n)(goal - q), k = 1..n, n = ceil(max_j |goal_j - q_j| / dq_step).
+
+    `path` (N, L + 1, dof), `path_len` (N,), `q` / `goal` (N, dof); n is at least 1 and at most L (checked
+    by the trainer's config). Returns the new (path, path_len).
+    """
+    length = path.shape[1] - 1
+    delta = goal - q
+    n = jnp.maximum(jnp.ceil(jnp.max(jnp.abs(delta), axis=-1) / dq_step - 1e-6), 1.0)
+    n = jnp.minimum(n, length)
+    frac = jnp.minimum(jnp.arange(1, length + 1, dtype=jnp.float32)[None, :] / n[:, None], 1.0)
+    waypoints = q[:, None, :] + frac[..., None] * delta[:, None, :]
+    path = path.at[:, 1:].set(jnp.where(acting[:, None, None], waypoints, path[:, 1:]))
+    return path, jnp.where(acting, n.astype(jnp.int32), path_len)
 
 
 def receive_plans(rs: RolloutState, env_ids: jax.Array, paths: jax.Array, lengths: jax.Array) -> RolloutState:
@@ -235,17 +327,22 @@ def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tu
     pos = pos + stepping.astype(jnp.int32)
     finished = stepping & ((pos >= rs.path_len) | stepped.done)
 
+    steps = jnp.ones_like(pos) if spec.store_h1 else jnp.maximum(pos, 1)
     option = Transition(obs=rs.option_obs, action=rs.option_action, reward=option_return,
                         next_obs=stepped.final_obs, done=terminal.astype(jnp.float32),
-                        steps=jnp.maximum(pos, 1).astype(jnp.float32))
+                        steps=steps.astype(jnp.float32))
     key, reuse_key = jax.random.split(key)
     if spec.reuse_m > 0 and spec.use_planner:
         reused, reused_mask = jax.vmap(
-            lambda o, r, d, w, k, kk: reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma)
+            lambda o, r, d, w, k, kk: reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma,
+                                                     require_planner=spec.direct or spec.discrete)
         )(seg_obs, seg_reward, seg_done, rs.path, pos, jax.random.split(reuse_key, n))
         reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
         reused = jax.tree.map(lambda x: x.reshape((n * spec.reuse_m,) + x.shape[2:]), reused)
         reused_mask = reused_mask.reshape(-1)
+        if spec.discrete:  # a reused segment is a planner action: k = 1
+            choice = jnp.broadcast_to(jax.nn.one_hot(1, DISCRETE_SIZE), (reused.action.shape[0], DISCRETE_SIZE))
+            reused = reused.replace(action=jnp.concatenate([reused.action, choice], axis=-1))
     else:
         reused = jax.tree.map(lambda x: x[:0], option)
         reused_mask = jnp.zeros((0,), bool)

@@ -10,6 +10,10 @@ linear heads for mean and log-std, log-std clamped to [-10, 2]; hidden kernels
 ``U(+-1/sqrt(fan))`` with the original's fan = the layer's *output* width (it read the first dim
 of a PyTorch ``(out, in)`` weight), hidden biases 0.1, output layers ``U(+-1e-3)``. The original
 actor has 3 hidden layers and the critics 2; both are configurable here (default (256, 256)).
+
+`HybridSACNetworks` (MoPA-SAC Discrete, TASKS.md Sec. 5.5) adds a categorical head: the action is
+``u ⊕ one_hot(k)``, ``k`` drawn with a straight-through Gumbel-softmax (Jang et al. 2017; temperature
+1.0 as in the paper's appendix), and ``log pi = log pi(u) + log p(k)``; the critics see the one-hot.
 """
 
 from __future__ import annotations
@@ -78,6 +82,22 @@ class PolicyModule(nn.Module):
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
+class HybridPolicyModule(nn.Module):
+    """``obs (..., obs) -> (mean, log_std, logits)``: a Gaussian head ``(..., act)`` and ``(..., discrete)`` logits."""
+
+    action_size: int
+    discrete_size: int
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        h = MLPTorso(self.hidden)(obs)
+        mean = _output_dense(self.action_size, "mean")(h)
+        log_std = _output_dense(self.action_size, "log_std")(h)
+        logits = _output_dense(self.discrete_size, "logits")(h)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX), logits
+
+
 class TwinQModule(nn.Module):
     """Two independent Q heads on ``obs ⊕ action``: ``(..., obs), (..., act) -> (..., 2)``."""
 
@@ -111,6 +131,16 @@ def tanh_gaussian_sample(
     """Reparameterised ``u = tanh(mean + std * eps)``, ``(..., act)``, and log-prob ``(...)``."""
     pre_tanh = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype)
     return jnp.tanh(pre_tanh), tanh_gaussian_log_prob(mean, log_std, pre_tanh)
+
+
+def gumbel_softmax_sample(logits: jax.Array, key: jax.Array, temperature: float = 1.0
+                          ) -> tuple[jax.Array, jax.Array]:
+    """Straight-through Gumbel-softmax: a one-hot sample ``(..., n)`` (gradients of the soft sample) and
+    ``log p(k)`` of the drawn class, ``(...)``."""
+    soft = jax.nn.softmax((logits + jax.random.gumbel(key, logits.shape, logits.dtype)) / temperature, axis=-1)
+    hard = jax.nn.one_hot(jnp.argmax(soft, axis=-1), logits.shape[-1], dtype=logits.dtype)
+    sample = hard + (soft - jax.lax.stop_gradient(soft))  # exactly one-hot forward, soft gradients backward
+    return sample, jnp.sum(hard * jax.nn.log_softmax(logits, axis=-1), axis=-1)
 
 
 @dataclass(frozen=True)
@@ -151,14 +181,49 @@ class SACNetworks:
         return jnp.tanh(mean)
 
 
+@dataclass(frozen=True)
+class HybridSACNetworks(SACNetworks):
+    """SAC networks over ``u ⊕ one_hot(k)``: ``action_size`` counts both parts (the critic's input)."""
+
+    discrete_size: int = 2
+    temperature: float = 1.0
+
+    def sample_action(self, params: Params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(u ⊕ one_hot(k), log pi(u|obs) + log p(k|obs))``, shapes ``(..., action_size)`` and ``(...)``."""
+        mean, log_std, logits = self.policy_apply(params, obs)
+        key_u, key_k = jax.random.split(key)
+        u, log_prob_u = tanh_gaussian_sample(mean, log_std, key_u)
+        k, log_prob_k = gumbel_softmax_sample(logits, key_k, self.temperature)
+        return jnp.concatenate([u, k], axis=-1), log_prob_u + log_prob_k
+
+    def deterministic_action(self, params: Params, obs: jax.Array) -> jax.Array:
+        """``tanh(mean) ⊕ one_hot(argmax logits)``, ``(..., action_size)``."""
+        mean, _, logits = self.policy_apply(params, obs)
+        k = jax.nn.one_hot(jnp.argmax(logits, axis=-1), self.discrete_size, dtype=mean.dtype)
+        return jnp.concatenate([jnp.tanh(mean), k], axis=-1)
+
+
 def make_sac_networks(
     obs_size: int,
     action_size: int,
     hidden: Sequence[int] = (256, 256),
     policy_hidden: Sequence[int] | None = None,
+    discrete_size: int = 0,
 ) -> SACNetworks:
-    """Build the SAC networks; ``policy_hidden`` defaults to ``hidden`` (original: 3 x 256)."""
+    """Build the SAC networks; ``policy_hidden`` defaults to ``hidden`` (original: 3 x 256).
+
+    ``discrete_size > 0`` gives `HybridSACNetworks` whose last ``discrete_size`` of ``action_size``
+    entries are the one-hot discrete choice.
+    """
     policy_hidden = hidden if policy_hidden is None else policy_hidden
+    if discrete_size:
+        if not 0 < discrete_size < action_size:
+            raise ValueError(f"discrete_size must be in (0, action_size = {action_size}), got {discrete_size}")
+        return HybridSACNetworks(
+            policy=HybridPolicyModule(action_size=action_size - discrete_size, discrete_size=discrete_size,
+                                      hidden=tuple(policy_hidden)),
+            q=TwinQModule(hidden=tuple(hidden)), obs_size=obs_size, action_size=action_size,
+            discrete_size=discrete_size)
     return SACNetworks(
         policy=PolicyModule(action_size=action_size, hidden=tuple(policy_hidden)),
         q=TwinQModule(hidden=tuple(hidden)),

@@ -1,0 +1,124 @@
+"""Device IK: from random reachable end-effector targets it converges (checked with CPU MuJoCo forward
+kinematics) and stays within the joint limits."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mopa_jax import envs
+from mopa_jax.ik import IKConfig, ik_joint_target, ik_site, make_ik_space, solve_ik
+
+NUM = 16
+
+
+def _cpu_site(env, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CPU MuJoCo forward kinematics: the IK site's position (3,) and rotation matrix (3, 3)."""
+    d = mujoco.MjData(env.mj_model)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(env.mj_model, d)
+    site = ik_site(env)
+    return d.site_xpos[site].copy(), d.site_xmat[site].reshape(3, 3).copy()
+
+
+def _random_joints(env, key, num, spread=None):
+    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
+    lo, hi = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    if spread is not None:  # stay in the middle of the range (well inside the workspace)
+        mid = 0.5 * (lo + hi)
+        lo, hi = mid - spread * (mid - lo), mid + spread * (hi - mid)
+    return np.asarray(jax.random.uniform(key, (num, env.dof), minval=lo, maxval=hi))
+
+
+def _states(env, key, num):
+    return jax.vmap(env.reset)(jax.random.split(key, num))
+
+
+def _check(env, states, q_goal, result, pos_dims, tol, with_rotation=False):
+    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
+    q = np.asarray(result.q)
+    assert np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6), "IK left the joint limits"
+    qpos = np.asarray(states.mjx_data.qpos)
+    ids = env.robot_qpos_ids
+    for i in range(len(q)):
+        goal_qpos, got_qpos = qpos[i].copy(), qpos[i].copy()
+        goal_qpos[ids], got_qpos[ids] = q_goal[i], q[i]
+        want, want_rot = _cpu_site(env, goal_qpos)
+        got, got_rot = _cpu_site(env, got_qpos)
+        assert np.linalg.norm(got[:pos_dims] - want[:pos_dims]) < tol, (i, got, want, float(result.error[i]))
+        if with_rotation:
+            angle = np.arccos(np.clip((np.trace(got_rot.T @ want_rot) - 1) / 2, -1, 1))
+            assert angle < tol, (i, angle)
+
+
+def test_push2d_ik_reaches_random_fingertip_targets_within_limits():
+    env = envs.make("push2d")
+    states = _states(env, jax.random.PRNGKey(0), NUM)
+    q_goal = _random_joints(env, jax.random.PRNGKey(1), NUM, spread=0.8)
+    qpos = np.asarray(states.mjx_data.qpos)
+    targets = []
+    for i in range(NUM):
+        full = qpos[i].copy()
+        full[env.robot_qpos_ids] = q_goal[i]
+        targets.append(_cpu_site(env, full)[0][:2])
+    solve = jax.jit(jax.vmap(functools.partial(solve_ik, env, target_quat=None, config=IKConfig(), pos_dims=2)))
+    result = solve(states.mjx_data, jnp.asarray(np.stack(targets), jnp.float32))
+    assert np.all(np.asarray(result.error) < 0.01), np.asarray(result.error)
+    _check(env, states, q_goal, result, pos_dims=2, tol=0.0105)
+
+
+def test_push2d_ik_action_moves_the_fingertip_by_the_scaled_offset():
+    env = envs.make("push2d")
+    states = _states(env, jax.random.PRNGKey(2), NUM)
+    space = make_ik_space(env, action_range=0.05, rot_weight=1.0)
+    assert space.action_dim == 2
+    u = jax.random.uniform(jax.random.PRNGKey(3), (NUM, 2), minval=-1, maxval=1)
+    result = jax.jit(jax.vmap(functools.partial(ik_joint_target, env, space)))(states.mjx_data, u)
+    qpos = np.asarray(states.mjx_data.qpos)
+    for i in range(NUM):
+        start = _cpu_site(env, qpos[i])[0][:2]
+        full = qpos[i].copy()
+        full[env.robot_qpos_ids] = np.asarray(result.q[i])
+        moved = _cpu_site(env, full)[0][:2]
+        want = np.clip(start + 0.05 * np.asarray(u[i]), -0.41, 0.41)
+        assert np.linalg.norm(moved - want) < 0.0105
+
+
+def test_unreachable_targets_stay_within_joint_limits():
+    env = envs.make("push2d")
+    states = _states(env, jax.random.PRNGKey(4), 4)
+    far = jnp.array([[2.0, 0.0], [0.0, -2.0], [-3.0, 3.0], [0.0, 0.0]])
+    result = jax.jit(jax.vmap(functools.partial(solve_ik, env, target_quat=None, config=IKConfig(), pos_dims=2)))(
+        states.mjx_data, far)
+    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
+    q = np.asarray(result.q)
+    assert np.all(np.isfinite(q)) and np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
+    assert np.all(np.asarray(result.error[:3]) > 0.5)  # out of reach: no false convergence
+
+
+@pytest.mark.slow
+def test_sawyer_ik_reaches_random_poses_within_limits():
+    env = envs.make("sawyer_push")
+    states = _states(env, jax.random.PRNGKey(5), 8)
+    init_q = np.asarray(states.mjx_data.qpos[:, env.robot_qpos_ids])
+    # Reachable poses near the start (as the policy's actions are): 0.3 rad per joint at most.
+    q_goal = np.clip(init_q + np.asarray(jax.random.uniform(jax.random.PRNGKey(6), init_q.shape, minval=-0.3,
+                                                            maxval=0.3)),
+                     env.joint_limits[:, 0], env.joint_limits[:, 1])
+    qpos = np.asarray(states.mjx_data.qpos)
+    pos, quat = [], []
+    for i in range(len(q_goal)):
+        full = qpos[i].copy()
+        full[env.robot_qpos_ids] = q_goal[i]
+        p, mat = _cpu_site(env, full)
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, mat.reshape(-1))
+        pos.append(p)
+        quat.append(q)
+    solve = jax.jit(jax.vmap(lambda d, p, q: solve_ik(env, d, p, q, IKConfig(rot_weight=1.0), pos_dims=3)))
+    result = solve(states.mjx_data, jnp.asarray(np.stack(pos), jnp.float32), jnp.asarray(np.stack(quat), jnp.float32))
+    assert np.all(np.asarray(result.error) < 0.01), np.asarray(result.error)
+    _check(env, states, q_goal, result, pos_dims=3, tol=0.0105, with_rotation=True)
