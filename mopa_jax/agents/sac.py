@@ -37,7 +37,9 @@ class SACConfig:
     """SAC hyperparameters (defaults: the original's values, TASKS.md Sec. 6).
 
     ``target_entropy=None`` means ``-action_size``; ``policy_hidden=None`` means ``hidden``
-    (the original actor uses (256, 256, 256), its critics (256, 256)).
+    (the original actor uses (256, 256, 256), its critics (256, 256)). ``discrete_actions > 0``
+    (MoPA-SAC Discrete; set by the trainer, not a flag) appends a one-hot choice of that many classes to
+    the action, so the default entropy target becomes ``-(d + discrete_actions)`` as in the original.
     """
 
     gamma: float = 0.99
@@ -51,6 +53,7 @@ class SACConfig:
     init_alpha: float = 1.0
     target_entropy: float | None = None
     reward_scale: float = 1.0
+    discrete_actions: int = 0
 
     def __post_init__(self):
         # Keep the config hashable (it is a static jit argument) even if lists were passed.
@@ -66,6 +69,8 @@ class SACConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.discrete_actions < 0:
+            raise ValueError(f"discrete_actions must be >= 0, got {self.discrete_actions}")
         for name in ("hidden", "policy_hidden"):
             widths = getattr(self, name)
             if widths is not None and (not widths or any(w < 1 for w in widths)):
@@ -106,7 +111,7 @@ class SACMetrics:
 
 def make_networks(config: SACConfig, obs_size: int, action_size: int) -> SACNetworks:
     """The networks described by ``config``."""
-    return make_sac_networks(obs_size, action_size, config.hidden, config.policy_hidden)
+    return make_sac_networks(obs_size, action_size, config.hidden, config.policy_hidden, config.discrete_actions)
 
 
 def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
@@ -281,10 +286,13 @@ def sac_update_many(
     key: jax.Array,
     config: SACConfig,
     num_updates: int,
+    batch_sharding: jax.sharding.Sharding | None = None,
 ) -> tuple[SACState, SACMetrics]:
     """``num_updates`` updates, each on a fresh uniform replay batch, in one ``lax.scan``.
 
-    ``config`` and ``num_updates`` are static under jit. Returns the final state and metrics
+    ``config`` and ``num_updates`` are static under jit. ``batch_sharding`` (e.g. the batch axis split
+    across a device mesh, `mopa_jax.parallel`) places each sampled batch, so the losses are computed
+    data-parallel and jit sums the gradients across devices. Returns the final state and metrics
     averaged over the updates (``finite`` is the AND over all updates).
     """
     if num_updates < 1:
@@ -293,6 +301,8 @@ def sac_update_many(
     def one_update(carry: SACState, step_key: jax.Array) -> tuple[SACState, SACMetrics]:
         key_sample, key_update = jax.random.split(step_key)
         batch = replay_lib.sample(replay_state, key_sample, config.batch_size)
+        if batch_sharding is not None:
+            batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
         return sac_update(carry, batch, key_update, config)
 
     state, metrics = jax.lax.scan(one_update, state, jax.random.split(key, num_updates))
