@@ -6,11 +6,15 @@ transitions into the replay -> SAC updates (`lax.scan` chunks) while the pool pl
 with the device once per iteration, to read the requests and the number of stored transitions.
 One gradient update per stored transition after `start_steps` random warm-up transitions, as the
 original (TASKS.md section 6).
+
+Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3),
+the action space and the collector's static switches (`RolloutSpec`); baselines have no planner pool.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import json
 import math
@@ -26,12 +30,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import mopa_jax
 from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import envs
+from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import sac as sac_lib
-from mopa_jax.rollout import RolloutSpec, advance, decide, init_rollout, receive_plans
+from mopa_jax.agents import td3 as td3_lib
+from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
+from mopa_jax.rollout import DISCRETE_SIZE, RolloutSpec, advance, decide, init_rollout, receive_plans
 from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
 
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
@@ -82,26 +90,66 @@ class Trainer:
     def __init__(self, config: TrainConfig):
         self.config = config
         preset = config.preset
-        self.env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__})
+        algo = config.algorithm
+        task_options = {} if config.obstacles else {"obstacles": False}
+        self.env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__},
+                             **task_options)
         env = self.env
-        use_planner = config.algo == "mopa_sac"
+        use_planner = algo.planner
+        # SAC Large and the discrete variant's planner actions use the linear map u * dq_mp: that is f with
+        # omega = dq_step / dq_mp.
+        linear = algo.actions == "large" or algo.discrete
         space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
-                            dq_mp=preset.dq_mp, omega=preset.omega)
+                            dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
         self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.max_path_len,
-                                reuse_m=preset.reuse_m if use_planner else 0, use_planner=use_planner,
-                                direct_scale_by_omega=use_planner, timeout_terminal=config.timeout_terminal)
-        self.networks = sac_lib.make_networks(config.sac, env.obs_size, env.action_size)
+                                reuse_m=preset.reuse_m if use_planner and algo.actions != "ik" else 0,
+                                use_planner=use_planner,
+                                direct_scale_by_omega=use_planner and not algo.discrete,
+                                timeout_terminal=config.timeout_terminal, direct=config.direct,
+                                split_large=algo.actions == "large", store_h1=config.sac_large_h1,
+                                discrete=algo.discrete, ik=self._ik_space(config, env))
+        action_size = self.spec.action_size
+        if algo.agent == "td3":
+            agent_config = td3_lib.TD3Config.from_sac(
+                config.sac, target_noise=config.td3_target_noise, noise_clip=config.td3_noise_clip,
+                action_noise=config.td3_action_noise, policy_delay=config.td3_policy_delay)
+            self.networks = td3_lib.make_networks(agent_config, env.obs_size, action_size)
+            init_agent, update_many = td3_lib.init_td3_state, td3_lib.td3_update_many
+        else:
+            agent_config = (dataclasses.replace(config.sac, discrete_actions=DISCRETE_SIZE) if algo.discrete
+                            else config.sac)
+            self.networks = sac_lib.make_networks(agent_config, env.obs_size, action_size)
+            init_agent, update_many = sac_lib.init_sac_state, sac_lib.sac_update_many
+        self.agent_config = agent_config
+        self._init_agent = functools.partial(init_agent, config=agent_config, obs_size=env.obs_size,
+                                             action_size=action_size)
+        # MoPA scripts evaluate the stochastic policy, the baselines (and TD3) the deterministic one.
+        self._eval_deterministic = not use_planner or algo.agent == "td3"
         self.buffer = replay_lib.ReplayBuffer(capacity=config.replay_capacity, obs_size=env.obs_size,
-                                              action_size=env.action_size)
+                                              action_size=action_size)
+        # Data parallelism (`parallel`): a 1-D mesh of `devices` devices (a no-op for one); the env batch and
+        # the replay rows are split across it, the agent is replicated, jit partitions the steps.
+        parallel.check_single_host()
+        self.mesh = parallel.make_mesh(parallel.resolve_devices(config.devices, config.num_envs,
+                                                                config.sac.batch_size, config.replay_capacity))
+        init_rollout_fn = functools.partial(init_rollout, env, self.spec, num_envs=config.num_envs)
+        init_replay_fn = functools.partial(replay_lib.init, self.buffer)
+        rs_sharding = parallel.rollout_shardings(self.mesh, jax.eval_shape(init_rollout_fn, jax.random.PRNGKey(0)))
+        replay_sharding = parallel.replay_shardings(self.mesh, jax.eval_shape(init_replay_fn))
+        self._replicated = parallel.replicated(self.mesh)
+        self._replay_sharding = replay_sharding
+        env_split = parallel.split_leading(self.mesh)
         self._decide = jax.jit(functools.partial(decide, env, self.spec, self.networks),
-                               static_argnames=("random_actions", "deterministic"))
-        self._receive = jax.jit(receive_plans)
+                               static_argnames=("random_actions", "deterministic"), out_shardings=(rs_sharding, env_split))
+        self._receive = jax.jit(receive_plans, out_shardings=rs_sharding)
         # The replay is donated so the insert updates it in place; evaluation reuses the same compiled
         # step with `store=False` (one compile of the env step per run, not two).
-        self._advance = jax.jit(self._advance_and_store, donate_argnums=(1,))
-        self._init_rollout = jax.jit(functools.partial(init_rollout, env, self.spec, num_envs=config.num_envs))
-        self._update = jax.jit(functools.partial(sac_lib.sac_update_many, config=config.sac,
-                                                 num_updates=config.update_chunk))
+        self._advance = jax.jit(self._advance_and_store, donate_argnums=(1,),
+                                out_shardings=(rs_sharding, replay_sharding, None))
+        self._init_rollout = jax.jit(init_rollout_fn, out_shardings=rs_sharding)
+        self._init_replay = jax.jit(init_replay_fn, out_shardings=replay_sharding)
+        self._update = jax.jit(functools.partial(update_many, config=agent_config, num_updates=config.update_chunk,
+                                                 batch_sharding=env_split), out_shardings=(self._replicated, None))
         self.pool = None
         self.timing: Counter = Counter()  # host seconds per loop phase since the last eval (see _lap)
         self._window_decisions = 0
@@ -112,7 +160,17 @@ class Trainer:
 
             workers = config.planner_workers or os.cpu_count() or 1
             self.pool = PlannerPool(env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
-                                    time_limit=preset.planner_time_limit, seed=config.seed)
+                                    time_limit=preset.planner_time_limit, seed=config.seed,
+                                    invalid_target=config.invalid_target)
+
+    @staticmethod
+    def _ik_space(config: TrainConfig, env):
+        """sac_ik / mopa_sac_ik's end-effector action space (rotation weight 2 / 1, TASKS.md section 6); else None."""
+        algo = config.algorithm
+        if algo.actions != "ik":
+            return None
+        action_range = config.ik_action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
+        return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
 
     # ---- device steps -----------------------------------------------------------------------------
     def _advance_and_store(self, rs, replay, key, store=True):
@@ -180,10 +238,11 @@ class Trainer:
         return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
 
     # ---- evaluation -------------------------------------------------------------------------------
-    def evaluate(self, sac_state, replay, key):
+    def evaluate(self, sac_state, replay, key, on_step=None):
         """`eval_episodes` episodes on fresh envs (the first episode of each env, in rounds of `num_envs`).
 
-        MoPA scripts evaluate the stochastic policy, the SAC baselines the deterministic one (TASKS.md 6).
+        MoPA scripts evaluate the stochastic policy, the SAC baselines (and TD3) the deterministic one (TASKS.md 6).
+        `on_step(rs_before, out, rs_after)`, if given, sees every `advance` (e.g. `video.EpisodeRecorder`).
         Returns (metrics dict, replay) — the replay passes through the donated step unchanged.
         """
         n = self.config.num_envs
@@ -197,11 +256,14 @@ class Trainer:
             waiting: set = set()
             while not done.all():
                 key, k1, k2 = jax.random.split(key, 3)
-                rs, requests = self._decide(rs, sac_state.policy_params, k1, deterministic=self.pool is None)
+                rs, requests = self._decide(rs, sac_state.policy_params, k1, deterministic=self._eval_deterministic)
                 if self.pool is not None:
                     self._submit(jax.device_get(requests), waiting, EVAL_ID_OFFSET)
                     rs = self._deliver(rs, waiting, None, block=len(waiting) == n, id_offset=EVAL_ID_OFFSET)
+                rs_before = rs
                 rs, replay, out = self._advance(rs, replay, k2, False)
+                if on_step is not None:
+                    on_step(rs_before, out, rs)
                 ep = jax.device_get(out.episodes)
                 new = np.asarray(ep.mask) & ~done
                 for k in first:
@@ -223,12 +285,14 @@ class Trainer:
         ckpt_dir = log_dir / "checkpoint"
         key = jax.random.PRNGKey(cfg.seed)
         key, sac_key, roll_key = jax.random.split(key, 3)
-        sac_state = sac_lib.init_sac_state(sac_key, cfg.sac, self.env.obs_size, self.env.action_size)
-        replay = replay_lib.init(self.buffer)
+        sac_state = jax.device_put(self._init_agent(sac_key), self._replicated)
+        replay = self._init_replay()
         counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
         if cfg.resume:
             restored = ckpt_lib.load(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key})
             sac_state, replay, key = restored["tree"]["sac"], restored["tree"]["replay"], restored["tree"]["key"]
+            sac_state = jax.device_put(sac_state, self._replicated)
+            replay = jax.device_put(replay, self._replay_sharding)
             counters = Counters.from_dict(restored["meta"]["counters"])
         rs = self._init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         metrics_path = log_dir / "metrics.csv"
@@ -329,7 +393,10 @@ class Trainer:
     def _eval_row(self, key, sac_state, replay, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
         now = time.time()
         sps = (counters.env_steps - s_rate) / max(now - t_rate, 1e-9)
-        ev, replay = self.evaluate(sac_state, replay, key)
+        recorder = self._video_recorder(counters)
+        ev, replay = self.evaluate(sac_state, replay, key, on_step=recorder)
+        if recorder is not None:
+            self._write_video(recorder, counters.env_steps)
         status = counters.plan_status
         plans = sum(status.values())
         row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
@@ -348,8 +415,31 @@ class Trainer:
         self._window_decisions = counters.transitions - counters.reused_transitions
         self.timing.clear()
         for name in ("critic_loss", "actor_loss", "alpha", "entropy"):
-            row[name] = float(getattr(last_metrics, name)) if last_metrics is not None else float("nan")
+            # TD3 has no alpha / entropy: those stay nan.
+            row[name] = float(getattr(last_metrics, name, float("nan"))) if last_metrics is not None else float("nan")
         return row, replay
+
+    _video_off = False  # set when no headless GL backend exists: later eval videos are skipped
+
+    def _video_recorder(self, counters):
+        """An `EpisodeRecorder` if this eval is a `video_every`-th one (and rendering works), else None."""
+        every = self.config.video_every
+        if not every or self._video_off or (counters.next_eval // self.config.eval_interval) % every:
+            return None
+        from mopa_jax.video import EpisodeRecorder
+
+        return EpisodeRecorder()
+
+    def _write_video(self, recorder, env_steps: int) -> None:
+        """Write the recorded eval episode to `<log_dir>/videos/eval_<env_steps>.mp4`."""
+        from mopa_jax.envs.render import RenderUnavailable
+        from mopa_jax.video import write_video
+
+        try:
+            write_video(self.env, recorder, Path(self.config.log_dir) / "videos" / f"eval_{env_steps:09d}.mp4")
+        except RenderUnavailable as err:
+            self._video_off = True
+            print(f"--video-every: eval videos skipped, {err}", file=sys.stderr)
 
     def _save(self, ckpt_dir, sac_state, replay, key, counters):
         counters.wall_s = time.time() - self._start_wall
@@ -423,14 +513,17 @@ def prepare_log_dir(config: TrainConfig) -> TrainConfig:
 
 
 def main(argv: list[str] | None = None) -> int:
+    mopa_jax.enable_compilation_cache()
     try:
         config = resolve_config(sys.argv[1:] if argv is None else argv)
+        num_devices = parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
+                                               config.replay_capacity)
         config = prepare_log_dir(config)
     except (ValueError, TrainingError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"training {config.algo} on {config.env} for {config.steps} env steps with {config.num_envs} envs "
-          f"on {jax.devices()[0].platform}; logs in {config.log_dir}", file=sys.stderr)
+          f"on {num_devices} {jax.devices()[0].platform} device(s); logs in {config.log_dir}", file=sys.stderr)
     trainer = Trainer(config)
     try:
         trainer.run()

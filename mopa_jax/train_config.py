@@ -3,6 +3,9 @@
 Flags map one-to-one onto fields (`--num-envs` -> `num_envs`). Task-preset fields (`--omega`,
 `--dq-mp`, `--reuse-m`, `--reward-scale`, ...) default to the paper's per-task values (see
 `mopa_jax.config`) and are applied with `TaskPreset.replace`.
+
+`ALGORITHMS` lists the paper's systems (Sec. 4.2, TASKS.md sections 5-7); each is an `Algorithm`
+(planner or not, SAC or TD3, action space), so the trainer has one code path with static switches.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +21,40 @@ from typing import Any
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.config import TASK_PRESETS, TaskPreset
 
-ALGOS = ("mopa_sac", "sac")
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """What one `--algo` is made of.
+
+    Attributes:
+      planner: MoPA (large actions go to the motion planner) or a plain RL baseline.
+      agent: "sac" or "td3".
+      actions: "joint" (joint displacements; MoPA rescaling f(u) or the baseline's dq_step * u),
+        "large" (SAC Large: u * dq_mp split into direct sub-steps of at most dq_step) or "ik"
+        (end-effector displacements turned into joint targets by the device IK, `mopa_jax.ik`).
+      discrete: an extra two-way output chooses planner vs direct (MoPA-SAC Discrete).
+    """
+
+    planner: bool
+    agent: str = "sac"
+    actions: str = "joint"
+    discrete: bool = False
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    "mopa_sac": Algorithm(planner=True),
+    "sac": Algorithm(planner=False),
+    "sac_large": Algorithm(planner=False, actions="large"),
+    "mopa_td3": Algorithm(planner=True, agent="td3"),
+    "mopa_sac_discrete": Algorithm(planner=True, discrete=True),
+    "sac_ik": Algorithm(planner=False, actions="ik"),
+    "mopa_sac_ik": Algorithm(planner=True, actions="ik"),
+}
+ALGOS = tuple(ALGORITHMS)
+INVALID_TARGETS = ("backoff", "naive")
+# Tasks whose builder takes `obstacles=False` (the paper's uncluttered variants, appendix C).
+UNCLUTTERED_TASKS = ("sawyer_lift", "sawyer_assembly")
 
 
 @dataclass(frozen=True)
@@ -26,13 +63,30 @@ class TrainConfig:
 
     Attributes:
       env: task name.
-      algo: "mopa_sac" (the paper's method) or "sac" (direct actions only, in [-dq_step, dq_step]).
+      algo: a key of `ALGORITHMS`: "mopa_sac" (the paper's method), "sac" (direct actions only, in
+        [-dq_step, dq_step]), "sac_large", "mopa_td3", "mopa_sac_discrete", "sac_ik", "mopa_sac_ik"
+        (README has the table).
       total_steps: env steps to train for; 0 means the task preset's budget (1M push2d, 1.5M Sawyer).
-      num_envs: envs stepped in parallel on the device.
+      num_envs: envs stepped in parallel on the device(s).
+      devices: devices of this host to train on, data-parallel (0 = all visible; `mopa_jax.parallel`); must
+        divide num_envs, batch_size and replay_capacity.
       seed: PRNG seed (JAX and planners).
       log_dir: where metrics.csv, TensorBoard events, config.json and checkpoints go.
       planner_workers: planner processes (0 = one per CPU core).
-      planner_algorithm: "rrt_connect" or "rrt_star".
+      planner_algorithm: "rrt_connect" or "rrt_star" (the paper's planner ablation).
+      direct: MoPA executes small actions directly; `--no-direct` sends every action to the planner (goal
+        q + f(u), f as configured; the paper's "w/o direct action execution" ablation).
+      invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (an invalid goal fails and
+        the robot stays in place, the paper's ablation).
+      obstacles: `--no-obstacles` builds the uncluttered task (Lift without the bin walls, Assembly without
+        the other legs; sawyer_lift and sawyer_assembly only).
+      sac_large_h1: sac_large stores H = 1 for a split action, as the original did (TASKS.md section 6
+        quirk); by default it stores the true number of sub-steps H (discount gamma^H).
+      td3_target_noise / td3_noise_clip / td3_action_noise / td3_policy_delay: mopa_td3's target policy
+        smoothing noise, its clip, the exploration noise (std, in policy-output units) and the number of
+        critic updates per actor (and target) update.
+      ik_action_range: sac_ik / mopa_sac_ik end-effector step per unit action (m, and rad for the Sawyer
+        rotation); 0 = the original script's value (`ik.IK_ACTION_RANGES`).
       eval_interval: env steps between evaluations.
       eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
@@ -47,6 +101,8 @@ class TrainConfig:
       resume: continue the run in `log_dir`.
       progress: show a progress bar.
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
+      video_every: write an MP4 of one eval episode every this many evals to `log_dir/videos/` (0 = off;
+        needs a headless GL backend, EGL or OSMesa; rendering costs CPU time).
       preset: the task preset after overrides (filled in by `resolve_config`).
       sac: SAC hyperparameters (reward scale comes from the preset for mopa_sac, 10 for sac).
     """
@@ -55,10 +111,20 @@ class TrainConfig:
     algo: str = "mopa_sac"
     total_steps: int = 0
     num_envs: int = 16
+    devices: int = 0
     seed: int = 0
     log_dir: str = "runs/default"
     planner_workers: int = 0
     planner_algorithm: str = "rrt_connect"
+    direct: bool = True
+    invalid_target: str = "backoff"
+    obstacles: bool = True
+    sac_large_h1: bool = False
+    td3_target_noise: float = 0.2
+    td3_noise_clip: float = 0.5
+    td3_action_noise: float = 0.1
+    td3_policy_delay: int = 2
+    ik_action_range: float = 0.0
     eval_interval: int = 10_000
     eval_episodes: int = 8
     ckpt_interval: int = 50_000
@@ -72,6 +138,7 @@ class TrainConfig:
     resume: bool = False
     progress: bool = True
     profile: bool = False
+    video_every: int = 0
     preset: TaskPreset | None = None
     sac: SACConfig = field(default_factory=SACConfig)
 
@@ -82,7 +149,38 @@ class TrainConfig:
             raise ValueError(f"unknown algo {self.algo!r}; valid: {', '.join(ALGOS)}")
         if self.planner_algorithm not in ("rrt_connect", "rrt_star"):
             raise ValueError(f"unknown planner_algorithm {self.planner_algorithm!r}; valid: rrt_connect, rrt_star")
-        for name in ("total_steps", "planner_workers", "start_steps"):
+        if self.invalid_target not in INVALID_TARGETS:
+            raise ValueError(f"unknown invalid_target {self.invalid_target!r}; valid: {', '.join(INVALID_TARGETS)}")
+        algo = ALGORITHMS[self.algo]
+        if not self.direct and (not algo.planner or algo.discrete):
+            raise ValueError(f"--no-direct needs a MoPA algo with threshold routing (mopa_sac, mopa_td3, "
+                             f"mopa_sac_ik), not {self.algo}")
+        if self.invalid_target != "backoff" and not algo.planner:
+            raise ValueError(f"--invalid-target {self.invalid_target} needs a MoPA algo, not {self.algo}")
+        if not self.obstacles and self.env not in UNCLUTTERED_TASKS:
+            raise ValueError(f"--no-obstacles: {self.env} has no uncluttered variant; valid: "
+                             f"{', '.join(UNCLUTTERED_TASKS)}")
+        if self.sac_large_h1 and algo.actions != "large":
+            raise ValueError(f"--sac-large-h1 applies to sac_large only, not {self.algo}")
+        for name in ("td3_target_noise", "td3_noise_clip", "td3_action_noise"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.ik_action_range >= 0:
+            raise ValueError(f"ik_action_range must be >= 0, got {self.ik_action_range}")
+        if self.td3_policy_delay < 1:
+            raise ValueError(f"td3_policy_delay must be >= 1, got {self.td3_policy_delay}")
+        if algo.actions == "large" and self.preset is not None:
+            sub_steps = math.ceil(self.preset.dq_mp / self.preset.dq_step - 1e-9)
+            if sub_steps > self.max_path_len:
+                raise ValueError(f"sac_large splits an action into up to {sub_steps} sub-steps (dq_mp / dq_step), "
+                                 f"more than max_path_len = {self.max_path_len}")
+        if self.devices < 0:
+            raise ValueError(f"devices must be >= 0 (0 = all visible devices), got {self.devices}")
+        for name, value in (("num_envs", self.num_envs), ("batch_size", self.sac.batch_size),
+                            ("replay_capacity", self.replay_capacity)):
+            if self.devices and value >= 1 and value % self.devices:
+                raise ValueError(f"devices = {self.devices} must divide {name} = {value}")
+        for name in ("total_steps", "planner_workers", "start_steps", "video_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "update_chunk",
@@ -95,6 +193,11 @@ class TrainConfig:
             raise ValueError(f"updates_per_transition must be >= 0, got {self.updates_per_transition}")
 
     @property
+    def algorithm(self) -> Algorithm:
+        """The `Algorithm` of `algo`."""
+        return ALGORITHMS[self.algo]
+
+    @property
     def steps(self) -> int:
         """The env-step budget (the preset's when `total_steps` is 0)."""
         return self.total_steps or (self.preset.total_steps if self.preset else TASK_PRESETS[self.env]().total_steps)
@@ -105,7 +208,8 @@ class TrainConfig:
 
 # The preset's `total_steps` is reached through TrainConfig.total_steps (0 = the preset's budget).
 _PRESET_FIELDS = [f for f in dataclasses.fields(TaskPreset) if f.name != "total_steps"]
-_SAC_FIELDS = [f for f in dataclasses.fields(SACConfig) if f.name != "reward_scale"]
+# discrete_actions is set by the trainer from the algo (mopa_sac_discrete), not a flag.
+_SAC_FIELDS = [f for f in dataclasses.fields(SACConfig) if f.name not in ("reward_scale", "discrete_actions")]
 _TRAIN_FIELDS = [f for f in dataclasses.fields(TrainConfig) if f.name not in ("preset", "sac")]
 
 
@@ -131,7 +235,7 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: A
 
 def build_parser() -> argparse.ArgumentParser:
     """The `python -m mopa_jax.train` argument parser (one flag per config field)."""
-    parser = argparse.ArgumentParser(prog="python -m mopa_jax.train", description="Train MoPA-SAC or SAC.")
+    parser = argparse.ArgumentParser(prog="python -m mopa_jax.train", description="Train MoPA-SAC, its variants or the baselines.")
     defaults = TrainConfig()
     for f in _TRAIN_FIELDS:
         _add_field(parser, f, getattr(defaults, f.name), f"(default: {getattr(defaults, f.name)})")
@@ -158,8 +262,9 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     preset = TASK_PRESETS[env]().replace(**preset_over)
     sac_over = {f.name: args.pop(f.name) for f in _SAC_FIELDS if f.name in args}
     algo = args.get("algo", "mopa_sac")
-    # Reward scale: the preset's for MoPA-SAC; the SAC baselines used 10 (TASKS.md section 7).
-    reward_scale = preset.reward_scale if algo == "mopa_sac" or "reward_scale" in preset_over else 10.0
+    # Reward scale: the preset's for the MoPA systems; the SAC baselines used 10 (TASKS.md section 7).
+    is_mopa = algo in ALGORITHMS and ALGORITHMS[algo].planner
+    reward_scale = preset.reward_scale if is_mopa or "reward_scale" in preset_over else 10.0
     sac = SACConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in sac_over.items()},
                     reward_scale=reward_scale)
     train_args = {f.name: args[f.name] for f in _TRAIN_FIELDS if f.name in args}
