@@ -30,9 +30,6 @@ from mopa_jax.agents import sac as sac_lib
 
 def cpu_controller(env):
     """A function `(d, target) -> None` running one env step of `env`'s controller on CPU MjData `d`."""
-    m = env.mj_model
-    qpos_ids, qvel_ids = np.asarray(env.robot_qpos_ids), np.asarray(env.robot_qvel_ids)
-    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
     if env.name == "push2d":
         from mopa_jax.envs import push2d
 
@@ -40,14 +37,7 @@ def cpu_controller(env):
 
         def step(d, target):
             nonlocal integral
-            q_ref = d.qpos[qpos_ids].copy()
-            for _ in range(env.n_substeps):
-                q = d.qpos[qpos_ids]
-                integral = push2d.I_DECAY * integral + push2d.KI * (q_ref - q)
-                d.ctrl[:] = np.clip(push2d.KP * (target - q) - push2d.KD * d.qvel[qvel_ids] + integral, -1, 1)
-                mujoco.mj_step(m, d)
-            d.qpos[qpos_ids] = np.clip(d.qpos[qpos_ids], lo, hi)
-            mujoco.mj_kinematics(m, d)
+            integral = push2d.cpu_step(env, d, target, integral)
         return step
     from mopa_jax.envs.sawyer import cpu_step
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -295,17 +296,25 @@ def sac_update_many(
     data-parallel and jit sums the gradients across devices. Returns the final state and metrics
     averaged over the updates (``finite`` is the AND over all updates).
     """
+    return scan_updates(partial(sac_update, config=config), state, replay_state, key, config.batch_size,
+                        num_updates, batch_sharding)
+
+
+def scan_updates(update: Callable, state: Any, replay_state: replay_lib.ReplayState, key: jax.Array,
+                 batch_size: int, num_updates: int, batch_sharding: jax.sharding.Sharding | None = None
+                 ) -> tuple[Any, Any]:
+    """`num_updates` calls of `update(state, batch, key) -> (state, metrics)` on fresh uniform replay batches
+    in one ``lax.scan`` (shared by SAC and TD3). Metrics are averaged; ``finite`` is the AND over updates."""
     if num_updates < 1:
         raise ValueError(f"num_updates must be >= 1, got {num_updates}")
 
-    def one_update(carry: SACState, step_key: jax.Array) -> tuple[SACState, SACMetrics]:
+    def one_update(carry, step_key: jax.Array):
         key_sample, key_update = jax.random.split(step_key)
-        batch = replay_lib.sample(replay_state, key_sample, config.batch_size)
+        batch = replay_lib.sample(replay_state, key_sample, batch_size)
         if batch_sharding is not None:
             batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
-        return sac_update(carry, batch, key_update, config)
+        return update(carry, batch, key_update)
 
     state, metrics = jax.lax.scan(one_update, state, jax.random.split(key, num_updates))
     finite = jnp.all(metrics.finite)
-    metrics = jax.tree.map(partial(jnp.mean, axis=0), metrics).replace(finite=finite)
-    return state, metrics
+    return state, jax.tree.map(partial(jnp.mean, axis=0), metrics).replace(finite=finite)

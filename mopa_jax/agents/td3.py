@@ -28,7 +28,7 @@ from flax import struct
 
 from mopa_jax import replay as replay_lib
 from mopa_jax.agents.networks import Params, PolicyModule, SACNetworks, TwinQModule
-from mopa_jax.agents.sac import SACConfig, smdp_discount
+from mopa_jax.agents.sac import SACConfig, scan_updates, smdp_discount
 from mopa_jax.replay import Transition
 
 
@@ -201,16 +201,5 @@ def td3_update_many(state: TD3State, replay_state: replay_lib.ReplayState, key: 
     """``num_updates`` updates on fresh uniform replay batches in one ``lax.scan`` (metrics averaged).
 
     ``batch_sharding`` places each sampled batch (data-parallel losses, as `sac.sac_update_many`)."""
-    if num_updates < 1:
-        raise ValueError(f"num_updates must be >= 1, got {num_updates}")
-
-    def one_update(carry: TD3State, step_key: jax.Array) -> tuple[TD3State, TD3Metrics]:
-        key_sample, key_update = jax.random.split(step_key)
-        batch = replay_lib.sample(replay_state, key_sample, config.batch_size)
-        if batch_sharding is not None:
-            batch = jax.lax.with_sharding_constraint(batch, batch_sharding)
-        return td3_update(carry, batch, key_update, config)
-
-    state, metrics = jax.lax.scan(one_update, state, jax.random.split(key, num_updates))
-    finite = jnp.all(metrics.finite)
-    return state, jax.tree.map(partial(jnp.mean, axis=0), metrics).replace(finite=finite)
+    return scan_updates(partial(td3_update, config=config), state, replay_state, key, config.batch_size,
+                        num_updates, batch_sharding)

@@ -160,12 +160,14 @@ def make_push2d(preset: TaskPreset | None = None) -> Push2D:
     )
 
 
-def cpu_step(env: Push2D, d: mujoco.MjData, target: np.ndarray, integral: np.ndarray) -> np.ndarray:
+def cpu_step(env: Push2D, d: mujoco.MjData, target: np.ndarray, integral: np.ndarray,
+             model: mujoco.MjModel | None = None) -> np.ndarray:
     """One env step of the CPU twin `d` towards `target` ((dof,)), same controller as `Push2D._control`.
 
-    `integral` (dof,) is the controller memory (`EnvState.ctrl_state`); returns its new value.
+    `integral` (dof,) is the controller memory (`EnvState.ctrl_state`); returns its new value. `model`
+    replaces `env.mj_model` (e.g. the same scene with another integrator).
     """
-    m, qi, vi = env.mj_model, env.robot_qpos_ids, env.robot_qvel_ids
+    m, qi, vi = model or env.mj_model, env.robot_qpos_ids, env.robot_qvel_ids
     target = np.asarray(target, np.float64)[: env.dof]
     q_ref = d.qpos[qi].copy()
     integral = np.asarray(integral, np.float64).copy()

@@ -14,20 +14,10 @@ from mopa_jax.envs import push2d
 NAME = "push2d"
 
 
-# ---- CPU twin of the 2D controller (mirrors Push2D._control) ------------------------------------------
+# ---- CPU twin of the 2D controller (`push2d.cpu_step` mirrors Push2D._control) ---------------------------
 def cpu_step(env, m: mujoco.MjModel, d: mujoco.MjData, target: np.ndarray, integral: np.ndarray) -> np.ndarray:
-    """One env step of the CPU twin; returns the new integral term."""
-    qi, vi = env.robot_qpos_ids, env.robot_qvel_ids
-    q_ref = d.qpos[qi].copy()
-    for _ in range(env.n_substeps):
-        q, qd = d.qpos[qi], d.qvel[vi]
-        integral = push2d.I_DECAY * integral + push2d.KI * (q_ref - q)
-        d.ctrl[:] = np.clip(push2d.KP * (target - q) - push2d.KD * qd + integral, -1.0, 1.0)
-        mujoco.mj_step(m, d)
-    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
-    d.qpos[qi] = np.clip(d.qpos[qi], lo, hi)
-    mujoco.mj_kinematics(m, d)
-    return integral
+    """One env step of the CPU twin on model `m`; returns the new integral term."""
+    return push2d.cpu_step(env, d, target, integral, model=m)
 
 
 def cpu_data(env, state, i: int) -> mujoco.MjData:
