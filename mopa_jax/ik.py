@@ -148,6 +148,17 @@ def _rotation_quat(rotvec: jax.Array) -> jax.Array:
     return jnp.concatenate([jnp.cos(0.5 * angle)[None], jnp.sin(0.5 * angle) * axis])
 
 
+def _kinematics_at(env: Env, data: mjx.Data, q: jax.Array) -> mjx.Data:
+    """`data` with the robot joints set to `q` (dof,) and its kinematics (and com positions) recomputed."""
+    d = mjx.kinematics(env.mjx_model, data.replace(qpos=data.qpos.at[jnp.asarray(env.robot_qpos_ids)].set(q)))
+    return mjx.com_pos(env.mjx_model, d)
+
+
+def site_pose_at(env: Env, data: mjx.Data, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """World position (3,) and orientation (4,) of the IK site with the robot at joints `q` (single env)."""
+    return site_pose(env, _kinematics_at(env, data, q), ik_site(env))
+
+
 def solve_ik(env: Env, data: mjx.Data, target_pos: jax.Array, target_quat: jax.Array | None,
              config: IKConfig, pos_dims: int = 3) -> IKResult:
     """Robot joints that put the IK site at `target_pos` (pos_dims,) (and `target_quat` (4,) wxyz), from `data`'s joints.
@@ -160,8 +171,7 @@ def solve_ik(env: Env, data: mjx.Data, target_pos: jax.Array, target_quat: jax.A
     lo, hi = jnp.asarray(env.joint_limits[:, 0]), jnp.asarray(env.joint_limits[:, 1])
 
     def error_and_jacobian(q):
-        d = mjx.kinematics(m, data.replace(qpos=data.qpos.at[qpos_ids].set(q)))
-        d = mjx.com_pos(m, d)
+        d = _kinematics_at(env, data, q)
         pos, quat = site_pose(env, d, site)
         jac_pos, jac_rot = mjx.jac(m, d, pos, body)
         err = target_pos - pos[:pos_dims]
@@ -206,3 +216,28 @@ def ik_joint_target(env: Env, space: IKSpace, data: mjx.Data, u: jax.Array) -> I
     if space.rot_dims:
         target_quat = mjx_math.quat_mul(_rotation_quat(space.action_range * u[p:p + 3]), quat)
     return solve_ik(env, data, target_pos, target_quat, space.config, pos_dims=p)
+
+
+def ik_segment_action(env: Env, space: IKSpace, data: mjx.Data, dq_step: float):
+    """A `replay.SegmentAction` for reused path segments in the end-effector action space (MoPA-SAC IK).
+
+    The action of the segment from waypoint n to k is the IK site's displacement between the two
+    waypoints' forward kinematics, in units of `action_range` (position, and the world-frame rotation
+    vector of q_k q_n^-1), with gripper entries 0; it would call the planner iff some joint moves more
+    than `dq_step` (MoPA-SAC IK's routing). `data` is the env's (single, forward-computed) state, whose
+    non-robot joints are irrelevant to the site pose.
+    """
+    p = space.pos_dims
+
+    def action_of(waypoints: jax.Array, start: jax.Array, goal: jax.Array) -> tuple[jax.Array, jax.Array]:
+        pos, quat = jax.vmap(lambda q: site_pose_at(env, data, q))(jnp.concatenate([waypoints[start], waypoints[goal]]))
+        m = start.shape[0]
+        parts = [(pos[m:, :p] - pos[:m, :p]) / space.action_range]
+        if space.rot_dims:
+            rel = jax.vmap(lambda a, b: mjx_math.quat_mul(b, mjx_math.quat_inv(a)))(quat[:m], quat[m:])
+            parts.append(jax.vmap(_rotation_vector)(rel) / space.action_range)
+        parts.append(jnp.zeros((m, space.gripper_dim), pos.dtype))
+        calls_planner = jnp.max(jnp.abs(waypoints[goal] - waypoints[start]), axis=-1) > dq_step
+        return jnp.concatenate(parts, axis=-1), calls_planner
+
+    return action_of

@@ -12,7 +12,9 @@ fixed-size batch plus a validity mask so that shapes stay static under ``jit``.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -134,6 +136,19 @@ def sample(replay: ReplayState, key: jax.Array, batch_size: int) -> Transition:
     return jax.tree.map(lambda x: x[idx], replay.data)
 
 
+SegmentAction = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
+"""``(waypoints (Hmax + 1, dof), start (m,), goal (m,)) -> (action (m, A), calls_planner (m,))``."""
+
+
+def joint_segment_action(waypoints: jax.Array, start: jax.Array, goal: jax.Array, space: ActionSpace
+                         ) -> tuple[jax.Array, jax.Array]:
+    """The joint-space action ``f^-1(w_goal - w_start)`` of segments (gripper entries 0) and whether it plans."""
+    delta = waypoints[goal] - waypoints[start]
+    delta = jnp.concatenate([delta, jnp.zeros(delta.shape[:-1] + (space.gripper_dim,), delta.dtype)], axis=-1)
+    action = inverse_rescale_action(delta, space)
+    return action, needs_planner(action, space)
+
+
 def reuse_segments(
     obs: jax.Array,
     rewards: jax.Array,
@@ -146,6 +161,7 @@ def reuse_segments(
     gamma: float,
     include_pre_plan_start: bool = True,
     require_planner: bool = True,
+    segment_action: SegmentAction | None = None,
 ) -> tuple[Transition, jax.Array]:
     """Up to ``m`` reused sub-segment transitions of one executed motion plan (paper Sec. 3.3).
 
@@ -181,6 +197,8 @@ def reuse_segments(
       include_pre_plan_start: allow ``n = 0`` (see above).
       require_planner: keep only draws whose action would call the planner; False (every action is planned,
         the no-direct ablation) keeps any draw with ``all |u'| <= 1``.
+      segment_action: the policy action of a segment and whether it would call the planner, for action
+        spaces other than joint displacements (MoPA-SAC IK, `rollout`); default `joint_segment_action`.
     Returns:
       ``(transitions, mask)``: a ``Transition`` batch of leading dim ``m`` and ``(m,)`` bool.
     """
@@ -200,9 +218,8 @@ def reuse_segments(
     weights = jnp.where(in_segment, gamma ** jnp.maximum(i - start[:, None], 0), 0.0)
     reward = jnp.sum(weights * rewards[None, :], axis=-1)
 
-    delta = waypoints[goal] - waypoints[start]
-    delta = jnp.concatenate([delta, jnp.zeros((m, space.gripper_dim), delta.dtype)], axis=-1)
-    action = inverse_rescale_action(delta, space)
+    action_of = segment_action or functools.partial(joint_segment_action, space=space)
+    action, calls_planner = action_of(waypoints, start, goal)
 
     draw = jnp.arange(m)
     same_pair = (start[:, None] == start[None, :]) & (goal[:, None] == goal[None, :])
@@ -211,7 +228,7 @@ def reuse_segments(
         (n_exec > 3)
         & (draw < jnp.minimum(n_exec, m))
         & ~duplicate
-        & (needs_planner(action, space) if require_planner else True)
+        & (calls_planner if require_planner else True)
         & jnp.all(jnp.abs(action) <= 1.0, axis=-1)
     )
     transitions = Transition(

@@ -35,8 +35,11 @@ The other systems are static switches of `RolloutSpec` on the same mechanism:
   (`mopa_jax.ik`); the device IK gives the joint target q_ik. With the planner, an env plans to q_ik iff
   some |q_ik - q| > dq_step, else it steps to q_ik directly (the scripts' omega equals dq_step; the
   original passed (q_ik - q) / omega through the env's action scaling, TASKS.md section 6); without the
-  planner it steps to q + clip(q_ik - q, +-dq_step). No reuse: a reused segment would need the end-effector
-  displacement between waypoints (the original's Push IK script had reuse off, Lift and Assembly on).
+  planner it steps to q + clip(q_ik - q, +-dq_step). Reused segments of MoPA-SAC IK paths are labelled
+  with the end-effector action that spans them: the IK site's displacement between the two waypoints'
+  forward kinematics (`ik.ik_segment_action`), kept if some joint moves more than dq_step and the action
+  is within [-1, 1]. (The original's Lift and Assembly IK scripts turn reuse on, its Push script leaves
+  it off by a quirk; here every task's M applies.)
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_comm
                                    rescale_action)
 from mopa_jax.agents.networks import Params, SACNetworks
 from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
-from mopa_jax.ik import IKSpace, ik_joint_target
+from mopa_jax.ik import IKSpace, ik_joint_target, ik_segment_action
 from mopa_jax.replay import Transition, reuse_segments
 
 ACT, WAIT, FOLLOW = 0, 1, 2
@@ -191,19 +194,31 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
     """Sample u for every env in ACT mode; direct actions become one-waypoint paths, the rest requests.
 
     `random_actions` (static) draws u ~ U[-1, 1] (the warm-up); `deterministic` uses tanh(mean).
+    The composition `sample_actions` -> `route_decisions` (the trainer jits them apart, so that the
+    routing, with the IK of the end-effector systems, compiles once for the three sampling modes).
     """
-    obs = rs.env.obs
+    u = sample_actions(spec, networks, rs.env.obs, policy_params, key, random_actions, deterministic)
+    return route_decisions(env, spec, rs, u)
+
+
+def sample_actions(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, policy_params: Params, key: jax.Array,
+                   random_actions: bool = False, deterministic: bool = False) -> jax.Array:
+    """Policy outputs u (N, spec.action_size) for observations `obs` (N, obs_size); see `decide`."""
     if random_actions and spec.discrete:
         key_u, key_k = jax.random.split(key)
-        u = jnp.concatenate([
+        return jnp.concatenate([
             jax.random.uniform(key_u, (obs.shape[0], spec.space.action_dim), minval=-1.0, maxval=1.0),
             jax.nn.one_hot(jax.random.randint(key_k, (obs.shape[0],), 0, DISCRETE_SIZE), DISCRETE_SIZE)], axis=-1)
-    elif random_actions:
-        u = jax.random.uniform(key, (obs.shape[0], spec.action_size), minval=-1.0, maxval=1.0)
-    elif deterministic:
-        u = networks.deterministic_action(policy_params, obs)
-    else:
-        u, _ = networks.sample_action(policy_params, obs, key)
+    if random_actions:
+        return jax.random.uniform(key, (obs.shape[0], spec.action_size), minval=-1.0, maxval=1.0)
+    if deterministic:
+        return networks.deterministic_action(policy_params, obs)
+    return networks.sample_action(policy_params, obs, key)[0]
+
+
+def route_decisions(env: Env, spec: RolloutSpec, rs: RolloutState, u: jax.Array) -> tuple[RolloutState, PlanRequests]:
+    """Turn the envs in ACT mode's actions `u` into one-waypoint direct paths or planner requests (see `decide`)."""
+    obs = rs.env.obs
     # u_env: the continuous part (joints, gripper) that the action space maps.
     u_env = u[:, : spec.space.action_dim] if spec.discrete else u
     acting = rs.mode == ACT
@@ -303,15 +318,46 @@ def receive_plans(rs: RolloutState, env_ids: jax.Array, paths: jax.Array, length
 
 
 def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tuple[RolloutState, StepOutput]:
-    """One env step for every env in FOLLOW mode; emits finished options, reused segments and episodes."""
+    """One env step for every env in FOLLOW mode; emits finished options, reused segments and episodes.
+
+    The composition `step_targets` -> `step_envs` -> `finish_step`; the trainer jits the three apart so
+    that the physics step (`step_envs`, which depends on the task alone) compiles once per task and
+    batch shape, whatever the algorithm (the persistent compilation cache then serves it to every run).
+    """
+    target, stepping = step_targets(spec, rs)
+    env_state, stepped = step_envs(env, rs.env, target, stepping)
+    return finish_step(env, spec, rs, env_state, stepped, key)
+
+
+def step_targets(spec: RolloutSpec, rs: RolloutState) -> tuple[jax.Array, jax.Array]:
+    """The next waypoint (with the gripper command) of every env, (N, dof + gripper_dim), and which envs step (N,)."""
+    rows = jnp.arange(rs.mode.shape[0])
+    waypoint = rs.path[rows, jnp.minimum(rs.path_pos + 1, spec.max_path_len)]
+    return jnp.concatenate([waypoint, rs.gripper], axis=-1), rs.mode == FOLLOW
+
+
+def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Array) -> tuple[EnvState, EnvState]:
+    """Auto-resetting env step of the envs where `stepping`; returns (the new batch state, the raw step result).
+
+    Envs not stepping keep their state in the first output; the second holds every env's step (reward,
+    done, final_obs, ...), of which only the stepping rows are used.
+    """
+    n = stepping.shape[0]
+    stepped = jax.vmap(lambda s, t: autoreset_step(env, s, t))(env_state, target)
+    new_state = jax.tree.map(
+        lambda new, old: jnp.where(stepping.reshape((n,) + (1,) * (new.ndim - 1)), new, old), stepped, env_state)
+    return new_state, stepped
+
+
+def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvState, stepped: EnvState,
+                key: jax.Array) -> tuple[RolloutState, StepOutput]:
+    """The bookkeeping of one `advance` after the physics: option returns, finished options, reuse, episodes.
+
+    `env_state` / `stepped` are `step_envs`' outputs for `rs`.
+    """
     n = rs.mode.shape[0]
     stepping = rs.mode == FOLLOW
     rows = jnp.arange(n)
-    waypoint = rs.path[rows, jnp.minimum(rs.path_pos + 1, spec.max_path_len)]
-    target = jnp.concatenate([waypoint, rs.gripper], axis=-1)
-    stepped = jax.vmap(lambda s, t: autoreset_step(env, s, t))(rs.env, target)
-    env_state = jax.tree.map(
-        lambda new, old: jnp.where(stepping.reshape((n,) + (1,) * (new.ndim - 1)), new, old), stepped, rs.env)
 
     reward = jnp.where(stepping, stepped.reward, 0.0)
     ended = stepping & stepped.done
@@ -333,10 +379,14 @@ def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tu
                         steps=steps.astype(jnp.float32))
     key, reuse_key = jax.random.split(key)
     if spec.reuse_m > 0 and spec.use_planner:
-        reused, reused_mask = jax.vmap(
-            lambda o, r, d, w, k, kk: reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma,
-                                                     require_planner=spec.direct or spec.discrete)
-        )(seg_obs, seg_reward, seg_done, rs.path, pos, jax.random.split(reuse_key, n))
+        def reuse_one(o, r, d, w, k, kk, data):
+            action_of = None if spec.ik is None else ik_segment_action(env, spec.ik, data, env.dq_step)
+            return reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma,
+                                  require_planner=spec.direct or spec.discrete, segment_action=action_of)
+
+        # The IK labels need only the robot's kinematics: any state of the env serves as the template.
+        reused, reused_mask = jax.vmap(reuse_one)(seg_obs, seg_reward, seg_done, rs.path, pos,
+                                                  jax.random.split(reuse_key, n), env_state.mjx_data)
         reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
         reused = jax.tree.map(lambda x: x.reshape((n * spec.reuse_m,) + x.shape[2:]), reused)
         reused_mask = reused_mask.reshape(-1)

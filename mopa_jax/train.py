@@ -39,7 +39,8 @@ from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import sac as sac_lib
 from mopa_jax.agents import td3 as td3_lib
 from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
-from mopa_jax.rollout import DISCRETE_SIZE, RolloutSpec, advance, decide, init_rollout, receive_plans
+from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, finish_step, init_rollout, receive_plans, route_decisions,
+                              sample_actions, step_envs, step_targets)
 from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
 
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
@@ -87,7 +88,9 @@ class Counters:
 class Trainer:
     """Builds env, agent, replay, planner pool and the jitted steps from a `TrainConfig`, and runs them."""
 
-    def __init__(self, config: TrainConfig):
+    def __init__(self, config: TrainConfig, planner_pool: bool = True):
+        """Build the env, agent and compiled steps of `config`; `planner_pool=False` starts no planner
+        workers (for inspecting shapes or restoring a checkpoint; `run` then cannot plan)."""
         self.config = config
         preset = config.preset
         algo = config.algorithm
@@ -102,7 +105,7 @@ class Trainer:
         space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
                             dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
         self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.max_path_len,
-                                reuse_m=preset.reuse_m if use_planner and algo.actions != "ik" else 0,
+                                reuse_m=preset.reuse_m if use_planner else 0,
                                 use_planner=use_planner,
                                 direct_scale_by_omega=use_planner and not algo.discrete,
                                 timeout_terminal=config.timeout_terminal, direct=config.direct,
@@ -139,13 +142,19 @@ class Trainer:
         self._replicated = parallel.replicated(self.mesh)
         self._replay_sharding = replay_sharding
         env_split = parallel.split_leading(self.mesh)
-        self._decide = jax.jit(functools.partial(decide, env, self.spec, self.networks),
-                               static_argnames=("random_actions", "deterministic"), out_shardings=(rs_sharding, env_split))
+        # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
+        self._sample_actions = jax.jit(functools.partial(sample_actions, self.spec, self.networks),
+                                       static_argnames=("random_actions", "deterministic"), out_shardings=env_split)
+        self._route = jax.jit(functools.partial(route_decisions, env, self.spec), out_shardings=(rs_sharding, env_split))
         self._receive = jax.jit(receive_plans, out_shardings=rs_sharding)
-        # The replay is donated so the insert updates it in place; evaluation reuses the same compiled
-        # step with `store=False` (one compile of the env step per run, not two).
-        self._advance = jax.jit(self._advance_and_store, donate_argnums=(1,),
-                                out_shardings=(rs_sharding, replay_sharding, None))
+        # `advance` as three compiled steps: the waypoint targets, the physics (`step_envs`, the same program
+        # for every algorithm on a task, so the compilation cache serves it across runs) and the bookkeeping
+        # with the replay insert. The replay is donated so the insert updates it in place; evaluation reuses
+        # the same compiled steps with `store=False`.
+        self._step_targets = jax.jit(functools.partial(step_targets, self.spec))
+        self._step_envs = jax.jit(functools.partial(step_envs, env), out_shardings=(rs_sharding.env, None))
+        self._finish_and_store = jax.jit(self._finish_and_store_fn, donate_argnums=(1,),
+                                         out_shardings=(rs_sharding, replay_sharding, None))
         self._init_rollout = jax.jit(init_rollout_fn, out_shardings=rs_sharding)
         self._init_replay = jax.jit(init_replay_fn, out_shardings=replay_sharding)
         self._update = jax.jit(functools.partial(update_many, config=agent_config, num_updates=config.update_chunk,
@@ -155,7 +164,7 @@ class Trainer:
         self._window_decisions = 0
         self._serial = 0
         self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
-        if use_planner:
+        if use_planner and planner_pool:
             from mopa_jax.planner import PlannerPool
 
             workers = config.planner_workers or os.cpu_count() or 1
@@ -173,8 +182,20 @@ class Trainer:
         return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
 
     # ---- device steps -----------------------------------------------------------------------------
-    def _advance_and_store(self, rs, replay, key, store=True):
-        rs, out = advance(self.env, self.spec, rs, key)
+    def _decide(self, rs, policy_params, key, random_actions: bool = False, deterministic: bool = False):
+        """`rollout.decide` on the device: (rollout state, planner requests)."""
+        u = self._sample_actions(rs.env.obs, policy_params, key, random_actions=random_actions,
+                                 deterministic=deterministic)
+        return self._route(rs, u)
+
+    def _advance(self, rs, replay, key, store=True):
+        """`rollout.advance` on the device, storing its transitions in `replay` unless `store` is False."""
+        target, stepping = self._step_targets(rs)
+        env_state, stepped = self._step_envs(rs.env, target, stepping)
+        return self._finish_and_store(rs, replay, env_state, stepped, key, store)
+
+    def _finish_and_store_fn(self, rs, replay, env_state, stepped, key, store):
+        rs, out = finish_step(self.env, self.spec, rs, env_state, stepped, key)
         replay = replay_lib.insert(replay, out.option, out.option_mask & store)
         if out.reused_mask.shape[0]:
             replay = replay_lib.insert(replay, out.reused, out.reused_mask & store)
@@ -281,6 +302,8 @@ class Trainer:
     # ---- the run ----------------------------------------------------------------------------------
     def run(self) -> Path:
         cfg = self.config
+        if cfg.algorithm.planner and self.pool is None:
+            raise RuntimeError(f"{cfg.algo} needs the planner pool: build the Trainer with planner_pool=True")
         log_dir = Path(cfg.log_dir)
         ckpt_dir = log_dir / "checkpoint"
         key = jax.random.PRNGKey(cfg.seed)

@@ -4,6 +4,7 @@ The runs reuse test_train.py's TINY shapes so that compiled steps shared with it
 """
 
 import csv
+import functools
 from pathlib import Path
 
 import jax
@@ -15,7 +16,8 @@ from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import replay as replay_lib
 from mopa_jax import train
 from mopa_jax.rollout import _split_large
-from mopa_jax.train_config import resolve_config
+from mopa_jax.envs import TASK_NAMES
+from mopa_jax.train_config import ALGORITHMS, resolve_config
 
 from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less test modules)
 
@@ -32,17 +34,20 @@ def _run(tmp_path, name: str, *argv: str, steps: int = 400) -> dict:
 
 
 def _stored(tmp_path, name: str, *argv: str) -> replay_lib.Transition:
-    """The transitions in the run's final checkpoint (rows [0, size) of the replay)."""
-    config = resolve_config(TINY + ["--log-dir", "unused", *argv])
-    trainer = train.Trainer(config)
+    """The transitions in the final checkpoint of the TINY push2d run `name` made with `argv`."""
+    return _stored_in(tmp_path / name, TINY + list(argv))
+
+
+def _stored_in(log_dir: Path, argv: list[str]) -> replay_lib.Transition:
+    """The transitions in the final checkpoint of the run in `log_dir` (rows [0, size) of the replay)."""
+    trainer = train.Trainer(resolve_config(argv + ["--log-dir", "unused"]), planner_pool=False)
     try:
         template = {"sac": trainer._init_agent(jax.random.PRNGKey(0)), "replay": replay_lib.init(trainer.buffer),
                     "key": jax.random.PRNGKey(0)}
     finally:
         trainer.close()
-    replay = ckpt_lib.load(tmp_path / name / "checkpoint", template)["tree"]["replay"]
-    size = int(replay.size)
-    return jax.tree.map(lambda x: np.asarray(x[:size]), replay.data)
+    replay = ckpt_lib.load(log_dir / "checkpoint", template)["tree"]["replay"]
+    return jax.tree.map(lambda x: np.asarray(x[: int(replay.size)]), replay.data)
 
 
 # ---- ablations on mopa_sac -------------------------------------------------------------------------
@@ -61,6 +66,41 @@ def test_naive_invalid_target_never_backs_off(tmp_path):
     # Goals are clipped into the limits on the device, so only a back-off could adjust one.
     assert int(last["plan_goal_adjusted"]) == 0
     assert int(last["plan_failed"]) > 0, "random 1-rad goals on push2d hit obstacles; naive must fail them"
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_every_system_traces_on_every_task(task):
+    """Every algorithm's device steps (decide, advance, update) trace with consistent shapes on every task.
+
+    Shapes only (`jax.eval_shape`, nothing compiles): the end-to-end runs above and below execute them.
+    """
+    key = jax.random.PRNGKey(0)
+    small = ["--env", task, "--num-envs", "2", "--replay-capacity", "64", "--batch-size", "8", "--update-chunk", "2",
+             "--log-dir", "unused"]
+    env_state = stepped = None
+    for algo in ALGORITHMS:
+        trainer = train.Trainer(resolve_config(small + ["--algo", algo]), planner_pool=False)
+        agent = jax.eval_shape(trainer._init_agent, key)
+        rs = jax.eval_shape(trainer._init_rollout, key)
+        replay = jax.eval_shape(trainer._init_replay)
+        for flags in ({"random_actions": True}, {}, {"deterministic": True}):
+            rs2, requests = jax.eval_shape(functools.partial(trainer._decide, **flags), rs, agent.policy_params, key)
+            assert rs2.option_action.shape == (2, trainer.spec.action_size)
+            assert requests.goal.shape == (2, trainer.env.dof)
+        target, stepping = jax.eval_shape(trainer._step_targets, rs)
+        assert target.shape == (2, trainer.env.dof + trainer.env.gripper_dim)
+        if env_state is None:  # the physics step is the same for every algorithm
+            env_state, stepped = jax.eval_shape(trainer._step_envs, rs.env, target, stepping)
+        rs3, replay3, out = jax.eval_shape(trainer._finish_and_store, rs, replay, env_state, stepped, key, True)
+        assert out.option.action.shape == (2, trainer.spec.action_size)
+        assert out.reused_mask.shape == (2 * trainer.spec.reuse_m,)
+        assert _signature(rs3) == _signature(rs)
+        new_agent, _ = jax.eval_shape(trainer._update, agent, replay3, key)
+        assert _signature(new_agent) == _signature(agent)
+
+
+def _signature(tree) -> tuple:
+    return jax.tree.structure(tree), [(a.shape, a.dtype) for a in jax.tree.leaves(tree)]
 
 
 def test_no_obstacles_builds_the_uncluttered_task():
@@ -187,15 +227,59 @@ def test_mopa_sac_ik_routes_ik_targets_to_both_branches(tmp_path):
     # Most random 0.1 m fingertip moves need > 0.1 rad and plan (long options): a shorter warm-up.
     last = _run(tmp_path, "mopa_sac_ik", "--algo", "mopa_sac_ik", "--start-steps", "60")
     assert int(last["plans"]) > 0 and 0 < int(last["planner_transitions"]) < int(last["transitions"])
-    assert int(last["reused_transitions"]) == 0
+    assert int(last["reused_transitions"]) > 0, "planned IK paths are reused (end-effector labels)"
     assert int(last["updates"]) > 0
 
 
-# ---- one Sawyer run ------------------------------------------------------------------------------
+# ---- every system on a Sawyer task ----------------------------------------------------------------
 
 SAWYER_TINY = ["--env", "sawyer_lift", "--num-envs", "2", "--horizon", "20", "--start-steps", "16",
                "--eval-interval", "60", "--eval-episodes", "2", "--replay-capacity", "2000", "--planner-workers", "1",
                "--update-chunk", "8", "--batch-size", "16", "--ckpt-interval", "60", "--no-progress"]
+
+# algo -> (extra flags, planner used, policy output size on Sawyer Lift: 7 joints + 1 gripper, or IK 3 + 3 + 1)
+SAWYER_SYSTEMS = {
+    "mopa_sac": ([], True, 8),
+    "sac": ([], False, 8),
+    "sac_large": (["--start-steps", "2"], False, 8),  # options of up to 10 steps: few transitions
+    "sac_ik": ([], False, 7),
+    "mopa_sac_ik": (["--ik-action-range", "0.05"], True, 7),
+    "mopa_sac_discrete": ([], True, 8 + 2),
+    "mopa_td3": ([], True, 8),
+}
+
+
+# mopa_sac_ik runs in the default suite (IK with rotation and gripper, the planner, IK-labelled reuse, on a
+# Sawyer task); the others are `slow` (1-3 min each here): their switches are the same code as on push2d,
+# run end to end above, and their shapes on every task are checked by the trace test.
+@pytest.mark.parametrize("algo", [a if a == "mopa_sac_ik" else pytest.param(a, marks=pytest.mark.slow)
+                                  for a in SAWYER_SYSTEMS])
+def test_every_system_runs_on_sawyer_lift(algo, tmp_path):
+    """A tiny end-to-end run per system on Sawyer Lift (gripper, grasp-aware planning, 7-DoF IK with
+    rotation); the physics step is compiled once for all of them (`Trainer._step_envs`)."""
+    extra, planner, action_size = SAWYER_SYSTEMS[algo]
+    log_dir = tmp_path / algo
+    # Random warm-up of 8 transitions, then the policy; updates in chunks of 4.
+    argv = SAWYER_TINY + ["--algo", algo, "--total-steps", "60", "--start-steps", "8", "--update-chunk", "4", *extra]
+    assert train.main(argv + ["--log-dir", str(log_dir)]) == 0
+    last = _rows(log_dir)[-1]
+    assert int(last["env_steps"]) >= 60 and int(last["updates"]) > 0
+    assert last["critic_loss"] not in ("", "nan")
+    decisions = int(last["transitions"]) - int(last["reused_transitions"])
+    if planner:
+        assert int(last["plans"]) > 0 and int(last["planner_transitions"]) > 0
+    else:
+        assert int(last["plans"]) == 0 and int(last["planner_transitions"]) == 0
+        assert float(last["mp_fraction"]) == 0.0
+    if algo == "mopa_sac_discrete":
+        assert int(last["planner_transitions"]) < decisions, "the random warm-up picks both branches"
+    data = _stored_in(log_dir, argv)
+    assert data.action.shape[1] == action_size
+    assert np.all(np.isfinite(data.obs)) and np.all(np.isfinite(data.reward))
+    if algo == "sac_large":
+        assert data.steps.max() > 1, "large actions run as multi-step options"
+    elif algo in ("sac", "sac_ik"):
+        np.testing.assert_array_equal(data.steps, 1)
 
 
 @pytest.mark.slow

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mopa_jax import envs
-from mopa_jax.ik import IKConfig, ik_joint_target, ik_site, make_ik_space, solve_ik
+from mopa_jax.ik import IKConfig, ik_joint_target, ik_segment_action, ik_site, make_ik_space, solve_ik
 
 NUM = 16
 
@@ -122,3 +122,70 @@ def test_sawyer_ik_reaches_random_poses_within_limits():
     result = solve(states.mjx_data, jnp.asarray(np.stack(pos), jnp.float32), jnp.asarray(np.stack(quat), jnp.float32))
     assert np.all(np.asarray(result.error) < 0.01), np.asarray(result.error)
     _check(env, states, q_goal, result, pos_dims=3, tol=0.0105, with_rotation=True)
+
+
+# ---- reused segments of MoPA-SAC IK paths ---------------------------------------------------------
+
+def test_push2d_segment_action_is_the_fingertip_move_and_ik_reproduces_it():
+    env = envs.make("push2d")
+    states = _states(env, jax.random.PRNGKey(7), NUM)
+    space = make_ik_space(env, action_range=0.1, rot_weight=1.0)
+    q_a = np.asarray(states.mjx_data.qpos[:, env.robot_qpos_ids])
+    q_b = np.clip(q_a + np.asarray(jax.random.uniform(jax.random.PRNGKey(8), q_a.shape, minval=-0.15, maxval=0.15)),
+                  env.joint_limits[:, 0], env.joint_limits[:, 1])
+    waypoints = jnp.asarray(np.stack([q_a, q_b], axis=1), jnp.float32)  # (NUM, 2, dof)
+
+    def one(data, w):
+        return ik_segment_action(env, space, data, env.dq_step)(w, jnp.array([0]), jnp.array([1]))
+
+    action, calls_planner = jax.jit(jax.vmap(one))(states.mjx_data, waypoints)
+    np.testing.assert_array_equal(np.asarray(calls_planner[:, 0]), np.abs(q_b - q_a).max(axis=1) > env.dq_step)
+    qpos = np.asarray(states.mjx_data.qpos)
+    for i in range(NUM):
+        full = qpos[i].copy()
+        full[env.robot_qpos_ids] = q_b[i]
+        want = (_cpu_site(env, full)[0][:2] - _cpu_site(env, qpos[i])[0][:2]) / 0.1
+        np.testing.assert_allclose(np.asarray(action[i, 0]), want, atol=1e-4)
+    # The IK from the segment's start with that action lands where the segment ends.
+    inside = np.all(np.abs(np.asarray(action[:, 0])) <= 1.0, axis=1)
+    assert inside.sum() >= NUM // 2
+    result = jax.jit(jax.vmap(functools.partial(ik_joint_target, env, space)))(states.mjx_data, action[:, 0])
+    for i in np.flatnonzero(inside):
+        full, got = qpos[i].copy(), qpos[i].copy()
+        full[env.robot_qpos_ids], got[env.robot_qpos_ids] = q_b[i], np.asarray(result.q[i])
+        assert np.linalg.norm(_cpu_site(env, got)[0][:2] - _cpu_site(env, full)[0][:2]) < 0.0105
+
+
+def test_sawyer_segment_action_is_the_grip_site_displacement_and_rotation():
+    env = envs.make("sawyer_lift")
+    states = _states(env, jax.random.PRNGKey(9), 4)
+    space = make_ik_space(env, action_range=0.2, rot_weight=1.0)
+    assert space.action_dim == 3 + 3 + env.gripper_dim
+    q_a = np.asarray(states.mjx_data.qpos[:, env.robot_qpos_ids])
+    # Three waypoints: a small move (direct-sized) then a larger one.
+    step = np.asarray(jax.random.uniform(jax.random.PRNGKey(10), q_a.shape, minval=-1.0, maxval=1.0))
+    path = np.stack([q_a, q_a + 0.02 * step, q_a + 0.2 * step], axis=1)
+    path = np.clip(path, env.joint_limits[:, 0], env.joint_limits[:, 1])
+
+    def one(data, w):
+        return ik_segment_action(env, space, data, env.dq_step)(w, jnp.array([0, 0, 1]), jnp.array([1, 2, 2]))
+
+    action, calls_planner = jax.jit(jax.vmap(one))(states.mjx_data, jnp.asarray(path, jnp.float32))
+    action = np.asarray(action)
+    np.testing.assert_array_equal(np.asarray(calls_planner),
+                                  [[np.abs(path[i, k] - path[i, n]).max() > env.dq_step for n, k in ((0, 1), (0, 2), (1, 2))]
+                                   for i in range(len(path))])
+    np.testing.assert_array_equal(action[..., 6:], 0.0)  # gripper entries
+    qpos = np.asarray(states.mjx_data.qpos)
+    for i in range(len(path)):
+        for j, (n, k) in enumerate(((0, 1), (0, 2), (1, 2))):
+            a, b = qpos[i].copy(), qpos[i].copy()
+            a[env.robot_qpos_ids], b[env.robot_qpos_ids] = path[i, n], path[i, k]
+            (pa, ra), (pb, rb) = _cpu_site(env, a), _cpu_site(env, b)
+            np.testing.assert_allclose(action[i, j, :3], (pb - pa) / 0.2, atol=1e-3)
+            rel = rb @ ra.T  # world-frame rotation taking the start orientation to the end's
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, rel.reshape(-1))
+            rotvec = np.zeros(3)
+            mujoco.mju_quat2Vel(rotvec, quat, 1.0)
+            np.testing.assert_allclose(action[i, j, 3:6], rotvec / 0.2, atol=1e-3)
