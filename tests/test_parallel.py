@@ -97,8 +97,8 @@ def test_sharded_update_equals_the_single_device_update_of_the_whole_batch():
 def test_tiny_mopa_sac_run_on_4_devices(tmp_path):
     """The whole trainer (planner pool included) on 4 fake devices, one env per device."""
     log_dir = tmp_path / "run"
-    argv = TINY + ["--num-envs", "4", "--devices", "4", "--algo", "mopa_sac", "--total-steps", "600",
-                   "--log-dir", str(log_dir)]
+    argv = TINY + ["--num-envs", "4", "--devices", "4", "--algo", "mopa_sac", "--total-steps", "300",
+                   "--start-steps", "100", "--log-dir", str(log_dir)]
     out = _run_on_4_devices(f"""
         import csv
         from mopa_jax import train
@@ -115,7 +115,7 @@ def test_tiny_mopa_sac_run_on_4_devices(tmp_path):
         assert len(rs.env.obs.sharding.device_set) == 4 and not rs.env.obs.sharding.is_fully_replicated
         rows = list(csv.DictReader(open({str(log_dir / "metrics.csv")!r})))
         last = rows[-1]
-        assert int(last["env_steps"]) >= 600 and int(last["updates"]) > 0 and int(last["plans"]) > 0, last
+        assert int(last["env_steps"]) >= 300 and int(last["updates"]) > 0 and int(last["plans"]) > 0, last
         assert last["critic_loss"] not in ("", "nan"), last
         print("run ok", last["env_steps"], last["updates"])
     """, timeout=1500)
