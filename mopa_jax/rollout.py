@@ -337,16 +337,16 @@ def step_targets(spec: RolloutSpec, rs: RolloutState) -> tuple[jax.Array, jax.Ar
 
 
 def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Array) -> tuple[EnvState, EnvState]:
-    """Auto-resetting env step of the envs where `stepping`; returns (the new batch state, the raw step result).
+    """Auto-resetting env step of the envs where `stepping`; returns (the new batch state, the step's results).
 
     Envs not stepping keep their state in the first output; the second holds every env's step (reward,
-    done, final_obs, ...), of which only the stepping rows are used.
+    done, final_obs, ...; its `mjx_data` is dropped, None), of which only the stepping rows are used.
     """
     n = stepping.shape[0]
     stepped = jax.vmap(lambda s, t: autoreset_step(env, s, t))(env_state, target)
     new_state = jax.tree.map(
         lambda new, old: jnp.where(stepping.reshape((n,) + (1,) * (new.ndim - 1)), new, old), stepped, env_state)
-    return new_state, stepped
+    return new_state, stepped.replace(mjx_data=None)
 
 
 def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvState, stepped: EnvState,

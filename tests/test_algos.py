@@ -89,7 +89,8 @@ def test_every_system_traces_on_every_task(task):
             assert requests.goal.shape == (2, trainer.env.dof)
         target, stepping = jax.eval_shape(trainer._step_targets, rs)
         assert target.shape == (2, trainer.env.dof + trainer.env.gripper_dim)
-        env_state = stepped = rs.env  # `step_envs` returns two states of the env batch's shape
+        # `step_envs` returns the batch state and the step's results (the same fields, mjx_data dropped).
+        env_state, stepped = rs.env, rs.env.replace(mjx_data=None)
         rs3, replay3, out = jax.eval_shape(trainer._finish_and_store, rs, replay, env_state, stepped, key, True)
         assert out.option.action.shape == (2, trainer.spec.action_size)
         assert out.reused_mask.shape == (2 * trainer.spec.reuse_m,)
