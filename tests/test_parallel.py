@@ -31,7 +31,7 @@ assert jax.device_count() == 4, jax.devices()
 def _run_on_4_devices(code: str, timeout: float) -> str:
     """Run `code` in a fresh Python on 4 fake CPU devices; returns its stdout (fails the test on rc != 0)."""
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=4 --xla_cpu_use_fusion_emitters=false",
+               XLA_FLAGS="--xla_force_host_platform_device_count=4",  # mopa_jax adds its own CPU flags
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.run([sys.executable, "-c", PRELUDE + textwrap.dedent(code)], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
