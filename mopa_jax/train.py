@@ -1,4 +1,5 @@
-"""Train MoPA-SAC (or the SAC baseline): `python -m mopa_jax.train --env push2d`.
+"""Train MoPA-SAC (or the SAC baseline): `python -m mopa_jax.train --env push2d`; continue a stopped run
+with `python -m mopa_jax.train --log-dir DIR --resume` (its saved config, `train_config.resume_config`).
 
 The loop (DESIGN.md): `decide` on the device -> planner requests to the host `PlannerPool` (async)
 -> finished plans back to the device -> `advance` one env step for every executing env -> insert the
@@ -41,7 +42,7 @@ from mopa_jax.agents import td3 as td3_lib
 from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
 from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, finish_step, init_rollout, receive_plans, route_decisions,
                               sample_actions, step_envs, step_targets)
-from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
+from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
                  "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
@@ -312,11 +313,17 @@ class Trainer:
         replay = self._init_replay()
         counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
         if cfg.resume:
-            restored = ckpt_lib.load(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key})
+            try:
+                restored = ckpt_lib.load(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key})
+                counters = Counters.from_dict(restored["meta"]["counters"])
+            except ckpt_lib.CheckpointError as err:
+                raise TrainingError(f"--resume: {err}") from err
+            except (KeyError, TypeError) as err:  # counters of another version
+                raise TrainingError(f"--resume: the counters in {ckpt_dir / 'meta.json'} do not fit this version "
+                                    f"({err!r})") from err
             sac_state, replay, key = restored["tree"]["sac"], restored["tree"]["replay"], restored["tree"]["key"]
             sac_state = jax.device_put(sac_state, self._replicated)
             replay = jax.device_put(replay, self._replay_sharding)
-            counters = Counters.from_dict(restored["meta"]["counters"])
         rs = self._init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         metrics_path = log_dir / "metrics.csv"
         self._window_decisions = counters.transitions - counters.reused_transitions
@@ -361,7 +368,7 @@ class Trainer:
                 counters.planner_transitions += int(stored_planner)
                 counters.reused_transitions += int(stored_reused)
                 train_success.extend(np.asarray(ep_succ)[np.asarray(ep_mask)].tolist())
-                bar.update(int(steps))
+                bar.update(_bar_steps(bar, int(steps), total))
                 # One update per stored transition after the warm-up, in fixed-size scan chunks.
                 if counters.transitions >= cfg.start_steps and cfg.updates_per_transition > 0:
                     counters.update_debt += cfg.updates_per_transition * int(stored)
@@ -515,24 +522,69 @@ def _progress(total: int, initial: int, enabled: bool):
                 mininterval=2.0, file=sys.stderr)
 
 
+def _write_config(log_dir: Path, config: TrainConfig) -> None:
+    """Write config.json (atomically: a crash mid-write leaves the old one); `resume` is saved off."""
+    path = log_dir / "config.json"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(dataclasses.replace(config, resume=False).to_json())
+    os.replace(tmp, path)
+
+
+def _bar_steps(bar, steps: int, total: int) -> int:
+    """The part of `steps` new env steps that keeps the bar at or below `total`: tqdm stops showing the total
+    (and the percentage) once its count passes it, as the last iteration of `num_envs` steps may."""
+    return max(0, min(steps, total - bar.n))
+
+
 def prepare_log_dir(config: TrainConfig) -> TrainConfig:
-    """Check the log dir (it must not hold another run unless --resume) and save the resolved config."""
+    """Check the log dir and save the resolved config as its config.json.
+
+    A new run needs an empty (or new) log dir; `--resume` needs the run's config.json and a checkpoint that
+    fits the config (the fields of `train_config.FIXED_ON_RESUME`) and is short of the env-step budget.
+    Every failure is a `TrainingError` with one line naming the path.
+    """
     log_dir = Path(config.log_dir)
-    cfg_path = log_dir / "config.json"
+    if log_dir.exists() and not log_dir.is_dir():
+        raise TrainingError(f"log dir {log_dir} is a file, not a directory; choose another --log-dir")
     if config.resume:
-        if not cfg_path.exists():
-            raise TrainingError(f"--resume: no run in {log_dir} (config.json missing)")
-        saved = config_from_json(cfg_path)
-        if saved.env != config.env or saved.algo != config.algo:
-            raise TrainingError(f"--resume: {log_dir} holds a {saved.algo} run on {saved.env}, "
-                                f"not {config.algo} on {config.env}")
-        return config
-    if log_dir.exists() and any(log_dir.iterdir()):
+        check_resumable(config)
+    elif log_dir.exists() and any(log_dir.iterdir()):
         raise TrainingError(f"log dir {log_dir} already holds a run; pass --resume to continue it or choose "
                             f"another --log-dir")
-    log_dir.mkdir(parents=True, exist_ok=True)
-    cfg_path.write_text(config.to_json())
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+        _write_config(log_dir, config)
+    except OSError as err:
+        raise TrainingError(f"cannot create or write the log dir {log_dir}: {err.strerror or err}") from err
     return config
+
+
+def check_resumable(config: TrainConfig) -> dict:
+    """The checkpoint meta of the run in `config.log_dir`, after checking that `config` can continue it."""
+    log_dir = Path(config.log_dir)
+    if not (log_dir / "config.json").is_file():
+        raise TrainingError(f"--resume: no run in {log_dir} (no config.json)")
+    ckpt_dir = log_dir / "checkpoint"
+    if not ckpt_lib.exists(ckpt_dir):
+        raise TrainingError(f"--resume: the run in {log_dir} has no checkpoint yet (it stopped before its first one); "
+                            f"start a new run in another --log-dir")
+    try:
+        meta = ckpt_lib.read_meta(ckpt_dir)
+        steps = int(meta["counters"]["env_steps"])
+    except ckpt_lib.CheckpointError as err:
+        raise TrainingError(f"--resume: {err}") from err
+    except (KeyError, TypeError, ValueError) as err:
+        raise TrainingError(f"--resume: {ckpt_dir / 'meta.json'} has no env step count ({err!r})") from err
+    if isinstance(meta.get("config"), dict):  # config.json edited, or another run's checkpoint copied in
+        have, want = fixed_on_resume(meta["config"]), fixed_on_resume(json.loads(config.to_json()))
+        for name in FIXED_ON_RESUME:
+            if have[name] != want[name]:
+                raise TrainingError(f"--resume: the checkpoint in {ckpt_dir} has {name} = {have[name]}, the run's "
+                                    f"config has {want[name]}")
+    if steps >= config.steps:
+        raise TrainingError(f"--resume: the run in {log_dir} is done ({steps} of {config.steps} env steps); pass a "
+                            f"larger --total-steps to train on")
+    return meta
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -545,8 +597,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TrainingError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"training {config.algo} on {config.env} for {config.steps} env steps with {config.num_envs} envs "
-          f"on {num_devices} {jax.devices()[0].platform} device(s); logs in {config.log_dir}", file=sys.stderr)
+    start = ckpt_lib.read_meta(Path(config.log_dir) / "checkpoint")["counters"]["env_steps"] if config.resume else 0
+    where = f"at env step {start} of {config.steps}" if config.resume else f"for {config.steps} env steps"
+    print(f"{'resuming' if config.resume else 'training'} {config.algo} on {config.env} {where} with "
+          f"{config.num_envs} envs on {num_devices} {jax.devices()[0].platform} device(s); logs in {config.log_dir}",
+          file=sys.stderr)
     trainer = Trainer(config)
     try:
         trainer.run()

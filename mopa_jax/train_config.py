@@ -4,6 +4,10 @@ Flags map one-to-one onto fields (`--num-envs` -> `num_envs`). Task-preset field
 `--dq-mp`, `--reuse-m`, `--reward-scale`, ...) default to the paper's per-task values (see
 `mopa_jax.config`) and are applied with `TaskPreset.replace`.
 
+`--resume` continues the run in `--log-dir` from its saved config.json: flags given beside it override
+only what they name, and the fields of `FIXED_ON_RESUME` (array shapes, the task, the algorithm) are
+refused there.
+
 `ALGORITHMS` lists the paper's systems (Sec. 4.2, TASKS.md sections 5-7); each is an `Algorithm`
 (planner or not, SAC or TD3, action space), so the trainer has one code path with static switches.
 """
@@ -55,6 +59,11 @@ ALGOS = tuple(ALGORITHMS)
 INVALID_TARGETS = ("backoff", "naive")
 # Tasks whose builder takes `obstacles=False` (the paper's uncluttered variants, appendix C).
 UNCLUTTERED_TASKS = ("sawyer_lift", "sawyer_assembly")
+# What a resumed run keeps (config field names, the task preset's and SAC's included): the task and the
+# algorithm, and every field that sets an array's shape (the checkpoint's agent and replay, the rollout's
+# buffers, the sampled batch). `--resume` refuses a flag that would change one of them.
+FIXED_ON_RESUME = ("env", "algo", "obstacles", "num_envs", "replay_capacity", "max_path_len", "reuse_m",
+                   "batch_size", "hidden", "policy_hidden")
 
 
 @dataclass(frozen=True)
@@ -187,6 +196,9 @@ class TrainConfig:
                      "replay_capacity", "max_path_len"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.replay_capacity < max(self.sac.batch_size, self.start_steps):
+            raise ValueError(f"replay_capacity = {self.replay_capacity} must be >= batch_size = {self.sac.batch_size} "
+                             f"and >= start_steps = {self.start_steps} (the replay holds one batch and the warm-up)")
         if not self.max_minutes >= 0:
             raise ValueError(f"max_minutes must be >= 0, got {self.max_minutes}")
         if not self.updates_per_transition >= 0:
@@ -233,24 +245,47 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: A
         parser.add_argument(_flag(f.name), type=str, default=default, help=help_text)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The `python -m mopa_jax.train` argument parser (one flag per config field)."""
-    parser = argparse.ArgumentParser(prog="python -m mopa_jax.train", description="Train MoPA-SAC, its variants or the baselines.")
-    defaults = TrainConfig()
+def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
+    """The `python -m mopa_jax.train` argument parser (one flag per config field).
+
+    With `defaults=False` a flag that is not on the command line is left out of the parsed namespace
+    (`given_flags`), so `--resume` can tell the flags given from the defaults.
+    """
+    parser = argparse.ArgumentParser(prog="python -m mopa_jax.train", description="Train MoPA-SAC, its variants or the "
+                                     "baselines; `--log-dir DIR --resume` continues the run in DIR.")
+
+    def default(value):
+        return value if defaults else argparse.SUPPRESS
+
+    train_defaults = TrainConfig()
     for f in _TRAIN_FIELDS:
-        _add_field(parser, f, getattr(defaults, f.name), f"(default: {getattr(defaults, f.name)})")
+        value = getattr(train_defaults, f.name)
+        _add_field(parser, f, default(value), f"(default: {value})")
     preset_group = parser.add_argument_group("task preset overrides (default: the paper's per-task value)")
     for f in _PRESET_FIELDS:
-        _add_field(preset_group, f, None, "")
+        _add_field(preset_group, f, default(None), "")
     sac_group = parser.add_argument_group("SAC hyperparameters")
     sac_defaults = SACConfig()
     for f in _SAC_FIELDS:
-        _add_field(sac_group, f, getattr(sac_defaults, f.name), f"(default: {getattr(sac_defaults, f.name)})")
+        value = getattr(sac_defaults, f.name)
+        _add_field(sac_group, f, default(value), f"(default: {value})")
     return parser
 
 
+def given_flags(argv: list[str] | None) -> dict[str, Any]:
+    """{field name: value} of the flags on the command line `argv` only (lists become tuples)."""
+    args = vars(build_parser(defaults=False).parse_args(argv or []))
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}
+
+
 def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConfig:
-    """Parse `argv` (and keyword `overrides`, same names as the flags) into a validated TrainConfig."""
+    """Parse `argv` (and keyword `overrides`, same names as the flags) into a validated TrainConfig.
+
+    With `--resume` the config is the one saved in the log dir, with the flags given applied (`resume_config`).
+    """
+    given = {**given_flags(argv), **overrides}
+    if given.get("resume"):
+        return resume_config(given)
     parser = build_parser()
     args = vars(parser.parse_args(argv or []))
     args.update(overrides)
@@ -271,13 +306,90 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     return TrainConfig(**train_args, preset=preset, sac=sac)
 
 
-def config_from_json(path: Path) -> TrainConfig:
-    """Load a config saved by `TrainConfig.to_json`."""
-    raw = json.loads(Path(path).read_text())
+def _config_from_dict(raw: dict) -> TrainConfig:
+    raw = dict(raw)
     raw["preset"] = TaskPreset(**raw["preset"])
-    sac = raw["sac"]
+    sac = dict(raw["sac"])
     for k in ("hidden", "policy_hidden"):
         if sac.get(k) is not None:
             sac[k] = tuple(sac[k])
     raw["sac"] = SACConfig(**sac)
     return TrainConfig(**raw)
+
+
+def config_from_json(path: Path) -> TrainConfig:
+    """Load a config saved by `TrainConfig.to_json`."""
+    return _config_from_dict(json.loads(Path(path).read_text()))
+
+
+def _read_config_dict(path: Path) -> dict:
+    """The raw dict of a saved config.json (one-line ValueError if it is missing or not a config)."""
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"--resume: no run in {path.parent} (no config.json)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"--resume: cannot read {path}: {err}") from err
+    if not (isinstance(raw, dict) and isinstance(raw.get("preset"), dict) and isinstance(raw.get("sac"), dict)):
+        raise ValueError(f"--resume: {path} is not a training config (no preset / sac sections)")
+    return raw
+
+
+_TRAIN_NAMES = frozenset(f.name for f in _TRAIN_FIELDS)
+_PRESET_NAMES = frozenset(f.name for f in _PRESET_FIELDS)
+
+
+def _section(name: str) -> str | None:
+    """Where field `name` lives in a saved config dict: None (top level), "preset" or "sac"."""
+    return None if name in _TRAIN_NAMES else "preset" if name in _PRESET_NAMES else "sac"
+
+
+def fixed_on_resume(raw: dict) -> dict[str, Any]:
+    """{name: value} of the `FIXED_ON_RESUME` fields of a config dict laid out as `TrainConfig.to_json` writes
+    it (lists as tuples; None for a field it lacks)."""
+    out = {}
+    for name in FIXED_ON_RESUME:
+        section = _section(name)
+        value = (raw if section is None else raw.get(section) or {}).get(name)
+        out[name] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def resume_config(given: dict[str, Any]) -> TrainConfig:
+    """The config of the run in `given["log_dir"]` (its config.json) with the other `given` flags applied.
+
+    Args:
+      given: {field name: value} of the flags on the command line (`given_flags`); lists as tuples.
+    Raises:
+      ValueError (one line) if there is no saved config, or a flag of `FIXED_ON_RESUME` changes its value.
+    """
+    log_dir = Path(given.get("log_dir", TrainConfig.log_dir))
+    path = log_dir / "config.json"
+    raw = _read_config_dict(path)
+    over = {k: v for k, v in given.items() if k not in ("log_dir", "resume")}
+    saved = fixed_on_resume(raw)
+    fixed = [name for name in FIXED_ON_RESUME if name in over and over[name] != saved[name]]
+    if fixed:
+        changes = ", ".join(f"{_as_flag(n, over[n])} (it has {_as_flag(n, saved[n])})" for n in fixed)
+        raise ValueError(f"--resume cannot change {changes} of the run in {log_dir}: a run keeps its task, algorithm "
+                         f"and array shapes; start a new run in another --log-dir to change them")
+    raw = {**raw, "preset": dict(raw["preset"]), "sac": dict(raw["sac"])}
+    for name, value in over.items():
+        section = _section(name)
+        (raw if section is None else raw[section])[name] = value
+    if "reward_scale" in over:  # as in resolve_config: an explicit reward scale is also the SAC one
+        raw["sac"]["reward_scale"] = over["reward_scale"]
+    raw.update(log_dir=str(log_dir), resume=True)
+    try:
+        return _config_from_dict(raw)
+    except TypeError as err:  # a field this version does not know (or lacks)
+        raise ValueError(f"--resume: {path} does not fit this version's TrainConfig: {err}") from err
+
+
+def _as_flag(name: str, value: Any) -> str:
+    """Field `name` = `value` as it is typed on the command line (`--num-envs 4`, `--no-obstacles`)."""
+    if isinstance(value, bool):
+        return _flag(name) if value else "--no-" + _flag(name)[2:]
+    if isinstance(value, (tuple, list)):
+        return f"{_flag(name)} {' '.join(str(v) for v in value)}"
+    return f"{_flag(name)} {value}"

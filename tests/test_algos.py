@@ -77,7 +77,7 @@ def test_every_system_traces_on_every_task(task):
     """
     key = jax.random.PRNGKey(0)
     small = ["--env", task, "--num-envs", "2", "--replay-capacity", "64", "--batch-size", "8", "--update-chunk", "2",
-             "--log-dir", "unused"]
+             "--start-steps", "8", "--log-dir", "unused"]
     for algo in ALGORITHMS:
         trainer = train.Trainer(resolve_config(small + ["--algo", algo]), planner_pool=False)
         agent = jax.eval_shape(trainer._init_agent, key)

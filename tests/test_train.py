@@ -1,11 +1,22 @@
 """The trainer end to end on push2d (real MJX, real OMPL pool) and the CLI's input checks."""
 
+import contextlib
 import csv
+import dataclasses
+import io
+import json
 import multiprocessing as mp
+import os
+import signal
+import threading
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax import evaluate
 from mopa_jax import replay as replay_lib
 from mopa_jax import train
 from mopa_jax.train_config import resolve_config
@@ -74,17 +85,77 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     assert int(replay.size) == 0, "store=False must not write to the replay"
 
 
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def _children() -> set[int]:
+    return {p.pid for p in mp.active_children()}
+
+
 @pytest.fixture(scope="module")
-def mopa_run(tmp_path_factory):
+def mopa_run(tmp_path_factory, trainer):
+    """An 800-step MoPA-SAC run in two parts, the fault injection of issue 21.
+
+    Part 1 (the Trainer, real pool): at the first eval row (step 400) its planner worker is SIGKILLed; once
+    the pool has started the replacement, Ctrl-C (SIGINT) stops the run. Part 2: `--log-dir DIR --resume`
+    and nothing else finishes it from the checkpoint. (800 steps: two eval rows; the 200-transition warm-up
+    ends near step 300, updates follow.) Returns what the tests below check.
+    """
     log_dir = tmp_path_factory.mktemp("mopa") / "run"
-    rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "800", "--log-dir", str(log_dir)])
-    # (800 steps: two eval rows; the 200-transition warm-up ends near step 300, updates follow.)
-    return rc, log_dir
+    config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
+                                                          "--log-dir", str(log_dir)]))
+    before = _children()  # the module's `trainer` fixture's worker
+    part1 = train.Trainer(config)
+    seen, stop, events = set(part1.pool.worker_pids), threading.Event(), []
+
+    def kill_a_worker_then_interrupt():
+        while not stop.is_set() and not (log_dir / "metrics.csv").exists():  # past the compiles, one row logged
+            stop.wait(0.05)
+        if stop.is_set():
+            return
+        victim = part1.pool.worker_pids[0]
+        os.kill(victim, signal.SIGKILL)
+        events.append(("killed", victim))
+        while not stop.is_set() and part1.pool.num_restarts < 1:
+            stop.wait(0.02)
+        seen.update(part1.pool.worker_pids)
+        part1.pool.wait_ready(timeout=120)  # the replacement plans again
+        events.append(("restarted", tuple(part1.pool.worker_pids)))
+        os.kill(os.getpid(), signal.SIGINT)
+
+    watcher = threading.Thread(target=kill_a_worker_then_interrupt, daemon=True)
+    watcher.start()
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err):
+            part1.run()
+    finally:
+        stop.set()
+        watcher.join()
+        part1.close()
+    sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
+    interrupted = {"events": events, "stderr": err.getvalue(), "left_behind": _children() - before,
+                   "alive": {pid for pid in seen if _alive(pid)}, "metrics": (log_dir / "metrics.csv").read_text(),
+                   "meta": meta, "replay_size": int(replay.size), "agent_step": int(sac.step)}
+    err = io.StringIO()
+    start = time.perf_counter()
+    with contextlib.redirect_stderr(err):
+        rc = train.main(["--log-dir", str(log_dir), "--resume"])
+    sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
+    resumed = {"rc": rc, "stderr": err.getvalue(), "left_behind": _children() - before,
+               "seconds": time.perf_counter() - start, "meta": meta, "replay_size": int(replay.size),
+               "agent_step": int(sac.step)}
+    return log_dir, interrupted, resumed
 
 
 def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trainer):
-    rc, log_dir = mopa_run
-    assert rc == 0
+    log_dir, _, resumed = mopa_run
+    assert resumed["rc"] == 0, resumed["stderr"]
     rows = _rows(log_dir)
     assert len(rows) == 2 and int(rows[-1]["env_steps"]) >= 800
     last = rows[-1]
@@ -103,17 +174,37 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert not left, f"planner workers left behind: {left}"
 
 
-def test_resume_continues_the_step_count(mopa_run):
-    rc, log_dir = mopa_run
-    assert rc == 0
-    before = int(_rows(log_dir)[-1]["env_steps"])
-    rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", str(before + 200), "--log-dir", str(log_dir),
-                            "--resume"])
-    assert rc == 0
+def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run, capsys):
+    log_dir, interrupted, resumed = mopa_run
+    kinds = [kind for kind, _ in interrupted["events"]]
+    assert kinds == ["killed", "restarted"], interrupted["events"]
+    assert interrupted["events"][0][1] not in interrupted["events"][1][1], "the killed worker was replaced"
+    # Both exits leave no worker behind: the killed one, its replacement, the resumed run's.
+    assert not interrupted["alive"] and not interrupted["left_behind"], interrupted
+    assert not resumed["left_behind"], resumed
+    # Ctrl-C stopped the run short of its 800 steps, after the first eval row, with a checkpoint.
+    before = interrupted["meta"]["counters"]
+    assert 400 <= before["env_steps"] < 800
+    assert f"interrupted at env step {before['env_steps']}; checkpoint saved" in interrupted["stderr"]
+    assert f"resuming mopa_sac on push2d at env step {before['env_steps']} of 800 " in resumed["stderr"]
+    assert interrupted["metrics"].count("\n") == 2  # header + the row at step 400
+    # The resume went on from the checkpoint: the same rows plus one appended, at the run's total.
+    text = (log_dir / "metrics.csv").read_text()
+    assert text.startswith(interrupted["metrics"]) and text.count("\n") == 3
     rows = _rows(log_dir)
-    assert int(rows[-1]["env_steps"]) >= before + 200
-    assert float(rows[-1]["wall_s"]) > float(rows[-2]["wall_s"])
-    assert int(rows[-1]["updates"]) > int(rows[-2]["updates"])
+    assert int(rows[-1]["env_steps"]) >= 800 and float(rows[-1]["wall_s"]) > float(rows[0]["wall_s"])
+    after = resumed["meta"]["counters"]
+    assert after["env_steps"] >= 800 and after["transitions"] > before["transitions"]
+    assert after["updates"] > before["updates"] > 0
+    # The replay and the agent were restored, not rebuilt: the replay holds every stored transition and the
+    # agent's own update count matches the run's.
+    capacity = 20000
+    assert interrupted["replay_size"] == min(capacity, before["transitions"])
+    assert resumed["replay_size"] == min(capacity, after["transitions"])
+    assert interrupted["agent_step"] == before["updates"] and resumed["agent_step"] == after["updates"]
+    config = json.loads((log_dir / "config.json").read_text())
+    assert config["total_steps"] == 800 and config["resume"] is False and config["num_envs"] == 4
+    print(f"resume part: {resumed['seconds']:.1f} s")
 
 
 def test_sac_baseline_never_plans(tmp_path):
@@ -133,6 +224,11 @@ def test_sac_baseline_never_plans(tmp_path):
     (["--dq-mp", "0.05"], "dq_mp must be > dq_step"),
     (["--num-envs", "0"], "num_envs must be >= 1"),
     (["--max-minutes", "-1"], "max_minutes must be >= 0"),
+    (["--replay-capacity", "10", "--start-steps", "100"],
+     "replay_capacity = 10 must be >= batch_size = 256 and >= start_steps = 100"),
+    (["--replay-capacity", "5000"], "replay_capacity = 5000 must be >= batch_size = 256 and >= start_steps = 10000"),
+    (["--replay-capacity", "100", "--start-steps", "0", "--batch-size", "128"],
+     "replay_capacity = 100 must be >= batch_size = 128"),
 ])
 def test_cli_rejects_bad_input(argv, message, tmp_path, capsys):
     rc = train.main(argv + ["--log-dir", str(tmp_path / "x")])
@@ -147,6 +243,114 @@ def test_cli_refuses_a_log_dir_holding_another_run(tmp_path, capsys):
     assert train.main(["--log-dir", str(tmp_path / "run")]) == 2
     assert "already holds a run" in capsys.readouterr().err
     assert train.main(["--log-dir", str(tmp_path / "empty"), "--resume"]) == 2
+
+
+def test_cli_names_a_log_dir_it_cannot_create_or_write(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    assert train.main(["--log-dir", str(afile / "run")]) == 2  # its parent is a file
+    err = capsys.readouterr().err
+    assert err.strip() == f"error: cannot create or write the log dir {afile / 'run'}: Not a directory"
+    assert train.main(["--log-dir", str(afile)]) == 2
+    assert capsys.readouterr().err.strip() == f"error: log dir {afile} is a file, not a directory; choose another --log-dir"
+    if os.geteuid() != 0:  # root may write anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert train.main(["--log-dir", str(locked / "run")]) == 2
+        assert f"cannot create or write the log dir {locked / 'run'}: Permission denied" in capsys.readouterr().err
+
+
+def _saved_run(tmp_path, *flags, steps=None) -> Path:
+    """A log dir as a TINY MoPA-SAC run leaves it (config.json, and a checkpoint at env step `steps`), built
+    without compiling anything: the checkpoint's arrays are a stand-in."""
+    log_dir = tmp_path / "run"
+    config = train.prepare_log_dir(resolve_config(TINY + ["--total-steps", "800", "--log-dir", str(log_dir), *flags]))
+    if steps is not None:
+        meta = {"counters": train.Counters(env_steps=steps).to_dict(), "config": json.loads(config.to_json())}
+        ckpt_lib.save(log_dir / "checkpoint", {"x": np.zeros(2)}, meta=meta)
+    return log_dir
+
+
+def test_resume_takes_the_saved_config_and_only_the_flags_given(tmp_path):
+    log_dir = _saved_run(tmp_path)
+    saved = resolve_config(TINY + ["--total-steps", "800", "--log-dir", str(log_dir)])
+    alone = resolve_config(["--log-dir", str(log_dir), "--resume"])
+    assert alone == dataclasses.replace(saved, resume=True)
+    more = resolve_config(["--log-dir", str(log_dir), "--resume", "--total-steps", "2000", "--critic-lr", "1e-3",
+                           "--omega", "0.5", "--progress", "--num-envs", "4"])  # --num-envs as saved: accepted
+    assert more == dataclasses.replace(saved, resume=True, total_steps=2000, progress=True,
+                                       sac=dataclasses.replace(saved.sac, critic_lr=1e-3),
+                                       preset=saved.preset.replace(omega=0.5))
+    # The full first command plus --resume (the old way) gives the same config.
+    assert resolve_config(TINY + ["--total-steps", "800", "--log-dir", str(log_dir), "--resume"]) == alone
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--num-envs", "8"], "--num-envs 8 (it has --num-envs 4)"),
+    (["--replay-capacity", "50000"], "--replay-capacity 50000 (it has --replay-capacity 20000)"),
+    (["--hidden", "32", "32"], "--hidden 32 32 (it has --hidden 256 256)"),
+    (["--algo", "sac"], "--algo sac (it has --algo mopa_sac)"),
+    (["--env", "sawyer_lift"], "--env sawyer_lift (it has --env push2d)"),
+    (["--batch-size", "128", "--reuse-m", "3"], "--reuse-m 3 (it has --reuse-m 30), --batch-size 128 (it has "
+                                                "--batch-size 64)"),
+])
+def test_resume_refuses_a_flag_that_sets_a_shape(flags, named, tmp_path, capsys):
+    log_dir = _saved_run(tmp_path, steps=400)
+    assert train.main(["--log-dir", str(log_dir), "--resume", *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --resume cannot change {named} of the run in {log_dir}: ") and err.count("\n") == 1
+
+
+def test_resume_mismatches_are_one_line_errors(tmp_path, capsys):
+    def refused(argv=None) -> str:
+        assert train.main(argv or ["--log-dir", str(log_dir), "--resume"]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: --resume") and err.count("\n") == 1, err
+        return err
+
+    log_dir = tmp_path / "nothing"
+    assert "no run in" in refused()
+    log_dir = _saved_run(tmp_path)
+    assert f"the run in {log_dir} has no checkpoint yet" in refused()
+    ckpt_lib.save(log_dir / "checkpoint", {"x": np.zeros(2)}, meta={"counters": {}})
+    assert "has no env step count" in refused()
+    (log_dir / "checkpoint" / "meta.json").write_text("{not json")
+    assert "cannot read" in refused()
+    meta = {"counters": train.Counters(env_steps=800).to_dict(), "config": json.loads((log_dir / "config.json").read_text())}
+    ckpt_lib.save(log_dir / "checkpoint", {"x": np.zeros(2)}, meta=meta)
+    assert f"the run in {log_dir} is done (800 of 800 env steps); pass a larger --total-steps" in refused()
+    meta["config"]["num_envs"] = 8  # another run's checkpoint, or config.json edited by hand
+    ckpt_lib.save(log_dir / "checkpoint", {"x": np.zeros(2)}, meta=meta)
+    assert "has num_envs = 8, the run's config has 4" in refused(["--log-dir", str(log_dir), "--resume",
+                                                                  "--total-steps", "2000"])
+    (log_dir / "config.json").write_text("[1, 2]")
+    assert "is not a training config" in refused()
+    (log_dir / "config.json").write_text('{"preset": {}, "sac": {}, "unknown_field": 1}')
+    assert "does not fit this version's TrainConfig" in refused()
+
+
+def test_a_checkpoint_that_does_not_fit_names_the_array(tmp_path):
+    tree = {"replay": {"obs": np.zeros((50, 3), np.float32)}, "key": np.zeros(2, np.uint32)}
+    ckpt_lib.save(tmp_path / "ckpt", tree, meta={"counters": {}})
+    assert ckpt_lib.load(tmp_path / "ckpt", tree)["tree"]["replay"]["obs"].shape == (50, 3)
+    wider = {"replay": {"obs": np.zeros((80, 3), np.float32)}, "key": np.zeros(2, np.uint32)}
+    with pytest.raises(ckpt_lib.CheckpointError, match=r"replay\.obs is float32\[50, 3\], the run expects "
+                                                       r"float32\[80, 3\]"):
+        ckpt_lib.load(tmp_path / "ckpt", wider)
+    with pytest.raises(ckpt_lib.CheckpointError, match="has 2 arrays, the run expects 1"):
+        ckpt_lib.load(tmp_path / "ckpt", {"key": np.zeros(2, np.uint32)})
+    (tmp_path / "ckpt" / "arrays.npz").write_bytes(b"truncated")
+    with pytest.raises(ckpt_lib.CheckpointError, match="cannot read .*arrays.npz"):
+        ckpt_lib.load(tmp_path / "ckpt", tree)
+
+
+def test_progress_bar_keeps_the_total_after_a_resume(capsys):
+    bar = train._progress(1500, 1048, True)
+    for _ in range(120):  # 4 envs per iteration: the last one passes the total
+        bar.update(train._bar_steps(bar, 4, 1500))
+    bar.close()
+    err = capsys.readouterr().err
+    assert "1048/1500" in err and "1500/1500" in err and "1528" not in err  # not "1528step", without a total
 
 
 def test_config_resolves_presets_and_overrides():
@@ -166,42 +370,6 @@ def test_nan_losses_stop_the_run_with_a_checkpoint(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "non-finite SAC loss at env step" in err
     assert (log_dir / "checkpoint" / "meta.json").exists()
-
-
-def test_ctrl_c_saves_a_checkpoint_and_resume_picks_it_up(tmp_path, capsys):
-    import json
-    import os
-    import signal
-    import threading
-
-    log_dir = tmp_path / "interrupted"
-    config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "1000000",
-                                                          "--log-dir", str(log_dir)]))
-    trainer = train.Trainer(config)
-    stop = threading.Event()
-
-    def interrupt_after_first_eval():
-        # Press Ctrl-C once the run is past its compiles and has logged a row, however slow the machine.
-        while not stop.is_set():
-            if (log_dir / "metrics.csv").exists():
-                os.kill(os.getpid(), signal.SIGINT)
-                return
-            stop.wait(0.5)
-
-    watcher = threading.Thread(target=interrupt_after_first_eval, daemon=True)
-    watcher.start()
-    try:
-        trainer.run()
-    finally:
-        stop.set()
-        trainer.close()
-    assert "interrupted at env step" in capsys.readouterr().err
-    meta = json.loads((log_dir / "checkpoint" / "meta.json").read_text())
-    steps = meta["counters"]["env_steps"]
-    assert 0 < steps < 1_000_000
-    rc = train.main(TINY + ["--algo", "sac", "--total-steps", str(steps + 100), "--log-dir", str(log_dir), "--resume"])
-    assert rc == 0
-    assert int(_rows(log_dir)[-1]["env_steps"]) >= steps + 100
 
 
 def test_max_minutes_stops_with_a_final_row_and_checkpoint(tmp_path, capsys):
