@@ -602,14 +602,20 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'resuming' if config.resume else 'training'} {config.algo} on {config.env} {where} with "
           f"{config.num_envs} envs on {num_devices} {jax.devices()[0].platform} device(s); logs in {config.log_dir}",
           file=sys.stderr)
-    trainer = Trainer(config)
+    trainer = None
     try:
+        trainer = Trainer(config)
         trainer.run()
     except TrainingError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # Ctrl-C outside the loop's handler: while starting up (compiling) or saving
+        print(f"interrupted outside the training loop (starting up or saving); {Path(config.log_dir) / 'checkpoint'} "
+              f"keeps the last checkpoint, if there is one", file=sys.stderr)
+        return 130
     finally:
-        trainer.close()
+        if trainer is not None:
+            trainer.close()
     rows = list(csv.DictReader((Path(config.log_dir) / "metrics.csv").open()))
     if rows:
         last = rows[-1]

@@ -107,7 +107,8 @@ class TrainConfig:
       timeout_terminal: store time-limit ends as terminal (the original's quirk); default bootstraps.
       max_minutes: wall-clock budget in minutes (0 = none): the run stops at the first loop iteration past it,
         writes a final eval row and a checkpoint, and can be continued with --resume.
-      resume: continue the run in `log_dir`.
+      resume: continue the run in `log_dir` from its config.json and checkpoint (`resume_config`: flags given
+        beside it override only what they name; `FIXED_ON_RESUME` fields cannot change).
       progress: show a progress bar.
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
       video_every: write an MP4 of one eval episode every this many evals to `log_dir/videos/` (0 = off;

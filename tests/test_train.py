@@ -9,7 +9,6 @@ import multiprocessing as mp
 import os
 import signal
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -124,9 +123,12 @@ def mopa_run(tmp_path_factory, trainer):
         while not stop.is_set() and part1.pool.num_restarts < 1:
             stop.wait(0.02)
         seen.update(part1.pool.worker_pids)
+        if stop.is_set():  # the run ended first: no Ctrl-C for pytest itself
+            return
         part1.pool.wait_ready(timeout=120)  # the replacement plans again
         events.append(("restarted", tuple(part1.pool.worker_pids)))
-        os.kill(os.getpid(), signal.SIGINT)
+        if not stop.is_set():
+            os.kill(os.getpid(), signal.SIGINT)
 
     watcher = threading.Thread(target=kill_a_worker_then_interrupt, daemon=True)
     watcher.start()
@@ -143,13 +145,11 @@ def mopa_run(tmp_path_factory, trainer):
                    "alive": {pid for pid in seen if _alive(pid)}, "metrics": (log_dir / "metrics.csv").read_text(),
                    "meta": meta, "replay_size": int(replay.size), "agent_step": int(sac.step)}
     err = io.StringIO()
-    start = time.perf_counter()
     with contextlib.redirect_stderr(err):
         rc = train.main(["--log-dir", str(log_dir), "--resume"])
     sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
-    resumed = {"rc": rc, "stderr": err.getvalue(), "left_behind": _children() - before,
-               "seconds": time.perf_counter() - start, "meta": meta, "replay_size": int(replay.size),
-               "agent_step": int(sac.step)}
+    resumed = {"rc": rc, "stderr": err.getvalue(), "left_behind": _children() - before, "meta": meta,
+               "replay_size": int(replay.size), "agent_step": int(sac.step)}
     return log_dir, interrupted, resumed
 
 
@@ -174,7 +174,7 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert not left, f"planner workers left behind: {left}"
 
 
-def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run, capsys):
+def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
     log_dir, interrupted, resumed = mopa_run
     kinds = [kind for kind, _ in interrupted["events"]]
     assert kinds == ["killed", "restarted"], interrupted["events"]
@@ -204,7 +204,6 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run, c
     assert interrupted["agent_step"] == before["updates"] and resumed["agent_step"] == after["updates"]
     config = json.loads((log_dir / "config.json").read_text())
     assert config["total_steps"] == 800 and config["resume"] is False and config["num_envs"] == 4
-    print(f"resume part: {resumed['seconds']:.1f} s")
 
 
 def test_sac_baseline_never_plans(tmp_path):
@@ -351,6 +350,16 @@ def test_progress_bar_keeps_the_total_after_a_resume(capsys):
     bar.close()
     err = capsys.readouterr().err
     assert "1048/1500" in err and "1500/1500" in err and "1528" not in err  # not "1528step", without a total
+
+
+def test_ctrl_c_while_starting_up_is_one_line(tmp_path, monkeypatch, capsys):
+    def interrupted_build(config):  # Ctrl-C while the Trainer builds (before the loop's handler is set)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train, "Trainer", interrupted_build)
+    assert train.main(TINY + ["--log-dir", str(tmp_path / "run")]) == 130
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].startswith("interrupted outside the training loop (starting up or saving)")
 
 
 def test_config_resolves_presets_and_overrides():
