@@ -1,14 +1,19 @@
 """Planner throughput on realistic MoPA queries: collision checks/s, plan time per status, pool plans/s.
 
-`python -m benchmarks.planner_throughput [--task push2d] [--quick]` prints a table; `run()` returns the
-same figures as a dict for `benchmarks.run`.
+`python -m benchmarks.planner_throughput [--task push2d] [--quick] [--workers 1 2 16] [--stream 2000]
+[--legacy] [--out FILE.json]` prints a table (and writes the JSON); `run()` returns the same figures as a
+dict for `benchmarks.run`. `--legacy` also runs the planner as it was before issue 19
+(`benchmarks/legacy_planner`) on the same queries and seeds, and reports success rate and mean path length
+of both (the acceptance check: within 2%).
 
 Queries follow the MoPA action interface (paper Sec. 3.2-3.3, TASKS.md section 2): the start is a state
 of the task's reset distribution (the CPU twin's qpos0 with the task's initial arm pose, the arm
 joints perturbed by U(-0.02, 0.02), 2D Push's box and target drawn in their reset region), the goal
 is start + a with a ~ U(-dq_mp, dq_mp) per joint, kept only if max|a| > dq_step (a planner action).
-Invalid starts are redrawn. Pool and straight-line figures are the best of 3 runs (1 with --quick):
-the CPU is shared, and the fastest run is the one least disturbed. Collision checking stays on the CPU: batched MJX collision runs at ~20
+Invalid starts are redrawn. In-process query i is planned with seed `request_seed(seed, i)`. The pool is
+timed on a steady stream (`--stream` queries submitted at once, so every worker always has work queued,
+as in training) and on the old 100-query batch; straight-line figures are the best of 3 runs (1 with
+--quick): the CPU is shared, and the fastest run is the one least disturbed. Collision checking stays on the CPU: batched MJX collision runs at ~20
 checks/s on this CPU against ~1e5/s here (OMPL_MJX_NOTES.md), so device-side straight-line checks
 are out of scope.
 
@@ -18,8 +23,11 @@ The env (and so JAX) is imported inside `run` only: the pool's 'spawn' workers r
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -63,16 +71,15 @@ def make_queries(env, spec, num: int, seed: int = 0) -> tuple[np.ndarray, np.nda
     return np.stack(starts), np.stack(goals)
 
 
-def _checks_per_second(spec, starts, goals, num: int, seed: int) -> tuple[float, float]:
-    """Raw `is_valid_robot` rate on states drawn along the query lines, and the valid fraction."""
-    from mopa_jax.planner import CollisionChecker
-
+def _checks_per_second(checker_cls, spec, starts, goals, num: int, seed: int) -> tuple[float, float]:
+    """Raw `is_valid_robot` rate on states drawn along the query lines (passive state set per row), and the
+    valid fraction."""
     rng = np.random.default_rng(seed)
-    checker = CollisionChecker(spec)
+    checker = checker_cls(spec)
     ids = np.asarray(spec.robot_qpos_ids)
-    rows = rng.integers(len(starts), size=num)
+    rows = np.sort(rng.integers(len(starts), size=num))  # grouped by start, as the planner checks them
     ts = rng.uniform(0, 1, size=(num, 1))
-    states = starts[rows][:, ids] + ts * (goals[rows] - starts[rows][:, ids])
+    states = (starts[rows][:, ids] + ts * (goals[rows] - starts[rows][:, ids])).tolist()
     valid = 0
     t0 = time.perf_counter()
     last = -1
@@ -80,7 +87,7 @@ def _checks_per_second(spec, starts, goals, num: int, seed: int) -> tuple[float,
         if row != last:
             checker.set_passive(starts[row])
             last = row
-        valid += checker.is_valid_robot(q.tolist())
+        valid += checker.is_valid_robot(q)
     return num / (time.perf_counter() - t0), valid / num
 
 
@@ -99,104 +106,166 @@ def _best_time(fn, repeats: int) -> float:
     return min(times)
 
 
-def _time_pool_plans(spec, starts, goals, workers: int, seed: int, repeats: int) -> float:
-    from mopa_jax.planner import PlannerPool
+def _implementation(legacy: bool):
+    """(CollisionChecker, MotionPlanner, PlannerPool, request_seed) of the current or the pre-issue-19 planner."""
+    if legacy:
+        from benchmarks.legacy_planner import collision, planner, pool
+    else:
+        from mopa_jax.planner import collision, planner, pool
+    return collision.CollisionChecker, planner.MotionPlanner, pool.PlannerPool, planner.request_seed
 
-    with PlannerPool(spec, num_workers=workers, seed=seed) as pool:
-        pool.wait_ready(timeout=120)
-        return len(starts) / _best_time(lambda: pool.plan_batch(starts, goals), repeats)
+
+def _plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed: int) -> dict:
+    """Plan every query in this process; per-status times, success rate, mean path length, RRT timings."""
+    planner = planner_cls(spec, seed=seed)
+    results = [planner.plan(q, g, seed=seed_fn(seed, i)) for i, (q, g) in enumerate(zip(starts, goals))]
+    total = sum(r.plan_time for r in results)
+    statuses = {}
+    for status in ("direct", "interpolated", "planned", "goal_adjusted", "failed"):
+        rs = [r for r in results if r.status.value == status]
+        if rs:
+            statuses[status] = {"count": len(rs), **_percentiles([r.plan_time for r in rs]),
+                                "mean_steps": float(np.mean([r.num_steps for r in rs])),
+                                "mean_checks": float(np.mean([r.num_checks for r in rs]))}
+    ok = [r for r in results if r.success]
+    rrt = [r for r in ok if r.solver_calls]
+    return {
+        "plans_per_s": len(results) / total, "planner_checks_per_s": sum(r.num_checks for r in results) / total,
+        "rrt_fraction": float(np.mean([r.solver_calls for r in results])),
+        "success_rate": len(ok) / len(results), "mean_steps": float(np.mean([r.num_steps for r in ok])),
+        "statuses": statuses,
+        "rrt": {"count": len(rrt), **({"solve_median_ms": float(np.median([r.solve_time for r in rrt]) * 1e3),
+                                      "simplify_median_ms": float(np.median([r.simplify_time for r in rrt]) * 1e3),
+                                      **_percentiles([r.plan_time for r in rrt])} if rrt else {})},
+    }
 
 
-def _time_straight_lines(spec, starts, goals, workers: int, repeats: int) -> dict:
-    from mopa_jax.planner import MotionPlanner, PlannerPool
+def _time_pool(pool, starts, goals, batch_n: int) -> dict:
+    """Plans/s of a ready pool on a steady stream (every query submitted at once) and on a `batch_n` plan_batch."""
+    pool.plan_batch(starts[:pool.num_workers], goals[:pool.num_workers])  # warm every worker up (first OMPL call)
+    t0 = time.perf_counter()
+    pool.submit(list(range(len(starts))), starts, goals)
+    results = pool.collect(timeout=600)
+    stream_s = time.perf_counter() - t0
+    assert len(results) == len(starts), f"stream: {len(results)} of {len(starts)} answered"
+    t0 = time.perf_counter()
+    pool.plan_batch(starts[:batch_n], goals[:batch_n])
+    batch_s = time.perf_counter() - t0
+    ok = [r for _, r in results if r.success]
+    return {"stream_plans_per_s": len(starts) / stream_s, "stream_queries": len(starts),
+            "stream_success_rate": len(ok) / len(results), "stream_mean_steps": float(np.mean([r.num_steps for r in ok])),
+            "batch_plans_per_s": batch_n / batch_s, "batch_queries": batch_n}
 
-    planner = MotionPlanner(spec)
+
+def _time_straight_lines(planner, pool, starts, goals, repeats: int) -> dict:
     serial = [planner.straight_line_free(q, g) for q, g in zip(starts, goals)]
     inprocess = _best_time(lambda: [planner.straight_line_free(q, g) for q, g in zip(starts, goals)], repeats)
-    with PlannerPool(spec, num_workers=workers) as pool:
-        pool.wait_ready(timeout=120)
-        free = pool.straight_line_batch(starts, goals)
-        batch = _best_time(lambda: pool.straight_line_batch(starts, goals), repeats)
-        one_by_one = _best_time(lambda: [pool.straight_line_batch(starts[i:i + 1], goals[i:i + 1])
-                                         for i in range(len(starts))], repeats)
+    free = pool.straight_line_batch(starts, goals)
+    batch = _best_time(lambda: pool.straight_line_batch(starts, goals), repeats)
+    one_by_one = _best_time(lambda: [pool.straight_line_batch(starts[i:i + 1], goals[i:i + 1])
+                                     for i in range(len(starts))], 1)
     assert free.tolist() == serial, "pool and in-process straight-line checks disagree"
     return {"num_requests": len(starts), "free_fraction": float(np.mean(serial)), "inprocess_ms": inprocess * 1e3,
-            "pool_batch_ms": batch * 1e3, "pool_one_by_one_ms": one_by_one * 1e3, "workers": workers}
+            "pool_batch_ms": batch * 1e3, "pool_one_by_one_ms": one_by_one * 1e3, "workers": pool.num_workers}
 
 
-def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: int | None = None) -> dict:
+def _measure(legacy: bool, spec, starts, goals, stream_q, workers, seed: int, quick: bool) -> dict:
+    checker_cls, planner_cls, pool_cls, seed_fn = _implementation(legacy)
+    checks_per_s, valid_fraction = _checks_per_second(checker_cls, spec, starts, goals,
+                                                      2_000 if quick else 20_000, seed)
+    out = {"checks_per_s": checks_per_s, "valid_fraction": valid_fraction,
+           **_plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed), "pool": {}}
+    batch_n = min(len(starts), 24 if quick else 100)
+    line_n = 64 if quick else 256
+    reps = -(-line_n // len(starts))
+    lines = (np.tile(starts, (reps, 1))[:line_n], np.tile(goals, (reps, 1))[:line_n])
+    for w in workers:
+        with pool_cls(spec, num_workers=w, seed=seed) as pool:
+            pool.wait_ready(timeout=180)
+            out["pool"][w] = _time_pool(pool, *stream_q, batch_n)
+            if w == max(workers):
+                out["straight_line_batch"] = _time_straight_lines(planner_cls(spec), pool, *lines, 1 if quick else 3)
+    return out
+
+
+def _compare(new: dict, old: dict) -> dict:
+    """Relative changes new vs legacy on the same queries (the 2% acceptance check)."""
+    rel = lambda a, b: (a - b) / b if b else float("nan")  # noqa: E731
+    return {"success_rate_rel": rel(new["success_rate"], old["success_rate"]),
+            "mean_steps_rel": rel(new["mean_steps"], old["mean_steps"]),
+            "within_2pct": abs(rel(new["success_rate"], old["success_rate"])) <= 0.02
+            and abs(rel(new["mean_steps"], old["mean_steps"])) <= 0.02,
+            "inprocess_speedup": new["plans_per_s"] / old["plans_per_s"],
+            "pool_stream_speedup": {w: new["pool"][w]["stream_plans_per_s"] / old["pool"][w]["stream_plans_per_s"]
+                                    for w in new["pool"]}}
+
+
+def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: int | None = None,
+        workers: list[int] | None = None, stream: int | None = None, legacy: bool = False) -> dict:
     """Measure the planner on `task`; returns a dict of the figures printed by `main`.
 
     Args:
       task: registry name of the task.
-      quick: fewer queries (a smoke run of ~1 minute on 2D Push).
+      quick: small sizes (a smoke run of a few seconds on 2D Push, for CI).
       seed: seeds the queries and the planners.
-      num_queries: in-process planner queries (default 40 quick, 200 full).
+      num_queries: in-process planner queries (default 24 quick, 200 full).
+      workers: pool sizes to time (default 1, 2 and the CPU count; 2 with quick).
+      stream: queries of the steady-stream pool measurement (default 2000; 32 with quick).
+      legacy: also measure the pre-issue-19 planner on the same queries (key "legacy", and "compare").
     """
     from mopa_jax.envs import make
-    from mopa_jax.planner import MotionPlanner, PlanStatus
 
     env = make(task)
     spec = env.planner_spec()
-    n = num_queries or (40 if quick else 200)
-    starts, goals = make_queries(env, spec, n, seed)
-
-    checks_per_s, valid_fraction = _checks_per_second(spec, starts, goals, 5_000 if quick else 50_000, seed)
-
-    planner = MotionPlanner(spec, seed=seed)
-    by_status: dict[str, list] = {s.value: [] for s in PlanStatus}
-    rrt_used, total_checks, steps = [], 0, {s.value: [] for s in PlanStatus}
-    t0 = time.perf_counter()
-    for q, g in zip(starts, goals):
-        result = planner.plan(q, g)
-        by_status[result.status.value].append(result.plan_time)
-        steps[result.status.value].append(result.num_steps)
-        rrt_used.append(result.solver_calls)
-        total_checks += result.num_checks
-    inprocess_time = time.perf_counter() - t0
-    statuses = {s: {"count": len(t), **(_percentiles(t) if t else {}),
-                    "mean_steps": float(np.mean(steps[s])) if t else 0.0} for s, t in by_status.items()}
-
+    n = num_queries or (24 if quick else 200)
     cores = os.cpu_count() or 1
-    pool_n = min(n, 24 if quick else 100)
-    repeats = 1 if quick else 3
-    pool_rates = {w: _time_pool_plans(spec, starts[:pool_n], goals[:pool_n], w, seed, repeats)
-                  for w in sorted({1, 2, cores})}
+    workers = sorted(set(workers or ([2] if quick else [1, 2, cores])))
+    stream = stream or (32 if quick else 2000)
+    starts, goals = make_queries(env, spec, max(n, stream), seed)
+    stream_q = (starts[:stream], goals[:stream])
+    starts, goals = starts[:n], goals[:n]
+    probe = _implementation(False)[1](spec)
+    out = {"task": task, "cpu_count": cores, "num_queries": n, "resolution_rad": spec.resolution,
+           "time_limit_s": probe.time_limit, "simplify_time_s": probe.simplify_time, "planner_range": spec.planner_range,
+           "workers": workers, "new": _measure(False, spec, starts, goals, stream_q, workers, seed, quick)}
+    if legacy:
+        out["legacy"] = _measure(True, spec, starts, goals, stream_q, workers, seed, quick)
+        out["compare"] = _compare(out["new"], out["legacy"])
+    return out
 
-    line_n = 256
-    reps = -(-line_n // n)
-    line_starts, line_goals = np.tile(starts, (reps, 1))[:line_n], np.tile(goals, (reps, 1))[:line_n]
-    lines = _time_straight_lines(spec, line_starts, line_goals, cores, repeats)
 
-    return {
-        "task": task, "cpu_count": cores, "num_queries": n, "resolution_rad": spec.resolution,
-        "time_limit_s": planner.time_limit, "simplify_time_s": planner.simplify_time,
-        "checks_per_s": checks_per_s, "valid_fraction": valid_fraction,
-        "planner_checks_per_s": total_checks / inprocess_time,
-        "inprocess_plans_per_s": n / inprocess_time, "rrt_fraction": float(np.mean(rrt_used)),
-        "statuses": statuses, "pool_plans_per_s": pool_rates, "pool_queries": pool_n, "timing_repeats": repeats,
-        "straight_line_batch": lines,
-    }
+def _print_one(name: str, m: dict) -> None:
+    print(f"[{name}] collision checks/s: {m['checks_per_s']:,.0f} raw ({m['valid_fraction']:.0%} valid), "
+          f"{m['planner_checks_per_s']:,.0f} inside plan calls; in-process {m['plans_per_s']:.1f} plans/s, "
+          f"RRT for {m['rrt_fraction']:.0%}, success {m['success_rate']:.1%}, mean H {m['mean_steps']:.2f}")
+    print(f"  {'status':<14}{'count':>7}{'median ms':>12}{'p90 ms':>10}{'mean H':>9}{'checks':>9}")
+    for status, s in m["statuses"].items():
+        print(f"  {status:<14}{s['count']:>7}{s['median_ms']:>12.2f}{s['p90_ms']:>10.1f}{s['mean_steps']:>9.1f}"
+              f"{s['mean_checks']:>9.0f}")
+    if m["rrt"]["count"]:
+        r = m["rrt"]
+        print(f"  RRT-Connect + simplify: median {r['median_ms']:.1f} ms (solve {r['solve_median_ms']:.1f}, "
+              f"simplify {r['simplify_median_ms']:.1f}), p90 {r['p90_ms']:.1f} ms")
+    print("  pool: " + "; ".join(f"{w} worker{'s' if w > 1 else ''}: stream {p['stream_plans_per_s']:.1f}/s, "
+                                 f"{p['batch_queries']}-batch {p['batch_plans_per_s']:.1f}/s" for w, p in m["pool"].items()))
+    lines = m["straight_line_batch"]
+    print(f"  straight-line check of {lines['num_requests']} requests ({lines['free_fraction']:.0%} free): "
+          f"in-process {lines['inprocess_ms']:.1f} ms, pool batch ({lines['workers']} workers) {lines['pool_batch_ms']:.1f} ms, "
+          f"one request per round trip {lines['pool_one_by_one_ms']:.1f} ms")
 
 
 def print_table(out: dict) -> None:
     """Print `run`'s figures as plain-text tables."""
     print(f"planner throughput: {out['task']}, {out['num_queries']} MoPA queries, {out['cpu_count']} CPU cores, "
-          f"resolution {out['resolution_rad']:.3g} rad, time limit {out['time_limit_s']:g} s, "
-          f"simplify {out['simplify_time_s']:g} s")
-    print(f"collision checks/s: {out['checks_per_s']:,.0f} raw ({out['valid_fraction']:.0%} of states on the query "
-          f"lines valid); {out['planner_checks_per_s']:,.0f} inside plan calls (OMPL callback included)")
-    print(f"in-process: {out['inprocess_plans_per_s']:.1f} plans/s, RRT used by {out['rrt_fraction']:.0%} of queries")
-    print(f"{'status':<14}{'count':>7}{'median ms':>12}{'p90 ms':>10}{'mean H':>9}")
-    for status, s in out["statuses"].items():
-        if s["count"]:
-            print(f"{status:<14}{s['count']:>7}{s['median_ms']:>12.1f}{s['p90_ms']:>10.1f}{s['mean_steps']:>9.1f}")
-    print(f"pool ({out['pool_queries']} queries, best of {out['timing_repeats']}): " + ", ".join(
-        f"{w} worker{'s' if w > 1 else ''} {r:.1f} plans/s" for w, r in out["pool_plans_per_s"].items()))
-    lines = out["straight_line_batch"]
-    print(f"straight-line check of {lines['num_requests']} requests ({lines['free_fraction']:.0%} free): "
-          f"in-process {lines['inprocess_ms']:.1f} ms, pool batch ({lines['workers']} workers, one round trip) "
-          f"{lines['pool_batch_ms']:.1f} ms, pool one request per round trip {lines['pool_one_by_one_ms']:.1f} ms")
+          f"resolution {out['resolution_rad']:.3g} rad, range {out['planner_range']:g}, time limit "
+          f"{out['time_limit_s']:g} s, simplify {out['simplify_time_s']:g} s")
+    _print_one("new", out["new"])
+    if "legacy" in out:
+        _print_one("legacy", out["legacy"])
+        c = out["compare"]
+        print(f"new vs legacy: success {c['success_rate_rel']:+.2%}, mean path length {c['mean_steps_rel']:+.2%} "
+              f"({'within' if c['within_2pct'] else 'NOT within'} 2%); in-process x{c['inprocess_speedup']:.2f}; "
+              "pool stream " + ", ".join(f"{w}w x{v:.2f}" for w, v in c["pool_stream_speedup"].items()))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -205,8 +274,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--num-queries", type=int, default=None)
+    parser.add_argument("--workers", type=int, nargs="+", default=None, help="pool sizes (default 1 2 CPU count)")
+    parser.add_argument("--stream", type=int, default=None, help="queries of the steady-stream measurement")
+    parser.add_argument("--legacy", action="store_true", help="also measure the pre-issue-19 planner")
+    parser.add_argument("--out", default=None, help="write the figures as JSON here")
     args = parser.parse_args(argv)
-    print_table(run(args.task, quick=args.quick, seed=args.seed, num_queries=args.num_queries))
+    out = run(args.task, quick=args.quick, seed=args.seed, num_queries=args.num_queries, workers=args.workers,
+              stream=args.stream, legacy=args.legacy)
+    print_table(out)
+    if args.out:
+        path = Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"argv": sys.argv[1:] if argv is None else argv, **out}, indent=2, default=str))
+        print(path)
 
 
 if __name__ == "__main__":

@@ -109,6 +109,9 @@ class CollisionChecker:
 
         self._passive = plain.qpos0.copy()
         self._passive_loaded = False
+        # Ignored body pairs (and, while attached, the object-vs-hand pairs) are MuJoCo excludes, so only the
+        # ignored geom pairs can produce a contact that the ignore matrix lets through.
+        self._geom_ignores = bool(spec.ignored_geom_pairs)
 
     @staticmethod
     def _ignore_pairs(matrix: np.ndarray, geoms_a, geoms_b) -> None:
@@ -197,6 +200,8 @@ class CollisionChecker:
         dist = contact.dist
         if dist.min() > self.threshold:
             return True
+        if not self._geom_ignores:  # every ignored pair is a MuJoCo exclude: a deep contact is a collision
+            return False
         geom = contact.geom[dist <= self.threshold]
         return bool(self._ignore[geom[:, 0], geom[:, 1]].all())
 
@@ -230,6 +235,36 @@ class CollisionChecker:
         self.data.qpos[self._robot_index] = q
         self._collide()
         return self._contacts_ok()
+
+    def robot_validity_fn(self, check_limits: bool = True):
+        """`is_valid_robot` as a closure over the current model, passive state and grasp (the hot path).
+
+        Same answer as `is_valid_robot` for every `q` (dof,); with `check_limits=False` the caller guarantees
+        that `q` is inside the joint limits (OMPL's states are: the space's bounds are the limits). It follows
+        `set_passive`; build a new one after `attach` or `detach` (they switch the model).
+        """
+        model, data, qpos, index = self.model, self.data, self.data.qpos, self._robot_index
+        kinematics, collision, contacts_ok = mujoco.mj_kinematics, mujoco.mj_collision, self._contacts_ok
+        in_limits = self._robot_in_limits
+        if self._attached_pose is not None:
+            collide = self._collide
+        else:
+            def collide():
+                kinematics(model, data)
+                collision(model, data)
+
+        def is_valid(q) -> bool:
+            self.num_checks += 1
+            if check_limits and not in_limits(q):
+                return False
+            if not self._passive_loaded:
+                qpos[:] = self._passive
+                self._passive_loaded = True
+            qpos[index] = q
+            collide()
+            return data.ncon == 0 or contacts_ok()
+
+        return is_valid
 
     def robot_to_full(self, q: np.ndarray) -> np.ndarray:
         """The full qpos (nq,) for robot joints `q` (dof,) and the current passive entries."""

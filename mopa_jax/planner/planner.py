@@ -265,18 +265,23 @@ class MotionPlanner:
 
     # ---- the pieces ----------------------------------------------------------------------------
 
-    def line_is_free(self, start: np.ndarray, goal: np.ndarray) -> bool:
-        """True iff every state on start -> goal (dof,) at `resolution` spacing (start excluded) is valid."""
+    def line_is_free(self, start: np.ndarray, goal: np.ndarray, goal_known_valid: bool = False) -> bool:
+        """True iff every state on start -> goal (dof,) at `resolution` spacing (start excluded) is valid.
+
+        The states are checked coarse to fine (the goal first, then ever finer halvings), so a colliding line
+        stops early; `goal_known_valid` skips the goal when the caller has just checked it.
+        """
         delta = goal - start
         n = max(1, math.ceil(float(np.linalg.norm(delta)) / self.resolution - 1e-9))
-        check = self.checker.is_valid_robot
-        for q in (start + _coarse_to_fine(n)[:, None] * delta).tolist():
+        fractions = _coarse_to_fine(n)[1:] if goal_known_valid else _coarse_to_fine(n)
+        check = self.checker.robot_validity_fn()
+        for q in (start + fractions[:, None] * delta).tolist():
             if not check(q):
                 return False
         return True
 
     def _back_off(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray | None, str]:
-        check = self.checker.is_valid_robot
+        check = self.checker.robot_validity_fn()
         step = self.spec.ith_step_size
         for _ in range(self.spec.ith_trials):
             to_start = start - goal
@@ -307,7 +312,7 @@ class MotionPlanner:
             bounds.setHigh(i, float(hi[i]))
         space.setBounds(bounds)
         setup = og.SimpleSetup(space)
-        check = self.checker.is_valid_robot
+        check = self.checker.robot_validity_fn(check_limits=False)  # OMPL's bounds are the joint limits
         setup.setStateValidityChecker(lambda state: check(state[0:dof]))
         si = setup.getSpaceInformation()
         si.setStateValidityCheckingResolution(min(0.5, self.resolution / space.getMaximumExtent()))
@@ -400,7 +405,7 @@ class MotionPlanner:
                 return finish(reason=reason)
         adjusted = not np.array_equal(goal, requested)
 
-        if self.line_is_free(start, goal):
+        if self.line_is_free(start, goal, goal_known_valid=True):
             near = float(np.max(np.abs(goal - start))) <= self.spec.dq_step
             status = PlanStatus.GOAL_ADJUSTED if adjusted else (PlanStatus.DIRECT if near else PlanStatus.INTERPOLATED)
             return finish(np.stack([start, goal]), status, goal)

@@ -4,12 +4,14 @@ Each worker process (started with 'spawn': the parent runs JAX threads, so never
 own `MotionPlanner` from the picklable `PlannerSpec`; OMPL's bindings never release the GIL, so
 processes, not threads, give parallelism. Requests and results cross as numpy arrays / `PlanResult`s.
 
-Scheduling: requests wait in one shared queue; each worker holds at most `max_inflight` of them (2:
-the next request is already in its pipe when it finishes one), new ones go to the worker holding the
-fewest, so fast workers take more (load balancing). `submit` sends what it can at once; a dispatcher
-thread in the parent reads results, feeds workers as they free up (so they stay busy while the caller
-does other work between `submit` and `collect`), and watches for crashes and deadlines. Every pipe is
-used under one lock.
+Scheduling: requests wait in one shared queue; each worker holds at most `max_inflight` of them (4: it
+always has the next ones at hand when it finishes one), new ones go to the worker holding the fewest, so
+fast workers take more (load balancing). Traffic is batched both ways: the parent sends each worker all the
+tasks it hands it at once in one message, and a worker sends its answers back as a list, flushed whenever it
+runs out of work or every 2 ms, so a steady stream costs a pipe message per few requests, not a round trip
+each. `submit` sends what it can at once; a dispatcher thread in the parent reads results, feeds workers as
+they free up (so they stay busy while the caller does other work between `submit` and `collect`), and
+watches for crashes (process sentinels) and deadlines. Every pipe is used under one lock.
 
 Failures: a worker that dies, or whose current request runs past `deadline` seconds, is killed and
 restarted. After a crash the request it was working on is retried once (the worker may have died of
@@ -40,47 +42,77 @@ from mopa_jax.planner.spec import PlannerSpec
 
 _POLL_SECONDS = 0.02
 _JOIN_SECONDS = 2.0
+_FLUSH_SECONDS = 0.002  # a worker sends its finished answers at least this often while it has more queued
 _LINES_CHUNK = 128
 _LINES_MIN_CHUNK = 8
 
 
 # ---- worker process ------------------------------------------------------------------------------
 
+def _run_task(planner: MotionPlanner, kind: str, payload):
+    if kind == "plan":
+        qpos, goal, attach, seed = payload
+        try:
+            return planner.plan(qpos, goal, attach=attach, seed=seed)
+        except Exception as err:  # noqa: BLE001 - a planner bug must not kill the worker
+            return failed_result(qpos[planner.checker.robot_qpos_ids], goal, f"worker error: {err!r}")
+    qpos, goals, attach = payload
+    out = np.zeros(len(goals), bool)
+    for i in range(len(goals)):
+        try:
+            out[i] = planner.straight_line_free(qpos[i], goals[i], attach=bool(attach[i]))
+        except Exception:  # noqa: BLE001 - "not free" is the safe answer
+            out[i] = False
+    return out
+
+
 def _worker_main(conn, spec: PlannerSpec, planner_kwargs: dict) -> None:
-    """Worker loop: build a MotionPlanner, then answer ("plan" | "lines", tag, payload) until None or EOF."""
+    """Worker loop: build a MotionPlanner, then answer batches of ("plan" | "lines", tag, payload) until None/EOF.
+
+    Every message from the parent is a list of tasks; the worker queues them locally and answers in the order
+    it received them, except that "lines" tasks (the caller blocks on them) go first. Answers go back as lists
+    of (tag, result), flushed whenever the local queue runs dry or `_FLUSH_SECONDS` have passed since the last
+    flush, so a steady stream costs one pipe message per few requests and the parent always knows within one
+    request what the worker is doing.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's business; it closes the pool.
     try:
         planner = MotionPlanner(spec, **planner_kwargs)
     except Exception:  # noqa: BLE001 - reported to the parent, which raises it with context
-        conn.send(("error", None, traceback.format_exc()))
+        conn.send(("error", traceback.format_exc()))
         return
-    conn.send(("ready", None, os.getpid()))
-    while True:
-        try:
+    conn.send(("ready", os.getpid()))
+    pending: collections.deque = collections.deque()
+    answers: list = []
+    last_flush = time.perf_counter()
+
+    def receive(block: bool) -> bool:
+        """Move every waiting message into `pending`; False once the parent says stop."""
+        while block or conn.poll():
             msg = conn.recv()
-        except (EOFError, OSError):
-            break
-        if msg is None:
-            break
-        kind, tag, payload = msg
-        if kind == "plan":
-            qpos, goal, attach, seed = payload
-            try:
-                out = planner.plan(qpos, goal, attach=attach, seed=seed)
-            except Exception as err:  # noqa: BLE001 - a planner bug must not kill the worker
-                out = failed_result(qpos[planner.checker.robot_qpos_ids], goal, f"worker error: {err!r}")
-        else:
-            qpos, goals, attach = payload
-            out = np.zeros(len(goals), bool)
-            for i in range(len(goals)):
-                try:
-                    out[i] = planner.straight_line_free(qpos[i], goals[i], attach=bool(attach[i]))
-                except Exception:  # noqa: BLE001 - "not free" is the safe answer
-                    out[i] = False
-        try:
-            conn.send(("result", tag, out))
-        except (EOFError, OSError):
-            break
+            if msg is None:
+                return False
+            pending.extendleft(reversed([task for task in msg if task[0] == "lines"]))
+            pending.extend(task for task in msg if task[0] != "lines")
+            block = False
+        return True
+
+    try:
+        while True:
+            if not receive(block=not pending and not answers):
+                break
+            if not pending:
+                conn.send(("results", answers))
+                answers, last_flush = [], time.perf_counter()
+                continue
+            kind, tag, payload = pending.popleft()
+            answers.append((tag, _run_task(planner, kind, payload)))
+            now = time.perf_counter()
+            if now - last_flush >= _FLUSH_SECONDS or (not pending and not conn.poll()):
+                conn.send(("results", answers))
+                answers, last_flush = [], now
+    except (EOFError, OSError):
+        pass
 
 
 # ---- parent side ---------------------------------------------------------------------------------
@@ -102,7 +134,9 @@ class _Worker:
     ready: bool = False
     pid: int | None = None
     busy_since: float | None = None  # start of the current request (or of startup, until "ready")
-    inflight: collections.deque = field(default_factory=collections.deque)  # _Tasks, in answer order
+    dead: bool = False  # its pipe broke or its process exited; restarted by the next _service
+    # tag -> _Task, in the order sent (the worker answers in that order, except that "lines" tasks jump ahead)
+    inflight: dict = field(default_factory=dict)
 
 
 class PlannerPool:
@@ -116,14 +150,15 @@ class PlannerPool:
         restarted (default 2 * (time_limit + simplify_time) + 2).
       seed: base seed; request `i` is planned with `request_seed(seed, i)` whichever worker takes it,
         so results match an in-process `MotionPlanner.plan(..., seed=request_seed(seed, i))`.
-      max_inflight: requests handed to a worker at once.
+      max_inflight: requests a worker holds at once (its local queue; more hides the refill latency, fewer
+        balances the end of a batch better).
       start_method: "spawn" or "forkserver" (never fork: the parent may run JAX threads).
       startup_timeout: seconds a new worker may take to build its planner.
       **planner_kwargs: forwarded to `MotionPlanner` (algorithm, simplify, simplify_time, invalid_target).
     """
 
     def __init__(self, spec: PlannerSpec, num_workers: int | None = None, time_limit: float | None = None,
-                 deadline: float | None = None, seed: int | None = None, max_inflight: int = 2,
+                 deadline: float | None = None, seed: int | None = None, max_inflight: int = 4,
                  start_method: str = "spawn", startup_timeout: float = 120.0, **planner_kwargs):
         if start_method not in ("spawn", "forkserver"):
             raise ValueError(f"start_method must be 'spawn' or 'forkserver' (not fork: JAX threads), "
@@ -365,7 +400,7 @@ class PlannerPool:
 
     def _raise_if_fatal(self) -> None:
         if self._fatal is not None:
-            raise RuntimeError(f"PlannerPool worker failed to start:\n{self._fatal}")
+            raise RuntimeError(f"PlannerPool failed (a worker could not start, or the dispatcher died):\n{self._fatal}")
 
     def _wake(self) -> None:
         try:
@@ -396,13 +431,21 @@ class PlannerPool:
             pass
 
     def _run(self) -> None:
+        try:
+            self._loop()
+        except Exception:  # noqa: BLE001 - a dispatcher bug must make calls raise, not hang
+            with self._cv:
+                self._fatal = self._fatal or f"dispatcher thread failed:\n{traceback.format_exc()}"
+                self._cv.notify_all()
+
+    def _loop(self) -> None:
         while True:
             with self._cv:
                 if self._closing:
                     return
                 self._dispatch()
                 waitables = [w.conn for w in self._workers] + [w.process.sentinel for w in self._workers]
-            mp_connection.wait(waitables + [self._wake_r], timeout=_POLL_SECONDS)
+            signalled = set(mp_connection.wait(waitables + [self._wake_r], timeout=_POLL_SECONDS))
             with self._cv:
                 if self._closing:
                     return
@@ -413,48 +456,59 @@ class PlannerPool:
                     pass
                 now = time.monotonic()
                 for i, w in enumerate(self._workers):
-                    self._service(i, w, now)
+                    self._service(i, w, now, w.conn in signalled, w.process.sentinel in signalled)
                 self._cv.notify_all()
                 if self._fatal is not None:
                     return  # every call raises from now on; close() still cleans up
 
     def _dispatch(self) -> None:
-        """Hand queued tasks to live, ready workers, always to the one holding the fewest (load balancing:
-        a batch of as many tasks as workers is spread one per worker, not max_inflight to the first)."""
+        """Hand queued tasks to ready workers, each to the one holding the fewest (load balancing: a batch of as
+        many tasks as workers is spread one per worker, not max_inflight to the first), one message per worker."""
+        if not self._queue:
+            return
+        free = [w for w in self._workers if w.ready and not w.dead and len(w.inflight) < self.max_inflight]
+        if not free:
+            return
         now = time.monotonic()
-        while self._queue:
-            free = [w for w in self._workers
-                    if w.ready and len(w.inflight) < self.max_inflight and w.process.is_alive()]
-            if not free:
-                return
+        sends: dict[int, list] = {}
+        while self._queue and free:
             w = min(free, key=lambda worker: len(worker.inflight))
             task = self._queue.popleft()
-            try:
-                w.conn.send((task.kind, task.tag, task.payload))
-            except (OSError, ValueError):
-                self._queue.appendleft(task)  # dead pipe: _service restarts the worker
-                return
             if not w.inflight:
                 w.busy_since = now
-            w.inflight.append(task)
+            w.inflight[task.tag] = task
+            sends.setdefault(w.index, []).append(task)
+            if len(w.inflight) >= self.max_inflight:
+                free.remove(w)
+        for index, tasks in sends.items():
+            w = self._workers[index]
+            try:
+                w.conn.send([(task.kind, task.tag, task.payload) for task in tasks])
+            except (OSError, ValueError):  # dead pipe: _service restarts the worker; the tasks wait in the queue
+                for task in reversed(tasks):
+                    del w.inflight[task.tag]
+                    self._queue.appendleft(task)
+                w.dead = True
 
-    def _service(self, i: int, w: _Worker, now: float) -> None:
+    def _service(self, i: int, w: _Worker, now: float, readable: bool = True, exited: bool = False) -> None:
         """Drain worker i's messages, then restart it if it died or overran its deadline."""
-        try:
-            while w.conn.poll():
-                kind, tag, payload = w.conn.recv()
-                if kind == "ready":
-                    w.ready, w.pid, w.busy_since = True, payload, None
-                elif kind == "error":
-                    self._fatal = payload
-                else:
-                    task = w.inflight.popleft()
-                    assert task.tag == tag, (task.tag, tag)
-                    self._deliver(task, payload)
-                    w.busy_since = now if w.inflight else None
-        except (EOFError, OSError):
-            pass
-        if not w.process.is_alive():
+        if readable:
+            try:
+                while w.conn.poll():
+                    kind, payload = w.conn.recv()
+                    if kind == "results":
+                        for tag, out in payload:
+                            self._deliver(w.inflight.pop(tag), out)
+                        w.busy_since = now if w.inflight else None
+                    elif kind == "ready":
+                        w.ready, w.pid, w.busy_since = True, payload, None
+                    else:
+                        self._fatal = payload
+            except (EOFError, OSError):
+                w.dead = True
+        if exited or w.dead:
+            if w.process.is_alive():  # a broken pipe of a live worker: treat it as a crash
+                self._kill(w)
             if not w.ready:
                 self._fatal = self._fatal or f"worker {i} exited with code {w.process.exitcode} before it was ready"
                 return
@@ -475,14 +529,16 @@ class PlannerPool:
         crash or a deadline overrun; the tasks queued behind it go back to the front of the queue."""
         self._kill(w)
         if w.inflight:
-            current = w.inflight.popleft()
+            tasks = list(w.inflight.values())
+            # The worker answers in send order, "lines" tasks first: the first of those is the one it was on.
+            current = next((t for t in tasks if t.kind == "lines"), tasks[0])
+            tasks.remove(current)
             current.crashes += 1
             if retry and current.crashes < 2:
-                w.inflight.appendleft(current)
+                tasks.insert(0, current)
             else:
                 self._deliver(current, None, reason)
-            for task in reversed(w.inflight):
-                self._queue.appendleft(task)
+            self._queue.extendleft(reversed(tasks))
             w.inflight.clear()
         self.num_restarts += 1
         self._workers[i] = self._spawn(i, now)

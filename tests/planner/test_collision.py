@@ -42,6 +42,31 @@ def test_matches_reference_rule_on_random_states(push2d_spec, push2d_qpos):
     assert checker.num_checks == 600
 
 
+def test_fast_validity_fn_matches_is_valid_robot(push2d_spec, push2d_qpos, grasp_spec):
+    """The hot-path closure gives is_valid_robot's answer: with ignored geom pairs (push2d), without limit
+    checks inside the limits, and while an object is attached (ignored pairs as MuJoCo excludes only)."""
+    rng = np.random.default_rng(1)
+    checker = CollisionChecker(push2d_spec)
+    checker.set_passive(push2d_qpos)
+    fast, unchecked = checker.robot_validity_fn(), checker.robot_validity_fn(check_limits=False)
+    answers = []
+    for _ in range(300):
+        q = rng.uniform(-3.3, 3.3, 4).tolist()
+        answers.append(checker.is_valid_robot(q))
+        assert fast(q) == answers[-1]
+        inside = np.clip(q, -3.0, 3.0).tolist()
+        assert unchecked(inside) == checker.is_valid_robot(inside)
+    assert 0.05 < np.mean(answers) < 0.95
+    grasp = CollisionChecker(grasp_spec)
+    qpos = grasp.model.qpos0.copy()
+    grasp.set_passive(qpos)
+    grasp.attach(qpos)
+    carried = grasp.robot_validity_fn()
+    for q in rng.uniform(-2.6, 2.6, (100, 2)).tolist():
+        assert carried(q) == grasp.is_valid_robot(q)
+    assert not carried([np.pi / 4, 0.0])  # the carried box in the post
+
+
 def test_ignored_pairs_and_robot_object_contacts(push2d_spec, push2d_qpos):
     checker = CollisionChecker(push2d_spec)
     qpos = push2d_qpos.copy()

@@ -61,6 +61,24 @@ def test_pool_matches_in_process_planner(pool, push2d_spec, push2d_qpos, push2d_
             PlanStatus.FAILED} <= statuses
 
 
+def test_stream_of_requests_is_batched_and_answered_exactly(pool, push2d_spec, push2d_qpos, push2d_queries):
+    """Many requests in flight at once (batched both ways): every one answered, each as in-process."""
+    rng = np.random.default_rng(3)
+    base = np.stack([push2d_queries.free, push2d_queries.in_obstacle, np.array([0.05, -0.08, 0.02, 0.0])])
+    goals = base[rng.integers(len(base), size=60)] + rng.uniform(-0.02, 0.02, (60, 4))
+    qpos = np.repeat(push2d_qpos[None], len(goals), axis=0)
+    ids = [("stream", i) for i in range(len(goals))]
+    pool.submit(ids[:30], qpos[:30], goals[:30])
+    pool.submit(ids[30:], qpos[30:], goals[30:])  # a second batch while the first is in flight
+    got = dict(pool.collect(timeout=60))
+    assert sorted(got) == ids
+    planner = MotionPlanner(push2d_spec)
+    for rid, q, g in zip(ids, qpos, goals):
+        expected = planner.plan(q, g)
+        assert got[rid].status is expected.status and expected.solver_calls == 0, (rid, expected.reason)
+        np.testing.assert_allclose(got[rid].path, expected.path)
+
+
 def test_submit_forms_and_input_errors(pool, push2d_qpos, push2d_queries):
     pool.submit([("a", push2d_qpos, push2d_queries.free, False), ("b", push2d_qpos, np.zeros(4))])
     with pytest.raises(ValueError, match="outstanding"):
