@@ -23,6 +23,7 @@ The env (and so JAX) is imported inside `run` only: the pool's 'spawn' workers r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -115,10 +116,12 @@ def _implementation(legacy: bool):
     return collision.CollisionChecker, planner.MotionPlanner, pool.PlannerPool, planner.request_seed
 
 
-def _plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed: int) -> dict:
-    """Plan every query in this process; per-status times, success rate, mean path length, RRT timings."""
+def _plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed: int, keep: bool = False) -> dict:
+    """Plan every query in this process; per-status times, success rate, mean path length, RRT timings
+    (and, with `keep`, the PlanResults under "_results")."""
     planner = planner_cls(spec, seed=seed)
     results = [planner.plan(q, g, seed=seed_fn(seed, i)) for i, (q, g) in enumerate(zip(starts, goals))]
+    extra = {"_results": results} if keep else {}
     total = sum(r.plan_time for r in results)
     statuses = {}
     for status in ("direct", "interpolated", "planned", "goal_adjusted", "failed"):
@@ -137,7 +140,37 @@ def _plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed: int) -> di
         "rrt": {"count": len(rrt), **({"solve_median_ms": float(np.median([r.solve_time for r in rrt]) * 1e3),
                                       "simplify_median_ms": float(np.median([r.simplify_time for r in rrt]) * 1e3),
                                       **_percentiles([r.plan_time for r in rrt])} if rrt else {})},
+        **extra,
     }
+
+
+SWEEP = ((0.1, 0.1), (0.2, 0.1), (0.3, 0.1), (0.5, 0.1), (0.1, 0.05), (0.3, 0.05))  # (range, simplify s)
+
+
+def _sweep_settings(spec, starts, goals, results, seed: int) -> list[dict]:
+    """RRT-Connect range and simplify budget on the queries that needed RRT (same seeds); the mean path length
+    of the whole query set (the other queries never reach OMPL, so they keep their plans) vs today's setting."""
+    from mopa_jax.planner import MotionPlanner, request_seed
+
+    rrt = [i for i, r in enumerate(results) if r.solver_calls]
+    fixed = [r.num_steps for r in results if r.success and not r.solver_calls]
+    rows = []
+    for planner_range, simplify_time in SWEEP:
+        planner = MotionPlanner(dataclasses.replace(spec, planner_range=planner_range), simplify_time=simplify_time)
+        rs = [planner.plan(starts[i], goals[i], seed=request_seed(seed, i)) for i in rrt]
+        ok = [r for r in rs if r.success]
+        steps = fixed + [r.num_steps for r in ok]
+        rows.append({"planner_range": planner_range, "simplify_time_s": simplify_time, "rrt_queries": len(rs),
+                     "rrt_success": len(ok), "rrt_mean_steps": float(np.mean([r.num_steps for r in ok])) if ok else 0.0,
+                     "all_success_rate": (len(fixed) + len(ok)) / len(results), "all_mean_steps": float(np.mean(steps)),
+                     "mean_checks": float(np.mean([r.num_checks for r in rs])),
+                     **({"solve_median_ms": float(np.median([r.solve_time for r in ok]) * 1e3),
+                         "simplify_median_ms": float(np.median([r.simplify_time for r in ok]) * 1e3),
+                         **_percentiles([r.plan_time for r in ok])} if ok else {})})
+    base = rows[0]
+    for row in rows:
+        row["all_mean_steps_rel"] = row["all_mean_steps"] / base["all_mean_steps"] - 1.0
+    return rows
 
 
 def _time_pool(pool, starts, goals, batch_n: int) -> dict:
@@ -169,12 +202,15 @@ def _time_straight_lines(planner, pool, starts, goals, repeats: int) -> dict:
             "pool_batch_ms": batch * 1e3, "pool_one_by_one_ms": one_by_one * 1e3, "workers": pool.num_workers}
 
 
-def _measure(legacy: bool, spec, starts, goals, stream_q, workers, seed: int, quick: bool) -> dict:
+def _measure(legacy: bool, spec, starts, goals, stream_q, workers, seed: int, quick: bool, sweep: bool = False) -> dict:
     checker_cls, planner_cls, pool_cls, seed_fn = _implementation(legacy)
     checks_per_s, valid_fraction = _checks_per_second(checker_cls, spec, starts, goals,
                                                       2_000 if quick else 20_000, seed)
     out = {"checks_per_s": checks_per_s, "valid_fraction": valid_fraction,
-           **_plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed), "pool": {}}
+           **_plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed, keep=True), "pool": {}}
+    results = out.pop("_results")
+    if sweep:
+        out["sweep"] = _sweep_settings(spec, starts, goals, results, seed)
     batch_n = min(len(starts), 24 if quick else 100)
     line_n = 64 if quick else 256
     reps = -(-line_n // len(starts))
@@ -201,7 +237,8 @@ def _compare(new: dict, old: dict) -> dict:
 
 
 def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: int | None = None,
-        workers: list[int] | None = None, stream: int | None = None, legacy: bool = False) -> dict:
+        workers: list[int] | None = None, stream: int | None = None, legacy: bool = False,
+        sweep: bool = False) -> dict:
     """Measure the planner on `task`; returns a dict of the figures printed by `main`.
 
     Args:
@@ -212,6 +249,7 @@ def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: i
       workers: pool sizes to time (default 1, 2 and the CPU count; 2 with quick).
       stream: queries of the steady-stream pool measurement (default 2000; 32 with quick).
       legacy: also measure the pre-issue-19 planner on the same queries (key "legacy", and "compare").
+      sweep: re-plan the RRT queries with the `SWEEP` ranges and simplify budgets (key "new" / "sweep").
     """
     from mopa_jax.envs import make
 
@@ -227,7 +265,7 @@ def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: i
     probe = _implementation(False)[1](spec)
     out = {"task": task, "cpu_count": cores, "num_queries": n, "resolution_rad": spec.resolution,
            "time_limit_s": probe.time_limit, "simplify_time_s": probe.simplify_time, "planner_range": spec.planner_range,
-           "workers": workers, "new": _measure(False, spec, starts, goals, stream_q, workers, seed, quick)}
+           "workers": workers, "new": _measure(False, spec, starts, goals, stream_q, workers, seed, quick, sweep)}
     if legacy:
         out["legacy"] = _measure(True, spec, starts, goals, stream_q, workers, seed, quick)
         out["compare"] = _compare(out["new"], out["legacy"])
@@ -248,6 +286,12 @@ def _print_one(name: str, m: dict) -> None:
               f"simplify {r['simplify_median_ms']:.1f}), p90 {r['p90_ms']:.1f} ms")
     print("  pool: " + "; ".join(f"{w} worker{'s' if w > 1 else ''}: stream {p['stream_plans_per_s']:.1f}/s, "
                                  f"{p['batch_queries']}-batch {p['batch_plans_per_s']:.1f}/s" for w, p in m["pool"].items()))
+    for row in m.get("sweep", []):
+        print(f"  range {row['planner_range']:g}, simplify {row['simplify_time_s']:g} s: RRT success "
+              f"{row['rrt_success']}/{row['rrt_queries']}, RRT mean H {row['rrt_mean_steps']:.1f}, all-query mean H "
+              f"{row['all_mean_steps']:.2f} ({row['all_mean_steps_rel']:+.1%}), plan median {row.get('median_ms', 0):.1f} ms "
+              f"(solve {row.get('solve_median_ms', 0):.1f}, simplify {row.get('simplify_median_ms', 0):.1f}), "
+              f"{row['mean_checks']:.0f} checks")
     lines = m["straight_line_batch"]
     print(f"  straight-line check of {lines['num_requests']} requests ({lines['free_fraction']:.0%} free): "
           f"in-process {lines['inprocess_ms']:.1f} ms, pool batch ({lines['workers']} workers) {lines['pool_batch_ms']:.1f} ms, "
@@ -277,10 +321,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=None, help="pool sizes (default 1 2 CPU count)")
     parser.add_argument("--stream", type=int, default=None, help="queries of the steady-stream measurement")
     parser.add_argument("--legacy", action="store_true", help="also measure the pre-issue-19 planner")
+    parser.add_argument("--sweep", action="store_true", help="re-plan the RRT queries with other ranges/budgets")
     parser.add_argument("--out", default=None, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     out = run(args.task, quick=args.quick, seed=args.seed, num_queries=args.num_queries, workers=args.workers,
-              stream=args.stream, legacy=args.legacy)
+              stream=args.stream, legacy=args.legacy, sweep=args.sweep)
     print_table(out)
     if args.out:
         path = Path(args.out)
