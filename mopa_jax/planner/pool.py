@@ -2,7 +2,8 @@
 
 Each worker process (started with 'spawn': the parent runs JAX threads, so never 'fork') rebuilds its
 own `MotionPlanner` from the picklable `PlannerSpec`; OMPL's bindings never release the GIL, so
-processes, not threads, give parallelism. Requests and results cross as numpy arrays / `PlanResult`s.
+processes, not threads, give parallelism. Requests and results cross as numpy arrays and plain tuples (a
+`PlanResult` is rebuilt in the parent).
 
 Scheduling: requests wait in one shared queue; each worker holds at most `max_inflight` of them (4: it
 always has the next ones at hand when it finishes one), new ones go to the worker holding the fewest, so
@@ -37,7 +38,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from mopa_jax.planner.planner import MotionPlanner, PlanResult, failed_result, request_seed
+from mopa_jax.planner.planner import MotionPlanner, PlanResult, PlanStatus, failed_result, request_seed
 from mopa_jax.planner.spec import PlannerSpec
 
 _POLL_SECONDS = 0.02
@@ -49,13 +50,26 @@ _LINES_MIN_CHUNK = 8
 
 # ---- worker process ------------------------------------------------------------------------------
 
+def _to_wire(result: PlanResult) -> tuple:
+    """A PlanResult as a plain tuple: it pickles in about half the time of the dataclass with its enum."""
+    return (result.path, result.status.value, result.goal, result.goal_adjusted, result.plan_time,
+            result.solve_time, result.simplify_time, result.num_checks, result.solver_calls, result.reason)
+
+
+def _from_wire(fields: tuple) -> PlanResult:
+    path, status, goal, adjusted, plan_time, solve_time, simplify_time, checks, calls, reason = fields
+    return PlanResult(path=path, status=PlanStatus(status), goal=goal, goal_adjusted=adjusted, plan_time=plan_time,
+                      solve_time=solve_time, simplify_time=simplify_time, num_checks=checks, solver_calls=calls,
+                      reason=reason)
+
+
 def _run_task(planner: MotionPlanner, kind: str, payload):
     if kind == "plan":
         qpos, goal, attach, seed = payload
         try:
-            return planner.plan(qpos, goal, attach=attach, seed=seed)
+            return _to_wire(planner.plan(qpos, goal, attach=attach, seed=seed))
         except Exception as err:  # noqa: BLE001 - a planner bug must not kill the worker
-            return failed_result(qpos[planner.checker.robot_qpos_ids], goal, f"worker error: {err!r}")
+            return _to_wire(failed_result(qpos[planner.checker.robot_qpos_ids], goal, f"worker error: {err!r}"))
     qpos, goals, attach = payload
     out = np.zeros(len(goals), bool)
     for i in range(len(goals)):
@@ -550,5 +564,7 @@ class PlannerPool:
         if payload is None:
             qpos, goal = task.payload[0], task.payload[1]
             payload = failed_result(qpos[np.asarray(self.spec.robot_qpos_ids)], goal, reason)
+        else:
+            payload = _from_wire(payload)
         if task.request_id in self._outstanding:
             self._done[task.request_id] = payload

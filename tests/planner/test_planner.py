@@ -23,7 +23,9 @@ def _assert_executable(result, spec, start, goal):
 
 @pytest.fixture(scope="module")
 def planner(push2d_spec):
-    return MotionPlanner(push2d_spec, seed=0)
+    # A seeded solve is the same search whatever the time limit, as long as it finishes; the known planned
+    # query takes ~20k checks (~0.4 s on an idle 2-core CPU), so 5 s keeps it from timing out under load.
+    return MotionPlanner(push2d_spec, seed=0, time_limit=5.0)
 
 
 def test_planned_path_is_collision_free_under_dense_recheck(planner, push2d_spec, push2d_qpos, push2d_queries,
@@ -36,7 +38,7 @@ def test_planned_path_is_collision_free_under_dense_recheck(planner, push2d_spec
     assert not result.goal_adjusted and result.solver_calls == 1 and planner.num_solves == solves + 1
     _assert_executable(result, push2d_spec, start, goal)
     assert recheck(push2d_spec, push2d_qpos, result.path, step=0.01) == []
-    assert 0 < result.solve_time < result.plan_time <= push2d_spec.time_limit + 0.5
+    assert 0 < result.solve_time < result.plan_time <= planner.time_limit + 0.5
     assert result.num_checks > 0
 
 
@@ -143,9 +145,9 @@ def test_seeded_plans_repeat_and_rrt_star_is_selectable(grasp_spec):
     assert first.status is PlanStatus.PLANNED
     np.testing.assert_array_equal(first.path, again.path)
 
-    star = MotionPlanner(grasp_spec, algorithm="rrt_star", time_limit=0.2).plan(qpos, goal, attach=True, seed=3)
+    star = MotionPlanner(grasp_spec, algorithm="rrt_star", time_limit=0.5).plan(qpos, goal, attach=True, seed=3)
     assert star.status is PlanStatus.PLANNED, star.reason
-    assert star.solve_time == pytest.approx(0.2, abs=0.1)  # RRT* uses its whole budget
+    assert star.solve_time == pytest.approx(0.5, abs=0.2)  # RRT* uses its whole budget
 
 
 def test_resample_path_hand_computed():

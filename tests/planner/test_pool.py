@@ -34,7 +34,8 @@ def _batch(push2d_qpos, push2d_queries):
 
 @pytest.fixture(scope="module")
 def pool(push2d_spec):
-    with PlannerPool(push2d_spec, num_workers=2, seed=SEED) as p:
+    # 5 s solves: the known planned query takes ~20k checks, too close to the 1 s default on a loaded machine.
+    with PlannerPool(push2d_spec, num_workers=2, seed=SEED, time_limit=5.0) as p:
         p.wait_ready(timeout=60)
         yield p
 
@@ -48,7 +49,9 @@ def test_pool_matches_in_process_planner(pool, push2d_spec, push2d_qpos, push2d_
     assert time.monotonic() - t0 < 0.05 and len(early) < len(ids)
     got = dict(early + pool.collect(timeout=30))
     assert sorted(got) == ids.tolist()
-    planner = MotionPlanner(push2d_spec)
+    # A seeded solve is the same search whatever the time limit, as long as it finishes: a long limit keeps
+    # this reference from timing out on a loaded machine while the pool's workers use the same cores.
+    planner = MotionPlanner(push2d_spec, time_limit=10.0)
     for rid, q, g in zip(ids, qpos, goals):
         expected = planner.plan(q, g, seed=request_seed(SEED, int(rid)))
         result = got[int(rid)]
