@@ -34,7 +34,8 @@ def _batch(push2d_qpos, push2d_queries):
 
 @pytest.fixture(scope="module")
 def pool(push2d_spec):
-    with PlannerPool(push2d_spec, num_workers=2, seed=SEED) as p:
+    # 5 s solves: the known planned query takes ~20k checks, too close to the 1 s default on a loaded machine.
+    with PlannerPool(push2d_spec, num_workers=2, seed=SEED, time_limit=5.0) as p:
         p.wait_ready(timeout=60)
         yield p
 
@@ -48,7 +49,9 @@ def test_pool_matches_in_process_planner(pool, push2d_spec, push2d_qpos, push2d_
     assert time.monotonic() - t0 < 0.05 and len(early) < len(ids)
     got = dict(early + pool.collect(timeout=30))
     assert sorted(got) == ids.tolist()
-    planner = MotionPlanner(push2d_spec)
+    # A seeded solve is the same search whatever the time limit, as long as it finishes: a long limit keeps
+    # this reference from timing out on a loaded machine while the pool's workers use the same cores.
+    planner = MotionPlanner(push2d_spec, time_limit=10.0)
     for rid, q, g in zip(ids, qpos, goals):
         expected = planner.plan(q, g, seed=request_seed(SEED, int(rid)))
         result = got[int(rid)]
@@ -59,6 +62,24 @@ def test_pool_matches_in_process_planner(pool, push2d_spec, push2d_qpos, push2d_
     statuses = {r.status for r in got.values()}
     assert {PlanStatus.INTERPOLATED, PlanStatus.GOAL_ADJUSTED, PlanStatus.DIRECT, PlanStatus.PLANNED,
             PlanStatus.FAILED} <= statuses
+
+
+def test_stream_of_requests_is_batched_and_answered_exactly(pool, push2d_spec, push2d_qpos, push2d_queries):
+    """Many requests in flight at once (batched both ways): every one answered, each as in-process."""
+    rng = np.random.default_rng(3)
+    base = np.stack([push2d_queries.free, push2d_queries.in_obstacle, np.array([0.05, -0.08, 0.02, 0.0])])
+    goals = base[rng.integers(len(base), size=60)] + rng.uniform(-0.02, 0.02, (60, 4))
+    qpos = np.repeat(push2d_qpos[None], len(goals), axis=0)
+    ids = [("stream", i) for i in range(len(goals))]
+    pool.submit(ids[:30], qpos[:30], goals[:30])
+    pool.submit(ids[30:], qpos[30:], goals[30:])  # a second batch while the first is in flight
+    got = dict(pool.collect(timeout=60))
+    assert sorted(got) == ids
+    planner = MotionPlanner(push2d_spec)
+    for rid, q, g in zip(ids, qpos, goals):
+        expected = planner.plan(q, g)
+        assert got[rid].status is expected.status and expected.solver_calls == 0, (rid, expected.reason)
+        np.testing.assert_allclose(got[rid].path, expected.path)
 
 
 def test_submit_forms_and_input_errors(pool, push2d_qpos, push2d_queries):
