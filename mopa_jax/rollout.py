@@ -44,17 +44,21 @@ The other systems are static switches of `RolloutSpec` on the same mechanism:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import Mesh
 
 from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_command, needs_planner,
                                    rescale_action)
 from mopa_jax.agents.networks import Params, SACNetworks
 from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
 from mopa_jax.ik import IKSpace, ik_joint_target, ik_segment_action
+from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
 
 ACT, WAIT, FOLLOW = 0, 1, 2
@@ -347,6 +351,19 @@ def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Ar
     new_state = jax.tree.map(
         lambda new, old: jnp.where(stepping.reshape((n,) + (1,) * (new.ndim - 1)), new, old), stepped, env_state)
     return new_state, stepped.replace(mjx_data=None)
+
+
+def compile_step_envs(env: Env, mesh: Mesh) -> Callable[[EnvState, jax.Array, jax.Array], tuple[EnvState, EnvState]]:
+    """`step_envs` of `env` under `jax.jit`, the env axis split over `mesh`: the one physics program of a task.
+
+    Training, evaluation, the Gymnasium vector env, the benchmarks and the tests all step a task through
+    this function, so each (task, batch size) compiles once and the persistent compilation cache serves the
+    same program to every later user (its key includes the jitted function's name and shardings). Inputs
+    committed to another sharding of `mesh` are refused by jit: give them the env-axis split.
+    """
+    split = split_leading(mesh)
+    # Explicit input shardings: every caller gets the same program (and cache key) however it placed its inputs.
+    return jax.jit(functools.partial(step_envs, env), in_shardings=(split, split, split), out_shardings=(split, None))
 
 
 def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvState, stepped: EnvState,

@@ -40,8 +40,8 @@ from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import sac as sac_lib
 from mopa_jax.agents import td3 as td3_lib
 from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
-from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, finish_step, init_rollout, receive_plans, route_decisions,
-                              sample_actions, step_envs, step_targets)
+from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, compile_step_envs, finish_step, init_rollout,
+                              receive_plans, route_decisions, sample_actions, step_targets)
 from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
@@ -148,12 +148,12 @@ class Trainer:
                                        static_argnames=("random_actions", "deterministic"), out_shardings=env_split)
         self._route = jax.jit(functools.partial(route_decisions, env, self.spec), out_shardings=(rs_sharding, env_split))
         self._receive = jax.jit(receive_plans, out_shardings=rs_sharding)
-        # `advance` as three compiled steps: the waypoint targets, the physics (`step_envs`, the same program
-        # for every algorithm on a task, so the compilation cache serves it across runs) and the bookkeeping
+        # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
+        # program for every algorithm, the tests and the benchmarks of a task) and the bookkeeping
         # with the replay insert. The replay is donated so the insert updates it in place; evaluation reuses
         # the same compiled steps with `store=False`.
-        self._step_targets = jax.jit(functools.partial(step_targets, self.spec))
-        self._step_envs = jax.jit(functools.partial(step_envs, env), out_shardings=(rs_sharding.env, None))
+        self._step_targets = jax.jit(functools.partial(step_targets, self.spec), out_shardings=(env_split, env_split))
+        self._step_envs = compile_step_envs(env, self.mesh)
         self._finish_and_store = jax.jit(self._finish_and_store_fn, donate_argnums=(1,),
                                          out_shardings=(rs_sharding, replay_sharding, None))
         self._init_rollout = jax.jit(init_rollout_fn, out_shardings=rs_sharding)

@@ -39,7 +39,7 @@ from gymnasium.vector.utils import batch_space
 from mujoco import mjx
 
 from mopa_jax.action_space import ActionSpace, direct_joint_delta, gripper_command, needs_planner, rescale_action
-from mopa_jax.envs import TASK_NAMES, Env, EnvState, batch_reset, batch_step, make
+from mopa_jax.envs import TASK_NAMES, Env, EnvState, batch_reset, make
 
 # registry name -> Gymnasium id
 GYM_IDS: dict[str, str] = {
@@ -379,15 +379,25 @@ class MopaVectorEnv(VectorEnv):
 @functools.cache
 def _batch_functions(env: Env, num_envs: int, direct_scale_by_omega: bool):
     """Jitted (reset(key) -> batched EnvState, step(state, u) -> EnvState) for a batch of `num_envs`."""
+    from mopa_jax.parallel import make_mesh, split_leading
+    from mopa_jax.rollout import compile_step_envs
 
     def reset(key):
         return batch_reset(env, key, num_envs)
 
-    def step(state, u):
-        q = state.mjx_data.qpos[:, env.robot_qpos_ids]
-        return batch_step(env, state, direct_targets(env, q, u, direct_scale_by_omega))
+    def targets(state, u):
+        return direct_targets(env, state.mjx_data.qpos[:, env.robot_qpos_ids], u, direct_scale_by_omega)
 
-    return jax.jit(reset), jax.jit(step)
+    # The physics is the trainer's compiled step (one program per task and batch size, see `compile_step_envs`).
+    mesh = make_mesh(1)
+    split = split_leading(mesh)
+    physics, targets_fn = compile_step_envs(env, mesh), jax.jit(targets, out_shardings=split)
+    stepping = jax.device_put(jnp.ones(num_envs, bool), split)
+
+    def step(state, u):
+        return physics(state, targets_fn(state, u), stepping)[0]
+
+    return jax.jit(reset, out_shardings=split), step
 
 
 def make_gym(name: str, use_planner: bool = False, render_mode: str | None = None,

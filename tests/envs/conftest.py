@@ -1,9 +1,11 @@
 """Shared compiled env functions for tests/envs (MJX compiles are the cost: one reset + one step per task).
 
 Every test that runs a task goes through `compiled(name)`, so each task's vmapped reset and auto-resetting
-batch step are traced and compiled once per session, always with the same batch shape (`BATCH[name]`).
+batch step are traced and compiled once per session, always with the same batch shape (`BATCH[name]`). The
+step is the trainer's own compiled physics step (`mopa_jax.rollout.compile_step_envs`) at the trainer tests'
+batch sizes, so the persistent compilation cache serves one program to the env tests, the trainer tests,
+the Gymnasium vector env and the benchmarks' quick mode.
 """
-
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,10 +16,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mopa_jax.envs import Env, EnvState, batch_step, make
+from mopa_jax import parallel
+from mopa_jax.envs import Env, EnvState, make
+from mopa_jax.rollout import compile_step_envs
 
-# One batch shape per task, used by every test (a different shape would compile again).
-BATCH = {"push2d": 8, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
+# One batch shape per task, used by every test (a different shape would compile again): the envs of the
+# trainer tests (tests/test_train.py TINY, tests/test_algos.py SAWYER_TINY).
+BATCH = {"push2d": 4, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
+# Preset overrides baked into the compiled step: push2d with the trainer tests' horizon (TINY's 60 steps), so
+# that the env tests, the trainer tests and the Gymnasium vector env test step one program.
+OVERRIDES = {"push2d": {"horizon": 60}}
 
 
 @dataclass
@@ -28,15 +36,26 @@ class CompiledEnv:
       env: the task.
       batch: number of envs in every call.
       reset: keys (batch, 2) -> EnvState with a leading batch axis.
-      step: (EnvState, targets (batch, action_size)) -> EnvState, auto-resetting (`mopa_jax.envs.batch_step`).
-      traces: how many times reset / step were traced (to catch silent recompiles).
+      physics: the trainer's compiled `step_envs` (state, targets, stepping) -> (state, step results).
     """
 
     env: Env
     batch: int
     reset: Callable[[jax.Array], EnvState]
-    step: Callable[[EnvState, jax.Array], EnvState]
-    traces: dict[str, int]
+    physics: Callable[[EnvState, jax.Array, jax.Array], tuple[EnvState, EnvState]]
+
+    sharding: jax.sharding.Sharding
+
+    def step(self, state: EnvState, targets: jax.Array) -> EnvState:
+        """(EnvState, targets (batch, action_size)) -> EnvState, every env stepped and auto-reset."""
+        # Inputs placed as the trainer's are (committed, env axis split): one call signature, no re-trace.
+        args = jax.device_put((state, jnp.asarray(targets), jnp.ones((self.batch,), bool)), self.sharding)
+        return self.physics(*args)[0]
+
+    @property
+    def traces(self) -> dict[str, int]:
+        """Executables compiled for reset / step so far (more than one means a silent recompile)."""
+        return {"reset": self.reset._cache_size(), "step": self.physics._cache_size()}
 
     def reset_seed(self, seed: int) -> EnvState:
         return self.reset(jax.random.split(jax.random.PRNGKey(seed), self.batch))
@@ -55,19 +74,12 @@ _CACHE: dict[str, CompiledEnv] = {}
 def compiled(name: str) -> CompiledEnv:
     """The session-wide `CompiledEnv` of task `name` (built on first use)."""
     if name not in _CACHE:
-        env = make(name)
-        traces = {"reset": 0, "step": 0}
-
-        def reset(keys):
-            traces["reset"] += 1
-            return jax.vmap(env.reset)(keys)
-
-        def step(state, targets):
-            traces["step"] += 1
-            return batch_step(env, state, targets)
-
-        _CACHE[name] = CompiledEnv(env=env, batch=BATCH[name], reset=jax.jit(reset), step=jax.jit(step),
-                                   traces=traces)
+        env = make(name, **OVERRIDES.get(name, {}))
+        mesh = parallel.make_mesh(1)
+        split = parallel.split_leading(mesh)
+        reset = jax.jit(jax.vmap(env.reset), out_shardings=split)
+        _CACHE[name] = CompiledEnv(env=env, batch=BATCH[name], reset=reset, physics=compile_step_envs(env, mesh),
+                                   sharding=split)
     return _CACHE[name]
 
 

@@ -111,19 +111,22 @@ def test_planner_wrapper_routes_large_actions_and_passes_the_checker():
 
 
 def test_vector_env_steps_a_batch_of_4_with_auto_reset():
-    # One MJX compile (batch 4, horizon 3); gymnasium.make_vec reaches the same cached jit.
-    venv = gymnasium.make_vec("mopa_jax/Push2D-v0", num_envs=4, vectorization_mode="vector_entry_point", horizon=3)
+    # The physics step is the trainer tests' program (batch 4, horizon 60: tests/envs/conftest.py), served by the
+    # compilation cache; gymnasium.make_vec reaches the same cached jit.
+    horizon = 60
+    venv = gymnasium.make_vec("mopa_jax/Push2D-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                              horizon=horizon)
     assert isinstance(venv, MopaVectorEnv) and venv.num_envs == 4
     obs, _ = venv.reset(seed=0)
     assert obs.shape == (4, 20) and obs.dtype == np.float32
     venv.action_space.seed(0)
-    for t in range(3):
+    for t in range(horizon):
         actions = venv.action_space.sample()
         assert actions.shape == (4, 4)
         obs, reward, terminated, truncated, info = venv.step(actions)
         assert obs.shape == (4, 20) and reward.shape == (4,) and np.isfinite(obs).all()
     ended = terminated | truncated
-    assert ended.all(), "every env reaches the 3-step horizon"
+    assert ended.all(), "every env reaches the horizon"
     assert info["_final_obs"].all() and np.stack(info["final_obs"]).shape == (4, 20)
     assert np.asarray(venv.state.step_count).tolist() == [0, 0, 0, 0], "auto-reset started new episodes"
     # After the reset the new episodes' observations are returned, not the final ones.

@@ -35,15 +35,15 @@ def random_direct_targets(env, q: np.ndarray, rng: np.random.Generator) -> np.nd
 # ---- batched MJX env ----------------------------------------------------------------------------------
 def test_batch_shapes_dtypes_finite(get_compiled):
     c = get_compiled(NAME)
-    assert c.batch == 8
+    assert c.batch == 4  # the trainer tests' batch (tests/envs/conftest.py)
     s = c.reset_seed(3)
     rng = np.random.default_rng(0)
     for _ in range(3):
         q = np.asarray(s.mjx_data.qpos[:, c.env.robot_qpos_ids])
         s = c.step(s, jnp.asarray(random_direct_targets(c.env, q, rng), jnp.float32))
-    assert s.obs.shape == (8, 20) and s.obs.dtype == jnp.float32
+    assert s.obs.shape == (4, 20) and s.obs.dtype == jnp.float32
     assert s.reward.dtype == jnp.float32 and s.done.dtype == jnp.bool_ and s.step_count.dtype == jnp.int32
-    assert s.mjx_data.qpos.shape == (8, c.env.mj_model.nq)
+    assert s.mjx_data.qpos.shape == (4, c.env.mj_model.nq)
     for leaf in jax.tree.leaves(s):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert np.all(np.isfinite(np.asarray(leaf)))
@@ -96,7 +96,7 @@ def test_reset_distribution_matches_original_rule(get_compiled):
     env, m = c.env, c.env.mj_model
     d = mujoco.MjData(m)
     boxes, goals = [], []
-    for seed in range(8):  # 64 episode starts with the one compiled batch shape
+    for seed in range(64 // c.batch):  # 64 episode starts with the one compiled batch shape
         qpos = np.asarray(c.reset_seed(100 + seed).mjx_data.qpos)
         for q in qpos:
             d.qpos[:] = q
