@@ -218,14 +218,15 @@ def ik_joint_target(env: Env, space: IKSpace, data: mjx.Data, u: jax.Array) -> I
     return solve_ik(env, data, target_pos, target_quat, space.config, pos_dims=p)
 
 
-def ik_segment_action(env: Env, space: IKSpace, data: mjx.Data, dq_step: float):
+def ik_segment_action(env: Env, space: IKSpace, data: mjx.Data, dq_step: float, gripper: jax.Array | None = None):
     """A `replay.SegmentAction` for reused path segments in the end-effector action space (MoPA-SAC IK).
 
     The action of the segment from waypoint n to k is the IK site's displacement between the two
     waypoints' forward kinematics, in units of `action_range` (position, and the world-frame rotation
-    vector of q_k q_n^-1), with gripper entries 0; it would call the planner iff some joint moves more
-    than `dq_step` (MoPA-SAC IK's routing). `data` is the env's (single, forward-computed) state, whose
-    non-robot joints are irrelevant to the site pose.
+    vector of q_k q_n^-1), with gripper entries `gripper` (gripper_dim,), the raw command executed along
+    the path (default 0); it would call the planner iff some joint moves more than `dq_step` (MoPA-SAC
+    IK's routing). `data` is the env's (single, forward-computed) state, whose non-robot joints are
+    irrelevant to the site pose.
     """
     p = space.pos_dims
 
@@ -236,7 +237,8 @@ def ik_segment_action(env: Env, space: IKSpace, data: mjx.Data, dq_step: float):
         if space.rot_dims:
             rel = jax.vmap(lambda a, b: mjx_math.quat_mul(b, mjx_math.quat_inv(a)))(quat[:m], quat[m:])
             parts.append(jax.vmap(_rotation_vector)(rel) / space.action_range)
-        parts.append(jnp.zeros((m, space.gripper_dim), pos.dtype))
+        grip = jnp.zeros((space.gripper_dim,), pos.dtype) if gripper is None else jnp.asarray(gripper, pos.dtype)
+        parts.append(jnp.broadcast_to(grip, (m, space.gripper_dim)))
         calls_planner = jnp.max(jnp.abs(waypoints[goal] - waypoints[start]), axis=-1) > dq_step
         return jnp.concatenate(parts, axis=-1), calls_planner
 

@@ -140,11 +140,16 @@ SegmentAction = Callable[[jax.Array, jax.Array, jax.Array], tuple[jax.Array, jax
 """``(waypoints (Hmax + 1, dof), start (m,), goal (m,)) -> (action (m, A), calls_planner (m,))``."""
 
 
-def joint_segment_action(waypoints: jax.Array, start: jax.Array, goal: jax.Array, space: ActionSpace
-                         ) -> tuple[jax.Array, jax.Array]:
-    """The joint-space action ``f^-1(w_goal - w_start)`` of segments (gripper entries 0) and whether it plans."""
+def joint_segment_action(waypoints: jax.Array, start: jax.Array, goal: jax.Array, space: ActionSpace,
+                         gripper: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """The joint-space action ``f^-1(w_goal - w_start)`` of segments and whether it plans.
+
+    The gripper entries are ``gripper`` ``(gripper_dim,)``, the raw command executed on every step of the
+    path (default 0); see `reuse_segments`.
+    """
     delta = waypoints[goal] - waypoints[start]
-    delta = jnp.concatenate([delta, jnp.zeros(delta.shape[:-1] + (space.gripper_dim,), delta.dtype)], axis=-1)
+    grip = jnp.zeros((space.gripper_dim,), delta.dtype) if gripper is None else jnp.asarray(gripper, delta.dtype)
+    delta = jnp.concatenate([delta, jnp.broadcast_to(grip, delta.shape[:-1] + (space.gripper_dim,))], axis=-1)
     action = inverse_rescale_action(delta, space)
     return action, needs_planner(action, space)
 
@@ -162,6 +167,7 @@ def reuse_segments(
     include_pre_plan_start: bool = True,
     require_planner: bool = True,
     segment_action: SegmentAction | None = None,
+    gripper: jax.Array | None = None,
 ) -> tuple[Transition, jax.Array]:
     """Up to ``m`` reused sub-segment transitions of one executed motion plan (paper Sec. 3.3).
 
@@ -170,7 +176,10 @@ def reuse_segments(
     obs[i+1]``; ``waypoints[0]`` is the start joint state and ``waypoints[k]`` the k-th planned
     waypoint. Segment ``(n, k)``, ``0 <= n < k <= n_exec``, gives the transition
     ``(obs[n], f^-1(w_k - w_n), sum_{i=n}^{k-1} gamma^(i-n) r_i, obs[k], dones[k-1], H = k - n)``
-    with gripper entries of the action set to 0 (the original's passive finger difference).
+    whose gripper entries are ``gripper``, the raw command the collector executed on every step of the
+    path (Sawyer Lift: the decision's own command, `rollout`), so the label is the action that was run.
+    (The original held the fingers at their plan-start values during a plan and labelled segments with
+    the passive finger difference, 0; our collector applies the decision's command on every waypoint.)
 
     Sampling follows the original (TASKS.md Sec. 5.4): ``min(n_exec, m)`` draws of
     ``n ~ U{n_min, ..., n_exec - 1}``, ``k ~ U{n + 1, ..., n_exec}``; repeated pairs are
@@ -199,6 +208,8 @@ def reuse_segments(
         the no-direct ablation) keeps any draw with ``all |u'| <= 1``.
       segment_action: the policy action of a segment and whether it would call the planner, for action
         spaces other than joint displacements (MoPA-SAC IK, `rollout`); default `joint_segment_action`.
+      gripper: ``(gripper_dim,)`` the executed raw gripper command (default 0); used by the default
+        ``segment_action`` (a custom one sets its own gripper entries).
     Returns:
       ``(transitions, mask)``: a ``Transition`` batch of leading dim ``m`` and ``(m,)`` bool.
     """
@@ -218,7 +229,7 @@ def reuse_segments(
     weights = jnp.where(in_segment, gamma ** jnp.maximum(i - start[:, None], 0), 0.0)
     reward = jnp.sum(weights * rewards[None, :], axis=-1)
 
-    action_of = segment_action or functools.partial(joint_segment_action, space=space)
+    action_of = segment_action or functools.partial(joint_segment_action, space=space, gripper=gripper)
     action, calls_planner = action_of(waypoints, start, goal)
 
     draw = jnp.arange(m)

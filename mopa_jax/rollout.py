@@ -11,14 +11,28 @@ sub-segments for planner paths.
 One iteration on the host is `decide` -> (planner requests out) -> `receive_plans` -> `advance`;
 each is a pure function of `RolloutState` that the trainer jits.
 
+Plan following (the original's controller, TASKS.md section 5.1): while an env follows a planner path,
+the desired joints carry over from step to step, `q_des,k = q_des,k-1 + clip(w_k - q_k, +-dq_step)`
+with `q_des,-1` = the measured joints at the decision and `q_k` the measured joints before step k
+(`plan_follow_target`). This compensates the arm's lag behind the path, so a plan ends near its goal
+(without it the Sawyer arm trailed by ~0.03-0.07 rad). The Sawyer tasks clip the increment, 2D Push
+does not (`Env.PLAN_INCREMENT_CLIP`), and 2D Push's integral term takes q_des,k-1 as its reference,
+as the original's `prev_state`. Direct actions (one waypoint) and SAC Large's sub-steps (executed as
+direct actions in the original) target their waypoint as given.
+
 Differences from the original, on purpose:
-- A failed plan executes one env step that holds the current joint targets (the original advanced
-  the episode counter without simulating); the stored transition is the same (s, u, r, s', H = 1).
+- A failed plan (the planner found no path, or the path does not fit `max_path_len`, see the trainer)
+  executes one env step that holds the current joints and, on Sawyer Lift, the fingers (gripper command
+  0: "hold where they are"), where the original advanced the episode counter without simulating
+  anything; the stored transition is the same (s, u, r, s', H = 1), u being the policy's action.
 - Sawyer Lift's gripper command of the decision is applied on every waypoint of a planned path (the
   original held the fingers at their plan-start positions, which drops a grasped can; with
-  grasp-aware planning the paper intends the object to be carried).
+  grasp-aware planning the paper intends the object to be carried). Reused sub-segments are labelled
+  with that executed command (the original labelled them 0, its plan-time finger difference).
 - Time-limit truncation bootstraps (`done` = success only) unless `timeout_terminal` reproduces the
   original's terminal timeouts.
+- No path is cut: the trainer sizes the path buffer to the episode horizon by default, so a path ends
+  by its last waypoint or by the episode's end, as in the original.
 
 The other systems are static switches of `RolloutSpec` on the same mechanism:
 - `direct=False` (the "w/o direct action execution" ablation): every decision goes to the planner
@@ -68,7 +82,8 @@ class RolloutSpec:
     Attributes:
       space: the MoPA action space (rescaling and routing).
       gamma: discount inside options.
-      max_path_len: longest path (waypoints) an env can hold; longer plans are cut (the option ends early).
+      max_path_len: longest path (waypoints) an env can hold; the trainer fails longer plans (never cuts them)
+        and by default sizes it to the horizon, which no executed path can exceed.
       reuse_m: reused sub-segments per planner path (M).
       use_planner: False for the plain SAC baseline (every action is direct).
       direct_scale_by_omega: True for MoPA (direct step = f(u) = dq_step u / omega); False for SAC,
@@ -111,7 +126,8 @@ class RolloutState:
     path_len: jax.Array        # (N,) int32 waypoints to execute (>= 1)
     path_pos: jax.Array        # (N,) int32 waypoints executed so far
     from_planner: jax.Array    # (N,) bool: the current path came from the planner
-    gripper: jax.Array         # (N, gripper_dim) raw gripper command of the current decision
+    q_des: jax.Array           # (N, dof) desired joints of the last step (carried over along a planner path)
+    gripper: jax.Array         # (N, gripper_dim) raw gripper command of the current decision (0 after a failed plan)
     option_obs: jax.Array      # (N, obs) observation at the decision
     option_action: jax.Array   # (N, A) the policy output u
     option_return: jax.Array   # (N,) sum_k gamma^k r_k so far
@@ -173,7 +189,7 @@ def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> 
     return RolloutState(
         env=env_state, mode=zeros_i, path=jnp.zeros((n, length + 1, env.dof), jnp.float32),
         path_len=jnp.ones((n,), jnp.int32), path_pos=zeros_i, from_planner=jnp.zeros((n,), bool),
-        gripper=jnp.zeros((n, env.gripper_dim), jnp.float32),
+        q_des=jnp.zeros((n, env.dof), jnp.float32), gripper=jnp.zeros((n, env.gripper_dim), jnp.float32),
         option_obs=jnp.zeros((n, env.obs_size), jnp.float32),
         option_action=jnp.zeros((n, spec.action_size), jnp.float32), option_return=zeros_f,
         seg_obs=jnp.zeros((n, length + 1, env.obs_size), jnp.float32),
@@ -305,15 +321,22 @@ def _split_large(path: jax.Array, path_len: jax.Array, acting: jax.Array, q: jax
 
 
 def receive_plans(rs: RolloutState, env_ids: jax.Array, paths: jax.Array, lengths: jax.Array) -> RolloutState:
-    """Install planner paths: `env_ids` (P,) (rows with id >= N are padding), `paths` (P, L + 1, dof), `lengths` (P,)."""
+    """Install planner paths: `env_ids` (P,) (rows with id >= N are padding), `paths` (P, L + 1, dof), `lengths` (P,).
+
+    A length of 0 marks a failed plan: its path must be the hold [start, start]; it takes one env step
+    with the gripper command set to 0, so that nothing moves (the original simulated nothing).
+    """
     n = rs.mode.shape[0]
     valid = env_ids < n
     idx = jnp.where(valid, env_ids, n)
+    failed = (lengths < 1)[:, None]
+    gripper = jnp.where(failed, 0.0, rs.gripper[jnp.minimum(idx, n - 1)])
     return rs.replace(
         mode=rs.mode.at[idx].set(FOLLOW, mode="drop"),
         path=rs.path.at[idx].set(paths.astype(jnp.float32), mode="drop"),
         path_len=rs.path_len.at[idx].set(jnp.maximum(lengths, 1).astype(jnp.int32), mode="drop"),
         path_pos=rs.path_pos.at[idx].set(0, mode="drop"),
+        gripper=rs.gripper.at[idx].set(gripper, mode="drop"),
     )
 
 
@@ -324,26 +347,48 @@ def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tu
     that the physics step (`step_envs`, which depends on the task alone) compiles once per task and
     batch shape, whatever the algorithm (the persistent compilation cache then serves it to every run).
     """
-    target, stepping = step_targets(spec, rs)
-    env_state, stepped = step_envs(env, rs.env, target, stepping)
+    target, stepping, q_ref = step_targets(env, spec, rs)
+    env_state, stepped = step_envs(env, rs.env, target, stepping, q_ref)
     return finish_step(env, spec, rs, env_state, stepped, key)
 
 
-def step_targets(spec: RolloutSpec, rs: RolloutState) -> tuple[jax.Array, jax.Array]:
-    """The next waypoint (with the gripper command) of every env, (N, dof + gripper_dim), and which envs step (N,)."""
+def plan_follow_target(env: Env, q: jax.Array, waypoint: jax.Array, q_prev: jax.Array) -> jax.Array:
+    """The original's plan-following target: `q_prev + clip(waypoint - q, +-dq_step)` (no clip on 2D Push).
+
+    `q` the measured joints, `waypoint` the path's next waypoint, `q_prev` the previous step's desired
+    joints (the measured ones at a plan's first step); all (..., dof). Returns the desired joints (..., dof).
+    """
+    increment = waypoint - q
+    if env.PLAN_INCREMENT_CLIP:
+        increment = jnp.clip(increment, -env.dq_step, env.dq_step)
+    return q_prev + increment
+
+
+def step_targets(env: Env, spec: RolloutSpec, rs: RolloutState) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The step's targets: (target (N, dof + gripper_dim), stepping (N,), q_ref (N, dof)).
+
+    The joint target is the next waypoint for a direct path, `plan_follow_target` for a planner path
+    (module docstring); then the gripper command. `q_ref` is the controller's reference (`Env.step`): the
+    previous desired joints along a planner path, else the measured joints.
+    """
     rows = jnp.arange(rs.mode.shape[0])
     waypoint = rs.path[rows, jnp.minimum(rs.path_pos + 1, spec.max_path_len)]
-    return jnp.concatenate([waypoint, rs.gripper], axis=-1), rs.mode == FOLLOW
+    q = robot_q(env, rs.env)
+    q_ref = jnp.where((rs.from_planner & (rs.path_pos > 0))[:, None], rs.q_des, q)
+    joints = jnp.where(rs.from_planner[:, None], plan_follow_target(env, q, waypoint, q_ref), waypoint)
+    return jnp.concatenate([joints, rs.gripper], axis=-1), rs.mode == FOLLOW, q_ref
 
 
-def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Array) -> tuple[EnvState, EnvState]:
-    """Auto-resetting env step of the envs where `stepping`; returns (the new batch state, the step's results).
+def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Array,
+              q_ref: jax.Array) -> tuple[EnvState, EnvState]:
+    """Auto-resetting env step of the envs where `stepping`, towards `target` with controller reference `q_ref`
+    (`step_targets`); returns (the new batch state, the step's results).
 
     Envs not stepping keep their state in the first output; the second holds every env's step (reward,
     done, final_obs, ...; its `mjx_data` is dropped, None), of which only the stepping rows are used.
     """
     n = stepping.shape[0]
-    stepped = jax.vmap(lambda s, t: autoreset_step(env, s, t))(env_state, target)
+    stepped = jax.vmap(lambda s, t, r: autoreset_step(env, s, t, r))(env_state, target, q_ref)
     new_state = jax.tree.map(
         lambda new, old: jnp.where(stepping.reshape((n,) + (1,) * (new.ndim - 1)), new, old), stepped, env_state)
     return new_state, stepped.replace(mjx_data=None)
@@ -358,6 +403,8 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
     n = rs.mode.shape[0]
     stepping = rs.mode == FOLLOW
     rows = jnp.arange(n)
+    target, _, _ = step_targets(env, spec, rs)  # the desired joints of this step, carried to the next one
+    q_des = jnp.where(stepping[:, None], target[:, : env.dof], rs.q_des)
 
     reward = jnp.where(stepping, stepped.reward, 0.0)
     ended = stepping & stepped.done
@@ -379,14 +426,16 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
                         steps=steps.astype(jnp.float32))
     key, reuse_key = jax.random.split(key)
     if spec.reuse_m > 0 and spec.use_planner:
-        def reuse_one(o, r, d, w, k, kk, data):
-            action_of = None if spec.ik is None else ik_segment_action(env, spec.ik, data, env.dq_step)
+        def reuse_one(o, r, d, w, k, kk, data, g):
+            # g: the gripper command executed on every waypoint, hence the segments' gripper label.
+            action_of = None if spec.ik is None else ik_segment_action(env, spec.ik, data, env.dq_step, g)
             return reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma,
-                                  require_planner=spec.direct or spec.discrete, segment_action=action_of)
+                                  require_planner=spec.direct or spec.discrete, segment_action=action_of,
+                                  gripper=g)
 
         # The IK labels need only the robot's kinematics: any state of the env serves as the template.
         reused, reused_mask = jax.vmap(reuse_one)(seg_obs, seg_reward, seg_done, rs.path, pos,
-                                                  jax.random.split(reuse_key, n), env_state.mjx_data)
+                                                  jax.random.split(reuse_key, n), env_state.mjx_data, rs.gripper)
         reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
         reused = jax.tree.map(lambda x: x.reshape((n * spec.reuse_m,) + x.shape[2:]), reused)
         reused_mask = reused_mask.reshape(-1)
@@ -412,7 +461,7 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
         return jnp.where(ended, jnp.zeros_like(x), x)
 
     rs = rs.replace(
-        env=env_state, mode=jnp.where(finished, ACT, rs.mode), path_pos=pos, option_return=option_return,
+        env=env_state, mode=jnp.where(finished, ACT, rs.mode), path_pos=pos, q_des=q_des, option_return=option_return,
         seg_obs=seg_obs, seg_reward=seg_reward, seg_done=seg_done,
         ep_return=restart(ep_return), ep_contact=restart(ep_contact), ep_length=restart(ep_length),
         ep_decisions=restart(rs.ep_decisions), ep_planner=restart(rs.ep_planner), key=key,

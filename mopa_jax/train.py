@@ -7,6 +7,18 @@ with the device once per iteration, to read the requests and the number of store
 One gradient update per stored transition after `start_steps` random warm-up transitions, as the
 original (TASKS.md section 6).
 
+Evaluation protocol (differs from the original): every `eval_interval` env steps (default 10,000) the
+trainer runs `eval_episodes` (default 8) fresh episodes, the first episode of each env, and logs their
+mean success rate, return, length, contact force and planner fraction. The original evaluated 1 episode
+every 10,000 *updates* (= stored transitions, which include reused segments); MoPA scripts evaluate the
+stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
+paper's x axis.
+
+Plan delivery: a failed plan becomes the hold path [start, start] (length 0 to `receive_plans`, which also
+holds the gripper). A plan with more waypoints than the path buffer (`TrainConfig.path_buffer_len`,
+by default the horizon, which no executed path can exceed) is never cut: it is failed the same way and
+counted as `plan_too_long` in metrics.csv (also counted in `plans`, not in `plan_failed`).
+
 Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3),
 the action space and the collector's static switches (`RolloutSpec`); baselines have no planner pool.
 """
@@ -46,7 +58,7 @@ from mopa_jax.train_config import TrainConfig, config_from_json, resolve_config
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
                  "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
                  "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
-                 "plan_goal_adjusted", "plan_failed", "mean_path_len", "decisions_per_s", "time_decide",
+                 "plan_goal_adjusted", "plan_failed", "plan_too_long", "mean_path_len", "decisions_per_s", "time_decide",
                  "time_planner_wait", "time_env_step", "time_update")
 
 
@@ -104,7 +116,7 @@ class Trainer:
         linear = algo.actions == "large" or algo.discrete
         space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
                             dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
-        self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.max_path_len,
+        self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
                                 reuse_m=preset.reuse_m if use_planner else 0,
                                 use_planner=use_planner,
                                 direct_scale_by_omega=use_planner and not algo.discrete,
@@ -151,7 +163,7 @@ class Trainer:
         # for every algorithm on a task, so the compilation cache serves it across runs) and the bookkeeping
         # with the replay insert. The replay is donated so the insert updates it in place; evaluation reuses
         # the same compiled steps with `store=False`.
-        self._step_targets = jax.jit(functools.partial(step_targets, self.spec))
+        self._step_targets = jax.jit(functools.partial(step_targets, env, self.spec))
         self._step_envs = jax.jit(functools.partial(step_envs, env), out_shardings=(rs_sharding.env, None))
         self._finish_and_store = jax.jit(self._finish_and_store_fn, donate_argnums=(1,),
                                          out_shardings=(rs_sharding, replay_sharding, None))
@@ -170,7 +182,7 @@ class Trainer:
             workers = config.planner_workers or os.cpu_count() or 1
             self.pool = PlannerPool(env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
                                     time_limit=preset.planner_time_limit, seed=config.seed,
-                                    invalid_target=config.invalid_target)
+                                    invalid_target=config.invalid_target, simplify=config.planner_simplify)
 
     @staticmethod
     def _ik_space(config: TrainConfig, env):
@@ -190,8 +202,8 @@ class Trainer:
 
     def _advance(self, rs, replay, key, store=True):
         """`rollout.advance` on the device, storing its transitions in `replay` unless `store` is False."""
-        target, stepping = self._step_targets(rs)
-        env_state, stepped = self._step_envs(rs.env, target, stepping)
+        target, stepping, q_ref = self._step_targets(rs)
+        env_state, stepped = self._step_envs(rs.env, target, stepping, q_ref)
         return self._finish_and_store(rs, replay, env_state, stepped, key, store)
 
     def _finish_and_store_fn(self, rs, replay, env_state, stepped, key, store):
@@ -241,20 +253,23 @@ class Trainer:
         results = [(rid[0] - id_offset, rid, r) for rid, r in self._collect(waiting, block)]
         if not results:
             return rs
-        n, length = rs.mode.shape[0], self.config.max_path_len
+        n, length = rs.mode.shape[0], self.spec.max_path_len
         ids = np.full((n,), n, np.int32)
         paths = np.zeros((n, length + 1, self.env.dof), np.float32)
         lens = np.ones((n,), np.int32)
         for row, (env_id, rid, result) in enumerate(results[:n]):
             path = np.asarray(result.path, np.float32)
-            if len(path) < 2:  # failed: hold the start for one step
+            status = str(getattr(result.status, "name", result.status)).lower()
+            if len(path) > length + 1:  # does not fit the buffer: failed, never cut (module docstring)
+                path, status = path[:1], "too_long"
+            failed = len(path) < 2
+            if failed:  # hold the start for one env step (length 0: the gripper holds too)
                 path = np.concatenate([path[:1], path[:1]], axis=0)
-            path = path[: length + 1]
-            ids[row], lens[row] = env_id, len(path) - 1
+            ids[row], lens[row] = env_id, 0 if failed else len(path) - 1
             paths[row, : len(path)] = path
             waiting.discard(rid)
             if counters is not None:
-                counters.plan_status[str(getattr(result.status, "name", result.status)).lower()] += 1
+                counters.plan_status[status] += 1
                 counters.path_len_sum += len(path) - 1
         return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
 
@@ -427,7 +442,7 @@ class Trainer:
                "reused_transitions": counters.reused_transitions, "updates": counters.updates, **ev, "steps_per_s": round(sps, 1),
                "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
                "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
-        for s in ("interpolated", "planned", "goal_adjusted", "failed"):
+        for s in ("interpolated", "planned", "goal_adjusted", "failed", "too_long"):
             row[f"plan_{s}"] = status.get(s, 0)
         # Time split of the window since the last row (the previous eval is not part of it).
         busy = sum(self.timing.values()) or 1.0

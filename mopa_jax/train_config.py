@@ -78,6 +78,8 @@ class TrainConfig:
         q + f(u), f as configured; the paper's "w/o direct action execution" ablation).
       invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (an invalid goal fails and
         the robot stays in place, the paper's ablation).
+      planner_simplify: shortcut RRT paths (the paper, default); `--no-planner-simplify` uses the raw
+        RRT-Connect paths as the original code did (TASKS.md section 4).
       obstacles: `--no-obstacles` builds the uncluttered task (Lift without the bin walls, Assembly without
         the other legs; sawyer_lift and sawyer_assembly only).
       sac_large_h1: sac_large stores H = 1 for a split action, as the original did (TASKS.md section 6
@@ -94,7 +96,8 @@ class TrainConfig:
       updates_per_transition: gradient updates per stored transition (the original: 1).
       update_chunk: updates run per jitted `lax.scan` call.
       replay_capacity: replay size in transitions.
-      max_path_len: longest executable path in waypoints (longer plans are cut).
+      max_path_len: the path buffer in waypoints; 0 (default) = the task's horizon, which no executed path can
+        exceed, so no plan is ever cut. A plan longer than the buffer fails (counted as `plan_too_long`).
       timeout_terminal: store time-limit ends as terminal (the original's quirk); default bootstraps.
       max_minutes: wall-clock budget in minutes (0 = none): the run stops at the first loop iteration past it,
         writes a final eval row and a checkpoint, and can be continued with --resume.
@@ -118,6 +121,7 @@ class TrainConfig:
     planner_algorithm: str = "rrt_connect"
     direct: bool = True
     invalid_target: str = "backoff"
+    planner_simplify: bool = True
     obstacles: bool = True
     sac_large_h1: bool = False
     td3_target_noise: float = 0.2
@@ -132,7 +136,7 @@ class TrainConfig:
     updates_per_transition: float = 1.0
     update_chunk: int = 64
     replay_capacity: int = 1_000_000
-    max_path_len: int = 64
+    max_path_len: int = 0
     timeout_terminal: bool = False
     max_minutes: float = 0.0
     resume: bool = False
@@ -171,20 +175,20 @@ class TrainConfig:
             raise ValueError(f"td3_policy_delay must be >= 1, got {self.td3_policy_delay}")
         if algo.actions == "large" and self.preset is not None:
             sub_steps = math.ceil(self.preset.dq_mp / self.preset.dq_step - 1e-9)
-            if sub_steps > self.max_path_len:
+            if sub_steps > self.path_buffer_len:
                 raise ValueError(f"sac_large splits an action into up to {sub_steps} sub-steps (dq_mp / dq_step), "
-                                 f"more than max_path_len = {self.max_path_len}")
+                                 f"more than max_path_len = {self.path_buffer_len}")
         if self.devices < 0:
             raise ValueError(f"devices must be >= 0 (0 = all visible devices), got {self.devices}")
         for name, value in (("num_envs", self.num_envs), ("batch_size", self.sac.batch_size),
                             ("replay_capacity", self.replay_capacity)):
             if self.devices and value >= 1 and value % self.devices:
                 raise ValueError(f"devices = {self.devices} must divide {name} = {value}")
-        for name in ("total_steps", "planner_workers", "start_steps", "video_every"):
+        for name in ("total_steps", "planner_workers", "start_steps", "video_every", "max_path_len"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "update_chunk",
-                     "replay_capacity", "max_path_len"):
+                     "replay_capacity"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.max_minutes >= 0:
@@ -196,6 +200,12 @@ class TrainConfig:
     def algorithm(self) -> Algorithm:
         """The `Algorithm` of `algo`."""
         return ALGORITHMS[self.algo]
+
+    @property
+    def path_buffer_len(self) -> int:
+        """Waypoints an env's path buffer holds: `max_path_len`, or the horizon when it is 0."""
+        horizon = self.preset.horizon if self.preset else TASK_PRESETS[self.env]().horizon
+        return self.max_path_len or horizon
 
     @property
     def steps(self) -> int:

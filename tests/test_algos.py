@@ -116,12 +116,14 @@ def test_no_obstacles_builds_the_uncluttered_task():
 
 def test_planner_flags_reach_the_pool_workers():
     t = train.Trainer(resolve_config(TINY + ["--planner-algorithm", "rrt_star", "--invalid-target", "naive",
-                                             "--log-dir", "x"]))
+                                             "--no-planner-simplify", "--log-dir", "x"]))
     try:
         assert t.pool._planner_kwargs["algorithm"] == "rrt_star"
         assert t.pool._planner_kwargs["invalid_target"] == "naive"
+        assert t.pool._planner_kwargs["simplify"] is False  # raw RRT-Connect paths, as the original code
     finally:
         t.close()
+    assert resolve_config(TINY).planner_simplify, "shortcutting is on by default (the paper)"
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -295,3 +297,125 @@ def test_mopa_sac_ik_on_uncluttered_sawyer_lift(tmp_path):
     last = _rows(log_dir)[-1]
     assert int(last["env_steps"]) >= 60 and int(last["transitions"]) > 0
     assert int(last["plans"]) > 0 and int(last["updates"]) > 0
+
+
+# ---- Sawyer Lift collector: gripper labels, failed plans, the grasp flag after an auto-reset --------------
+# One MoPA-SAC trainer at SAWYER_TINY's shapes: its physics step is the program the Sawyer Lift run above
+# compiles (same task settings and batch), so it comes from the compilation cache.
+
+@pytest.fixture(scope="module")
+def lift_trainer():
+    t = train.Trainer(resolve_config(SAWYER_TINY + ["--algo", "mopa_sac", "--log-dir", "unused"]))
+    yield t
+    t.close()
+
+
+def _lift_hold(t, rs, gripper):
+    """Both envs about to execute a one-waypoint direct hold of their arm joints with gripper command `gripper` (2,)."""
+    from mopa_jax.rollout import FOLLOW
+
+    q = rs.env.mjx_data.qpos[:, t.env.robot_qpos_ids]
+    return rs.replace(mode=jnp.full((2,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
+                      path_len=jnp.ones((2,), jnp.int32), path_pos=jnp.zeros((2,), jnp.int32),
+                      from_planner=jnp.zeros((2,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
+                      option_obs=rs.env.obs, option_action=jnp.zeros_like(rs.option_action))
+
+
+def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
+    """A planned Lift path executed with gripper command 1.0 (close): the fingers close along it, and every
+    reused sub-segment is labelled 1.0, not 0 (which on Lift means "hold the fingers")."""
+    from mopa_jax.action_space import inverse_rescale_action
+    from mopa_jax.rollout import WAIT
+
+    t = lift_trainer
+    key = jax.random.PRNGKey(21)
+    rs = _lift_hold(t, t._init_rollout(key), [1.0, 1.0])
+    rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True),
+                    option_action=rs.option_action.at[0].set(jnp.array([0.9, 0, 0, 0, 0, 0, 0, 1.0])))
+    q0 = np.asarray(rs.path[0, 0])
+    n_way, length = 6, t.spec.max_path_len
+    path = np.zeros((2, length + 1, 7), np.float32)
+    path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.27, 0, 0, 0, 0, 0, 0])
+    rs = t._receive(rs, jnp.array([0, 2]), jnp.asarray(path), jnp.array([n_way, 1]))
+    replay = replay_lib.init(t.buffer)
+    for k in range(n_way):
+        rs, replay, out = t._advance(rs, replay, jax.random.fold_in(key, k), False)
+    assert bool(out.option_mask[0]) and float(out.option.steps[0]) == n_way
+    fingers = np.asarray(out.option.next_obs[0, 14:16])
+    assert np.all(fingers > 0.015), f"the closing command was executed along the path: {fingers}"
+    m = t.spec.reuse_m
+    mask = np.asarray(out.reused_mask).reshape(2, m)[0]
+    action = np.asarray(out.reused.action).reshape(2, m, 8)[0][mask]
+    steps = np.asarray(out.reused.steps).reshape(2, m)[0][mask]
+    assert mask.any()
+    np.testing.assert_array_equal(action[:, 7], 1.0)
+    # The joint part is f^-1 of the planned displacement (0.045 rad per waypoint on joint 0).
+    for a, h in zip(action, steps):
+        delta = np.concatenate([[0.045 * h], np.zeros(6), [1.0]])
+        np.testing.assert_allclose(a, inverse_rescale_action(delta, t.spec.space), atol=1e-4)
+
+
+def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
+    """A failed plan delivered by `Trainer._deliver` with the decision's gripper command 1.0: one env step in
+    which the fingers stay put (the original simulated nothing), stored as H = 1 with the policy's u."""
+    from mopa_jax.planner.planner import failed_result
+    from mopa_jax.rollout import WAIT
+
+    t = lift_trainer
+    key = jax.random.PRNGKey(22)
+    rs = _lift_hold(t, t._init_rollout(key), [1.0, 1.0])
+    u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 1.0], [0.0] * 8])
+    rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True), option_action=u)
+    obs0 = np.asarray(rs.env.obs[0])
+    q0 = obs0[:7]
+    waiting = {(0, -1)}
+    t._stash[(0, -1)] = failed_result(q0, q0 + 0.45, "no exact solution (test)")
+    rs = t._deliver(rs, waiting, train.Counters(), block=False)
+    rs, _, out = t._advance(rs, replay_lib.init(t.buffer), key, False)
+    assert bool(out.option_mask[0]) and float(out.option.steps[0]) == 1.0
+    np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
+    after = np.asarray(out.option.next_obs)
+    np.testing.assert_allclose(after[0, 14:16], obs0[14:16], atol=1e-3)  # fingers held (start at 0)
+    np.testing.assert_allclose(after[0, :7], q0, atol=5e-3)  # arm held
+    assert np.all(after[1, 14:16] > 0.015), "env 1's direct step did close its fingers (command 1.0)"
+
+
+def _grasped_can_qpos(env, can_z: float) -> np.ndarray:
+    """Lift qpos with the fingers (pads 0.35 mm in) around the can centred at height `can_z`."""
+    from mopa_jax.envs import sawyer_lift
+    from mopa_jax.envs.sawyer import cpu_reset
+    from mopa_jax.envs.scripted import LIFT_AXES, solve_ik_free
+
+    qpos = cpu_reset(env).qpos.copy()
+    qpos[env.finger_qpos_ids] = -0.0115
+    can = np.array([0.55, -0.25, can_z])
+    qpos[env.robot_qpos_ids] = solve_ik_free(env, qpos, "grip_site", can + [0.0, 0.0, 0.005], LIFT_AXES).q
+    adr = env.mj_model.jnt_qposadr[env.mj_model.joint("cube").id]
+    yaw = sawyer_lift.CAN_YAW
+    qpos[adr:adr + 3], qpos[adr + 3:adr + 7] = can, (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    qpos[env.finger_qpos_ids] = -0.0059
+    return qpos
+
+
+def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
+    """Env 0 holds the can at the success height: its step succeeds and the env auto-resets, and its next
+    planner request must not attach the can (it lies in the bin, far from the new episode's gripper). Env 1
+    holds it on the bin floor: still grasped, so its request attaches the can."""
+    t = lift_trainer
+    env = t.env
+    key = jax.random.PRNGKey(23)
+    rs = t._init_rollout(key)
+    qpos = np.stack([_grasped_can_qpos(env, 1.25), _grasped_can_qpos(env, 0.8603)]).astype(np.float32)
+    data = rs.env.mjx_data.replace(qpos=jnp.asarray(qpos), qvel=jnp.zeros_like(rs.env.mjx_data.qvel))
+    rs = rs.replace(env=rs.env.replace(mjx_data=data))
+    rs = _lift_hold(t, rs, [1.0, 1.0])
+    rs, _, out = t._advance(rs, replay_lib.init(t.buffer), key, False)
+    assert bool(out.episodes.success[0]) and bool(out.option.done[0]), "env 0 succeeded: a new episode began"
+    assert not bool(out.episodes.mask[1])
+    grasped = np.asarray(rs.env.reward_terms["grasped"])
+    assert grasped.tolist() == [0.0, 1.0]
+    assert int(rs.env.step_count[0]) == 0 and int(rs.env.step_count[1]) == 1
+    u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * 2)  # joint 0 beyond omega: both envs call the planner
+    rs, requests = t._route(rs, u)
+    assert np.asarray(requests.mask).tolist() == [True, True]
+    assert np.asarray(requests.attach).tolist() == [False, True]

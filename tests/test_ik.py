@@ -167,15 +167,18 @@ def test_sawyer_segment_action_is_the_grip_site_displacement_and_rotation():
     path = np.stack([q_a, q_a + 0.02 * step, q_a + 0.2 * step], axis=1)
     path = np.clip(path, env.joint_limits[:, 0], env.joint_limits[:, 1])
 
-    def one(data, w):
-        return ik_segment_action(env, space, data, env.dq_step)(w, jnp.array([0, 0, 1]), jnp.array([1, 2, 2]))
+    gripper = jnp.array([[0.9], [-0.4], [0.0], [1.0]])  # the command each env executed along its path
 
-    action, calls_planner = jax.jit(jax.vmap(one))(states.mjx_data, jnp.asarray(path, jnp.float32))
+    def one(data, w, g):
+        return ik_segment_action(env, space, data, env.dq_step, g)(w, jnp.array([0, 0, 1]), jnp.array([1, 2, 2]))
+
+    action, calls_planner = jax.jit(jax.vmap(one))(states.mjx_data, jnp.asarray(path, jnp.float32), gripper)
     action = np.asarray(action)
     np.testing.assert_array_equal(np.asarray(calls_planner),
                                   [[np.abs(path[i, k] - path[i, n]).max() > env.dq_step for n, k in ((0, 1), (0, 2), (1, 2))]
                                    for i in range(len(path))])
-    np.testing.assert_array_equal(action[..., 6:], 0.0)  # gripper entries
+    # Gripper entries: the executed command (not 0, which on Lift means "hold the fingers").
+    np.testing.assert_array_equal(action[..., 6:], np.broadcast_to(np.asarray(gripper)[:, None, :], (4, 3, 1)))
     qpos = np.asarray(states.mjx_data.qpos)
     for i in range(len(path)):
         for j, (n, k) in enumerate(((0, 1), (0, 2), (1, 2))):

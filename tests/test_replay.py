@@ -80,6 +80,7 @@ def test_sample_only_stored_rows():
 REUSE_SPACE = ActionSpace(joint_dim=2, gripper_dim=1, dq_step=0.05, dq_mp=0.5, omega=0.5)
 N_EXEC = 6
 H_MAX = 8
+GRIPPER = 0.7  # the raw gripper command the collector executed on every waypoint of the plan
 STEP_SIZES = np.array([0.03, 0.09, 0.09, 0.09, 0.09, 0.12])
 
 
@@ -107,7 +108,7 @@ def _reuse_fn(m: int, include_pre_plan_start: bool):
         return jax.vmap(
             lambda key: replay.reuse_segments(
                 obs, rewards, dones, waypoints, n_exec, key, m, REUSE_SPACE, GAMMA,
-                include_pre_plan_start=include_pre_plan_start,
+                include_pre_plan_start=include_pre_plan_start, gripper=jnp.array([GRIPPER]),
             )
         )(keys)
 
@@ -131,7 +132,8 @@ def test_reuse_segments_match_hand_computation():
         assert batch.steps[key_i, draw] == k - n
         assert batch.done[key_i, draw] == dones[k - 1]
         u = _inverse_f(waypoints[k] - waypoints[n], REUSE_SPACE)
-        np.testing.assert_allclose(batch.action[key_i, draw], [u[0], u[1], 0.0], atol=1e-6)
+        # The gripper entry is the command that was executed along the segment, not 0.
+        np.testing.assert_allclose(batch.action[key_i, draw], [u[0], u[1], GRIPPER], atol=1e-6)
         assert np.abs(u).max() > REUSE_SPACE.omega and np.abs(u).max() <= 1.0
     # Duplicated pairs within one call are dropped.
     for key_i in range(64):
@@ -149,7 +151,7 @@ def test_reuse_segments_match_hand_computation():
     )
     np.testing.assert_allclose(batch.reward[key_i, draw], 2 + 0.99 * 3 + 0.99**2 * 4, rtol=1e-6)
     np.testing.assert_allclose(
-        batch.action[key_i, draw], [0.5 + 0.22 * 0.5 / 0.45, -0.3, 0.0], atol=1e-6
+        batch.action[key_i, draw], [0.5 + 0.22 * 0.5 / 0.45, -0.3, GRIPPER], atol=1e-6
     )
     assert batch.steps[key_i, draw] == 3 and batch.done[key_i, draw] == 0
 

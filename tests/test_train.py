@@ -28,14 +28,32 @@ def trainer():
     t.close()
 
 
+def _env0(tree):
+    """Env 0's slice of a batched pytree (e.g. its MJX data)."""
+    import jax
+
+    return jax.tree.map(lambda x: x[0], tree)
+
+
+def _joints(obs):
+    """push2d's joint angles (4,) from an observation (cos q, sin q first)."""
+    import numpy as np
+
+    obs = np.asarray(obs)
+    return np.arctan2(obs[4:8], obs[0:4])
+
+
 def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer):
-    """Install a 6-waypoint path by hand: after 6 steps one option with H = 6 and R = sum gamma^k r_k."""
+    """Install a 6-waypoint path by hand and check the stored option and reused segments against the env's
+    own per-step rewards and observations (`env._reward` / `env._observe` on the env's state after each step)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
+    from mopa_jax.action_space import inverse_rescale_action
     from mopa_jax.rollout import FOLLOW, WAIT
 
+    env, gamma = trainer.env, trainer.spec.gamma
     key = jax.random.PRNGKey(3)
     rs = trainer._init_rollout(key)
     params = trainer.networks.init_policy(key)
@@ -45,33 +63,146 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
                     option_action=rs.option_action.at[0].set(jnp.full((4,), 0.9)))
     q0 = np.asarray(rs.path[0, 0])
     n_way = 6
-    path = np.zeros((4, trainer.config.max_path_len + 1, 4), np.float32)
+    path = np.zeros((4, trainer.spec.max_path_len + 1, 4), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.0, 0.0, 0.0, 0.5])
     rs = trainer._receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path), jnp.array([n_way, 1, 1, 1]))
     assert int(rs.mode[0]) == FOLLOW
     replay = replay_lib.init(trainer.buffer)
-    outs = []
+    outs, own_rewards, own_obs = [], [], [np.asarray(rs.env.obs[0])]
     for k in range(n_way):
         rs, replay, out = trainer._advance(rs, replay, jax.random.fold_in(key, k), False)
         outs.append(out)
+        data = _env0(rs.env.mjx_data)  # no episode ends in these 6 steps: the state after the step
+        own_rewards.append(float(env._reward(data)[0]))
+        own_obs.append(np.asarray(env._observe(data)))
     assert all(not bool(o.option_mask[0]) for o in outs[:-1])
     last = outs[-1]
     assert bool(last.option_mask[0])
     assert float(last.option.steps[0]) == n_way
-    rewards = np.asarray(rs.seg_reward[0, :n_way])
-    expected = sum(0.99 ** k * r for k, r in enumerate(rewards))
+    expected = sum(gamma ** k * r for k, r in enumerate(own_rewards))
     np.testing.assert_allclose(float(last.option.reward[0]), expected, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(last.option.next_obs[0]), own_obs[-1], atol=1e-6)
+    assert float(last.option.done[0]) == 0.0 and not bool(last.episodes.mask[0])
     np.testing.assert_allclose(np.asarray(last.option.action[0]), 0.9)
-    # The robot followed the path through free space: the wrist moved ~0.5 rad in 6 steps (0.083 rad/step,
-    # below the actuators' ~0.099 rad/step saturation).
-    assert abs(float(rs.env.mjx_data.qpos[0, 3]) - q0[3] - 0.5) < 0.05
+    # The original's plan following (q_des carries over, rollout.plan_follow_target): the wrist ends within
+    # 0.01 rad of the path's end after 6 steps of 0.083 rad (below the actuators' ~0.099 rad/step).
+    np.testing.assert_allclose(_joints(own_obs[-1]), path[0, n_way], atol=0.01)
     # Reused sub-segments come only from env 0 (the planner path), each with 1 <= H <= 6.
     m = trainer.spec.reuse_m
     mask = np.asarray(last.reused_mask).reshape(4, m)
     assert mask[0].any() and not mask[1:].any()
-    steps = np.asarray(last.reused.steps).reshape(4, m)[0][mask[0]]
-    assert steps.min() >= 1 and steps.max() <= n_way
+    reused = jax.tree.map(lambda x: np.asarray(x).reshape((4, m) + x.shape[1:])[0][mask[0]], last.reused)
+    for obs, next_obs, action, reward, steps in zip(reused.obs, reused.next_obs, reused.action, reused.reward,
+                                                    reused.steps):
+        # Segment (n, k): its observations are the env's after n and k waypoints.
+        n = next(i for i, o in enumerate(own_obs) if np.array_equal(o, obs))
+        k = next(i for i, o in enumerate(own_obs) if np.array_equal(o, next_obs))
+        assert 0 <= n < k <= n_way and steps == k - n
+        np.testing.assert_allclose(_joints(obs), path[0, n], atol=0.01)  # the arm was at waypoint n
+        np.testing.assert_allclose(reward, sum(gamma ** (i - n) * own_rewards[i] for i in range(n, k)), rtol=1e-5)
+        np.testing.assert_allclose(action, inverse_rescale_action(path[0, k] - path[0, n], trainer.spec.space),
+                                   atol=1e-5)
     assert int(replay.size) == 0, "store=False must not write to the replay"
+
+
+def _all_holding(trainer, rs, step_count=None):
+    """Every env about to execute a one-waypoint direct hold of its joints (optionally at `step_count`)."""
+    import jax.numpy as jnp
+
+    from mopa_jax.rollout import FOLLOW
+
+    n = rs.mode.shape[0]
+    q = rs.env.mjx_data.qpos[:, trainer.env.robot_qpos_ids]
+    env = rs.env if step_count is None else rs.env.replace(step_count=jnp.full((n,), step_count, jnp.int32))
+    return rs.replace(env=env, mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
+                      path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
+                      from_planner=jnp.zeros((n,), bool), option_obs=rs.env.obs,
+                      option_action=jnp.zeros_like(rs.option_action))
+
+
+def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
+    """An option that ends at the horizon is stored with done = 0 (bootstrapped); `--timeout-terminal` stores
+    done = 1 (the original's quirk)."""
+    import dataclasses
+    import functools
+
+    import jax
+    import numpy as np
+
+    from mopa_jax.agents.sac import smdp_target
+    from mopa_jax.rollout import finish_step
+
+    key = jax.random.PRNGKey(5)
+    rs = _all_holding(trainer, trainer._init_rollout(key), step_count=trainer.env.horizon - 1)
+    target, stepping, q_ref = trainer._step_targets(rs)
+    env_state, stepped = trainer._step_envs(rs.env, target, stepping, q_ref)
+    assert np.all(np.asarray(stepped.done)) and np.all(np.asarray(stepped.truncated))
+    assert not np.any(np.asarray(stepped.success))
+    _, _, out = trainer._finish_and_store(rs, replay_lib.init(trainer.buffer), env_state, stepped, key, False)
+    assert np.all(np.asarray(out.option_mask)) and np.all(np.asarray(out.episodes.mask))
+    np.testing.assert_array_equal(np.asarray(out.option.done), 0.0)
+    np.testing.assert_array_equal(np.asarray(out.option.steps), 1.0)
+    np.testing.assert_allclose(np.asarray(out.option.next_obs), np.asarray(stepped.final_obs))
+    # Bootstrapped: the SAC target keeps gamma^H (min Q' - alpha log pi') (here min Q' - ... = 2).
+    y = smdp_target(out.option.reward, out.option.done, out.option.steps, 2.0, 0.0, 1.0, 0.99, 0.5)
+    np.testing.assert_allclose(np.asarray(y), 0.5 * np.asarray(out.option.reward) + 0.99 * 2.0, rtol=1e-6)
+
+    terminal = train.Trainer(resolve_config(TINY + ["--timeout-terminal", "--log-dir", "unused"]), planner_pool=False)
+    assert terminal.spec.timeout_terminal
+    # The same bookkeeping with the flag (reuse off: a smaller program to compile; no planner path here).
+    spec = dataclasses.replace(trainer.spec, timeout_terminal=terminal.spec.timeout_terminal, reuse_m=0)
+    _, out_t = jax.jit(functools.partial(finish_step, trainer.env, spec))(rs, env_state, stepped, key)
+    np.testing.assert_array_equal(np.asarray(out_t.option.done), 1.0)
+    np.testing.assert_allclose(np.asarray(out_t.option.reward), np.asarray(out.option.reward))
+
+
+def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
+    """A failed plan (a real planner answer) and a plan longer than the path buffer, delivered by
+    `Trainer._deliver`: each is stored as one H = 1 transition of the policy's u that held the arm, with the
+    env's own reward; the long one is counted as `too_long`, never cut."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mopa_jax.planner import MotionPlanner
+    from mopa_jax.planner.planner import PlanResult, PlanStatus
+    from mopa_jax.rollout import FOLLOW, WAIT
+
+    env = trainer.env
+    key = jax.random.PRNGKey(8)
+    rs = trainer._init_rollout(key)
+    u = jnp.array([[0.95, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, -0.9]] + [[0.0] * 4] * 2)
+    rs = _all_holding(trainer, rs).replace(
+        mode=jnp.array([WAIT, WAIT, FOLLOW, FOLLOW]), from_planner=jnp.array([True, True, False, False]),
+        option_action=u)
+    qpos = np.asarray(rs.env.mjx_data.qpos, np.float64)
+    q = qpos[:, env.robot_qpos_ids]
+    # Env 0: joint0 +0.8 rad swings the arm into obstacle1; the naive planner fails that goal.
+    failed = MotionPlanner(env.planner_spec(), invalid_target="naive").plan(qpos[0], q[0] + [0.8, 0, 0, 0])
+    assert failed.status is PlanStatus.FAILED
+    # Env 1: a (made-up) plan of more waypoints than the buffer holds.
+    length = trainer.spec.max_path_len
+    long_path = q[1] + np.linspace(0.0, 1.0, length + 3)[:, None] * np.array([0.0, 0.0, 0.0, -0.3])
+    too_long = PlanResult(path=long_path, status=PlanStatus.PLANNED, goal=long_path[-1])
+    waiting = {(0, -1), (1, -2)}
+    trainer._stash.update({(0, -1): failed, (1, -2): too_long})
+    counters = train.Counters()
+    rs = trainer._deliver(rs, waiting, counters, block=False)
+    assert not waiting and not trainer._stash
+    assert counters.plan_status == {"failed": 1, "too_long": 1}
+    assert np.asarray(rs.mode).tolist() == [FOLLOW] * 4 and np.asarray(rs.path_len).tolist() == [1] * 4
+    rs1, _, out = trainer._advance(rs, replay_lib.init(trainer.buffer), key, False)
+    assert np.all(np.asarray(out.option_mask)) and not np.any(np.asarray(out.reused_mask))
+    np.testing.assert_array_equal(np.asarray(out.option.steps), 1.0)
+    np.testing.assert_allclose(np.asarray(out.option.action[:2]), np.asarray(u[:2]))
+    assert int(out.stored_planner) == 2
+    for i in (0, 1):
+        data = jax.tree.map(lambda x: x[i], rs1.env.mjx_data)
+        np.testing.assert_allclose(float(out.option.reward[i]), float(env._reward(data)[0]), rtol=1e-6)
+        # The hold: the arm stays where it was (reset velocities are at most 0.005 rad/s).
+        np.testing.assert_allclose(np.asarray(data.qpos)[env.robot_qpos_ids], q[i], atol=0.01)
+        np.testing.assert_allclose(np.asarray(out.option.next_obs[i]), np.asarray(env._observe(data)), atol=1e-6)
+    assert float(out.option.done[0]) == 0.0 and float(out.option.done[1]) == 0.0
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +224,7 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert 0 < planner < int(last["transitions"]), "need both direct and planner transitions"
     assert int(last["reused_transitions"]) > 0
     assert int(last["updates"]) > 0
+    assert int(last["plan_too_long"]) == 0, "the path buffer holds a whole episode by default"
     for key in ("success_rate", "return", "contact_force", "mp_fraction", "critic_loss"):
         assert rows[-1][key] not in ("", "nan"), key
     assert (log_dir / "checkpoint" / "meta.json").exists()

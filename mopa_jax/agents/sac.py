@@ -14,7 +14,13 @@ actor loss with the *new* alpha and the min of the two critics, then both critic
 each) on the same batch, then a Polyak update of the target critics. As in the original, all
 losses are computed from the pre-update actor and critic parameters (it evaluates every loss
 before stepping any optimiser), and the actor and temperature losses share one action sample.
-The temperature loss is ``-log_alpha * (log pi + target_entropy)`` (gradient on log alpha).
+The temperature loss is ``-log_alpha * (log pi + target_entropy)`` (gradient on log alpha), the form
+of Haarnoja et al.'s reference code. The original MoPA code uses ``-alpha * (log pi + target_entropy)``
+with ``alpha = exp(log_alpha)``, whose gradient on log alpha is the same times alpha. Both step log alpha
+with Adam (lr 3e-4), which divides the gradient by its running RMS, so the factor alpha cancels except
+through Adam's epsilon and while alpha changes within Adam's averaging window: both lower log alpha by
+about lr per update while the entropy stays on one side of the target. We keep the log form (the
+tests pin it: tests/agents/test_sac.py re-computes one update in numpy).
 """
 
 from __future__ import annotations

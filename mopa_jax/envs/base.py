@@ -10,6 +10,18 @@ computes reward, success and termination.
 
 Task modules subclass `Env` and implement the hooks `_init_qpos_qvel`, `_control`, `_observe` and
 `_reward` (plus `planner_spec`), each written for a single environment.
+
+Plan following: `step` takes the joint target as given. The original's plan-following rule (TASKS.md
+section 5.1: the desired state carries over within a plan, `q_des,k = q_des,k-1 + clip(w_k - q, +-s)`)
+is applied by the collector (`mopa_jax.rollout.plan_follow_target`); `PLAN_INCREMENT_CLIP` says whether
+the task clips that increment (Sawyer: yes, 2D Push: no), and `q_ref` passes the previous desired state
+to controllers that use it (the 2D Push integral term).
+
+Physics instability: a step whose qpos or qvel is not finite ends the episode as truncated (reward 0, the
+previous observation kept, contact force 0, reward terms 0), and the auto-reset starts a new one. So the
+learner never sees a NaN; the transition bootstraps from the kept observation unless the trainer stores
+truncations as terminal (`timeout_terminal`). The original caught MuJoCo's simulation exception, reset the
+env and ended the episode (stored as terminal, as its timeouts); MJX raises nothing, hence the check.
 """
 
 from __future__ import annotations
@@ -44,7 +56,9 @@ class EnvState:
       step_count: () env steps taken in this episode.
       contact_force: () summed normal contact force on robot geoms at the end of the last step (N).
       ctrl_state: (dof,) controller memory (the 2D Push integral term; zeros for other tasks).
-      reward_terms: named reward components of the last step (fixed keys per task).
+      reward_terms: named reward components of the last step (fixed keys per task); after an auto-reset,
+        the new episode's (zeros, as `reset` gives), like `obs`: Sawyer Lift's "grasped" term is the
+        planner's grasp flag at the next decision, which must not carry over into a new episode.
       key: PRNG key used by auto-reset.
     """
 
@@ -79,6 +93,10 @@ class Env:
       obs_size: length of the observation vector.
       n_substeps: physics steps per env step.
     """
+
+    # Whether the plan-following increment w_k - q is clipped to +-dq_step (the original's Sawyer envs);
+    # 2D Push sets False (its original passes the increment unclipped). A class constant, not a field.
+    PLAN_INCREMENT_CLIP = True
 
     name: str
     mj_model: mujoco.MjModel
@@ -181,11 +199,15 @@ class Env:
             reward_terms=jax.tree.map(jnp.zeros_like, terms), key=key,
         )
 
-    def step(self, state: EnvState, target: jax.Array) -> EnvState:
-        """One env step towards `target` ((action_size,): absolute robot joint targets, then raw gripper commands)."""
+    def step(self, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:
+        """One env step towards `target` ((action_size,): absolute robot joint targets, then raw gripper commands).
+
+        `q_ref` (dof,): the controller's reference joints for this step (the original's `prev_state`: the
+        previous desired state while following a plan); default the measured joints at the step's start.
+        """
         data0 = state.mjx_data
         target = self._step_target(data0, jnp.asarray(target, jnp.float32))
-        q_ref = data0.qpos[self.robot_qpos_ids]
+        q_ref = data0.qpos[self.robot_qpos_ids] if q_ref is None else jnp.asarray(q_ref, jnp.float32)
 
         def substep(carry, _):
             data, ctrl_state = carry
@@ -274,14 +296,14 @@ def batch_reset(env: Env, key: jax.Array, num_envs: int) -> EnvState:
     return jax.vmap(env.reset)(jax.random.split(key, num_envs))
 
 
-def autoreset_step(env: Env, state: EnvState, target: jax.Array) -> EnvState:
-    """`env.step`, then a fresh episode where the step ended one (single env; vmap it).
+def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:
+    """`env.step` (with `q_ref`, see `Env.step`), then a fresh episode where the step ended one (single env; vmap it).
 
     `final_obs` keeps the observation the step produced, for the transition's next_obs; `obs`,
-    `mjx_data`, `step_count` and `ctrl_state` belong to the new episode when `done`. Reward, done,
-    success and contact force describe the step that was taken.
+    `mjx_data`, `step_count`, `ctrl_state` and `reward_terms` belong to the new episode when `done`.
+    Reward, done, truncated, success and contact force describe the step that was taken.
     """
-    stepped = env.step(state, target)
+    stepped = env.step(state, target, q_ref)
     key, reset_key = jax.random.split(stepped.key)
     fresh = env.reset(reset_key)
 
@@ -291,7 +313,8 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array) -> EnvState:
     data = jax.tree.map(pick, fresh.mjx_data, stepped.mjx_data)
     return stepped.replace(
         mjx_data=data, obs=pick(fresh.obs, stepped.obs), step_count=pick(fresh.step_count, stepped.step_count),
-        ctrl_state=pick(fresh.ctrl_state, stepped.ctrl_state), key=key,
+        ctrl_state=pick(fresh.ctrl_state, stepped.ctrl_state),
+        reward_terms=jax.tree.map(pick, fresh.reward_terms, stepped.reward_terms), key=key,
     )
 
 

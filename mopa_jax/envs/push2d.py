@@ -10,13 +10,19 @@ produced the paper's curves; see TASKS.md section 8):
   body (z 0.005), so it carries the original's constant 1.5 cm vertical offset (success needs a
   planar distance below ~4.77 cm). Reproduced on purpose.
 - Controller: velocity actuators (gear 10, kv 1, ctrl in [-1, 1]) driven by
-  `ctrl = 150 (q_des - q) - 20 qdot + I`, `I <- 0.95 I + 0.1 (q_ref - q)` each substep, with `q_ref` the
-  joint vector at the start of the env step (the original's direct-mode reference) and `I` reset only
-  at episode reset. The original's MP-mode lag compensation (reference = previous desired state) is
-  not reproduced: the caller hands `step` the waypoint itself as the target.
-- Action scaling: the original passes `q_des = q + a` unscaled and relies on actuator saturation
-  (~0.098 rad per step at most); here the caller passes `q + f(u)` with |f(u)| <= dq_step = 0.1 for
-  direct actions, which the same saturation turns into the same per-step motion.
+  `ctrl = 150 (q_des - q) - 20 qdot + I`, `I <- 0.95 I + 0.1 (q_ref - q)` each substep, with `I` reset
+  only at episode reset, as the original. `q_ref` is the measured joint vector at the start of the env
+  step for direct actions and, while following a plan, the previous desired state (the original's
+  `prev_state`); the collector then sets `q_des,k = q_des,k-1 + (w_k - q)` with no clip on the increment
+  (`PLAN_INCREMENT_CLIP = False`; the original's MP-mode lag compensation, `rollout.plan_follow_target`).
+- Direct action scaling follows the paper's Eq. 1, not the original code, on purpose: the caller passes
+  `q_des = q + f(u)` with f(u) = (dq_step / omega) u, |f(u)| <= dq_step = 0.1 rad. The original passed
+  u / omega to the env, which used it unscaled, in radians (`q_des = q + u / omega`), and relied on the
+  velocity actuators' saturation (~0.099 rad/s, so ~0.098 rad per 1-s step at most). The two agree only
+  at |u| = omega (a 0.1 rad command either way). Below it the original's step is almost bang-bang: at
+  u = omega / 2 it commands 0.5 rad and moves ~0.098 rad, ours commands 0.05 rad and moves ~0.049 rad
+  (TASKS.md section 1.1: 1.0 rad -> 0.098, 0.1 -> 0.092, 0.05 -> 0.049). Eq. 1 makes the direct step
+  linear in u as the paper describes.
 - Physics: timestep 0.01 and 100 substeps as the original, but the `implicitfast` integrator instead
   of RK4 (a quarter of the dynamics evaluations and a much smaller MJX graph). Measured on CPU
   MuJoCo over 40 random direct actions: joint trajectories within 8e-4 rad and box position within
@@ -61,6 +67,8 @@ OBSTACLE_GEOMS = tuple(f"obstacle{i}_geom" for i in range(1, 8))
 @dataclass(frozen=True, eq=False)
 class Push2D(Env):
     """The 2D Push task; build it with `make_push2d` or `mopa_jax.envs.make("push2d")`."""
+
+    PLAN_INCREMENT_CLIP = False  # the original's 2D env adds w_k - q to the previous desired state unclipped
 
     box_body: int = -1
     target_body: int = -1

@@ -8,6 +8,10 @@ dofs]` of the last computed state (one substep stale, as the original). The MJCF
 
 `cpu_step` runs the same controller on the CPU `mujoco.MjData` twin (tests, scripted policies, render).
 
+Plan following is the original's (TASKS.md section 5.1): along a planner path the collector sets
+q_des,k = q_des,k-1 + clip(w_k - q, +-0.05) (`mopa_jax.rollout.plan_follow_target`), which makes up for
+the position servo's lag; ctrl = q_des as for direct actions.
+
 Physics settings (shared by the three tasks; `sawyer_mjcf.scene_xml`). Euler at 0.002 s with 75 substeps
 as the original. Pyramidal friction cones instead of the original's elliptic ones: for elliptic cones
 MJX's Newton solver assembles a dense (nefc, nefc) cone Hessian with a Python loop over contacts, for

@@ -1,5 +1,6 @@
 """Tests for the SAC pieces: SMDP target, losses, tanh-Gaussian log-prob, jitted update block."""
 
+import functools
 import math
 
 import jax
@@ -190,3 +191,132 @@ def test_sac_update_many_jits_once_and_learns(update_block):
     gaps = jax.tree.map(lambda a, b: jnp.max(jnp.abs(a - b)), state.q_params, state.target_q_params)
     leaves = jax.tree.leaves(gaps)
     assert max(float(x) for x in leaves) > 0
+
+
+# ---- one update against an independent numpy reference ------------------------------------------------
+# A tiny network (one hidden layer of 4) in float64 numpy: forward passes written out, gradients by central
+# finite differences. Only the Gaussian noise comes from JAX (the same keys as `sac_update` draws). Adam's
+# first step moves every parameter by -lr * g / (|g| + eps), so the update's direction checks each gradient.
+REF_OBS, REF_ACT, REF_BATCH = 3, 2, 6
+REF_CONFIG = sac.SACConfig(hidden=(4,), batch_size=REF_BATCH, actor_lr=1e-3, critic_lr=2e-3, alpha_lr=0.1,
+                           init_alpha=0.5, reward_scale=0.5, gamma=0.9, tau=0.05)
+
+
+def _np(tree):
+    return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
+
+
+def _dense(p, x):
+    return x @ p["kernel"] + p["bias"]
+
+
+def _ref_policy(p, obs):
+    p = p["params"]
+    h = np.maximum(_dense(p["MLPTorso_0"]["Dense_0"], obs), 0.0)
+    return _dense(p["mean"], h), np.clip(_dense(p["log_std"], h), nets.LOG_STD_MIN, nets.LOG_STD_MAX)
+
+
+def _ref_sample(p, obs, eps):
+    """(u, log pi(u)) of the tanh-Gaussian for standard-normal noise `eps`."""
+    mean, log_std = _ref_policy(p, obs)
+    x = mean + np.exp(log_std) * eps
+    log_prob = -0.5 * eps ** 2 - log_std - 0.5 * np.log(2 * np.pi) - np.log(1.0 - np.tanh(x) ** 2)
+    return np.tanh(x), log_prob.sum(-1)
+
+
+def _ref_q(p, obs, act):
+    p, x = p["params"], np.concatenate([obs, act], axis=-1)
+    return np.stack([_dense(p[f"q{i}_out"], np.maximum(_dense(p[f"q{i}_torso"]["Dense_0"], x), 0.0))[:, 0]
+                     for i in range(2)], axis=-1)
+
+
+def _fd_grad(loss, params, h=1e-6):
+    """Central finite-difference gradient of the float64 `loss(params)` over every leaf entry."""
+    leaves, treedef = jax.tree.flatten(params)
+    grads = []
+    for i, leaf in enumerate(leaves):
+        g = np.zeros_like(leaf)
+        for j in np.ndindex(leaf.shape):
+            def at(delta):
+                bumped = [x.copy() for x in leaves]
+                bumped[i][j] += delta
+                return loss(jax.tree.unflatten(treedef, bumped))
+            g[j] = (at(h) - at(-h)) / (2 * h)
+        grads.append(g)
+    return jax.tree.unflatten(treedef, grads)
+
+
+def _adam_first_step(params, grads, lr, eps=1e-8):
+    return jax.tree.map(lambda p, g: p - lr * g / (np.abs(g) + eps), params, grads)
+
+
+def test_one_sac_update_matches_a_numpy_reference():
+    """The update order (alpha, then actor and critics on the pre-update networks with the new alpha, then
+    Polyak), the temperature loss in log alpha, and the semi-MDP target gamma^H with done and reward scale."""
+    cfg = REF_CONFIG
+    state = sac.init_sac_state(jax.random.key(0), cfg, REF_OBS, REF_ACT)
+    # Target critics distinct from the critics, so using the wrong one shows.
+    target = jax.tree.map(lambda x: x + 0.05 * jax.random.normal(jax.random.key(7), x.shape), state.q_params)
+    state = state.replace(target_q_params=target)
+    k = jax.random.split(jax.random.key(3), 5)
+    batch = replay.Transition(
+        obs=jax.random.normal(k[0], (REF_BATCH, REF_OBS)),
+        action=jax.random.uniform(k[1], (REF_BATCH, REF_ACT), minval=-1, maxval=1),
+        reward=jax.random.normal(k[2], (REF_BATCH,)),
+        next_obs=jax.random.normal(k[3], (REF_BATCH, REF_OBS)),
+        done=jnp.array([0.0, 1.0, 0.0, 0.0, 1.0, 0.0]),
+        steps=jnp.array([1.0, 3.0, 7.0, 1.0, 2.0, 12.0]),
+    )
+    key = jax.random.key(11)
+    new, metrics = jax.jit(functools.partial(sac.sac_update, config=cfg))(state, batch, key)
+
+    key_actor, key_critic = jax.random.split(key)
+    eps_actor = np.asarray(jax.random.normal(key_actor, (REF_BATCH, REF_ACT)), np.float64)
+    eps_next = np.asarray(jax.random.normal(key_critic, (REF_BATCH, REF_ACT)), np.float64)
+    pi0, q0, tq0 = _np(state.policy_params), _np(state.q_params), _np(state.target_q_params)
+    obs, act, rew, next_obs, done, steps = (np.asarray(x, np.float64) for x in (
+        batch.obs, batch.action, batch.reward, batch.next_obs, batch.done, batch.steps))
+    log_alpha0, target_entropy = np.log(cfg.init_alpha), -float(REF_ACT)
+
+    # 1. Temperature: loss -log_alpha * mean(log pi + target entropy), one Adam step.
+    _, log_pi = _ref_sample(pi0, obs, eps_actor)
+    alpha_loss = -log_alpha0 * np.mean(log_pi + target_entropy)
+    g_alpha = -np.mean(log_pi + target_entropy)
+    log_alpha1 = log_alpha0 - cfg.alpha_lr * g_alpha / (abs(g_alpha) + 1e-8)
+    alpha1 = np.exp(log_alpha1)
+    np.testing.assert_allclose(float(metrics.alpha_loss), alpha_loss, rtol=1e-5)
+    np.testing.assert_allclose(float(new.log_alpha), log_alpha1, rtol=1e-6)
+    np.testing.assert_allclose(float(metrics.alpha), alpha1, rtol=1e-6)
+
+    # 2. Actor: mean(alpha_new log pi - min_i Q_i(s, u)), pre-update critics, the same noise as step 1.
+    def actor_loss(p):
+        u, lp = _ref_sample(p, obs, eps_actor)
+        return np.mean(alpha1 * lp - _ref_q(q0, obs, u).min(-1))
+
+    # 3. Critics: y = scale r + gamma^H (1 - done) (min_i Q'_i(s', a') - alpha_new log pi(a'|s')), a' from the
+    #    pre-update policy; loss sum_i 0.5 mean((Q_i - y)^2).
+    a_next, lp_next = _ref_sample(pi0, next_obs, eps_next)
+    y = cfg.reward_scale * rew + cfg.gamma ** steps * (1 - done) * (
+        _ref_q(tq0, next_obs, a_next).min(-1) - alpha1 * lp_next)
+
+    def critic_loss(p):
+        return np.sum(0.5 * np.mean((_ref_q(p, obs, act) - y[:, None]) ** 2, axis=0))
+
+    np.testing.assert_allclose(float(metrics.actor_loss), actor_loss(pi0), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics.critic_loss), critic_loss(q0), rtol=1e-5)
+    np.testing.assert_allclose(float(metrics.target_q_mean), y.mean(), rtol=1e-5, atol=1e-6)
+
+    # Parameters: one Adam step along each loss's gradient (checked where the gradient is clearly non-zero).
+    for old, grad, lr, got in ((pi0, _fd_grad(actor_loss, pi0), cfg.actor_lr, new.policy_params),
+                               (q0, _fd_grad(critic_loss, q0), cfg.critic_lr, new.q_params)):
+        expected = _adam_first_step(old, grad, lr)
+        checked = 0
+        for e, g, n in zip(*(jax.tree.leaves(t) for t in (expected, grad, _np(got)))):
+            clear = np.abs(g) > 1e-6  # (dead ReLU units have exactly zero gradients: no step)
+            checked += clear.sum()
+            np.testing.assert_allclose(n[clear], e[clear], atol=1e-6)
+        assert checked > 0.7 * sum(x.size for x in jax.tree.leaves(grad))
+    # Polyak: target <- (1 - tau) target + tau * (the updated critics).
+    expected_target = jax.tree.map(lambda t, q: (1 - cfg.tau) * t + cfg.tau * q, tq0, _np(new.q_params))
+    for e, n in zip(jax.tree.leaves(expected_target), jax.tree.leaves(_np(new.target_q_params))):
+        np.testing.assert_allclose(n, e, atol=1e-6)

@@ -243,8 +243,10 @@ def test_push_contact_force(hand_built_steps):
 def test_lift_grasp_lift_success_in_mjx(hand_built_steps):
     env, s1, s2 = hand_built_steps("sawyer_lift")
     grasped = np.asarray(s1.reward_terms["grasped"])
-    assert bool(s1.success[0]) and grasped[0] == 1.0, "closed fingers around the lifted can: success"
+    assert bool(s1.success[0]), "closed fingers around the lifted can: success"
+    # 150 + r_lift = 0.35 + 0.15 at the target height: r_lift needs the grasp.
     assert np.asarray(s1.reward[0]) == pytest.approx(150.5, abs=0.05)
+    assert grasped[0] == 0.0, "success auto-reset env 0: its reward terms are the new episode's"
     assert not bool(s1.success[1]) and grasped[1] == 0.0, "open fingers: no grasp"
     # The loose can falls: its height decreases over the two steps.
     assert float(s2.reward_terms["can_height"][1]) < 1.245
