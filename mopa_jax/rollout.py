@@ -14,10 +14,13 @@ each is a pure function of `RolloutState` that the trainer jits.
 Plan following (the original's controller, TASKS.md section 5.1): while an env follows a planner path,
 the desired joints carry over from step to step, `q_des,k = q_des,k-1 + clip(w_k - q_k, +-dq_step)`
 with `q_des,-1` = the measured joints at the decision and `q_k` the measured joints before step k
-(`plan_follow_target`). This compensates the arm's lag behind the path, so a plan ends near its goal
-(without it the Sawyer arm trailed by ~0.03-0.07 rad). The Sawyer tasks clip the increment, 2D Push
-does not (`Env.PLAN_INCREMENT_CLIP`), and 2D Push's integral term takes q_des,k-1 as its reference,
-as the original's `prev_state`. Direct actions (one waypoint) and SAC Large's sub-steps (executed as
+(`plan_follow_target`). This compensates the arm's lag behind the path. The Sawyer tasks clip the
+increment, 2D Push does not (`Env.PLAN_INCREMENT_CLIP`), and 2D Push's integral term takes q_des,k-1 as
+its reference, as the original's `prev_state`. Measured (tests/envs/test_plan_following.py): Sawyer
+joints moving below dq_step per waypoint end within ~0.008 rad of the path's end (0.007-0.039 rad
+without the rule), but a joint moving a full dq_step per waypoint (the fastest joint of a path resampled
+at dq_step) gets the clipped increment every step and still ends ~0.044 rad short, as in the original;
+2D Push (no clip) ends within 0.01 rad. Direct actions (one waypoint) and SAC Large's sub-steps (executed as
 direct actions in the original) target their waypoint as given.
 
 Differences from the original, on purpose:

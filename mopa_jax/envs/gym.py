@@ -17,7 +17,9 @@ task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
 - `MotionPlannerWrapper` adds MoPA's routing (paper Alg. 1): an action with `max_j |u_j| > omega` asks our
   `MotionPlanner` for a path to `q + f(u)` and executes it one waypoint per env step inside one wrapper step
   (reward = the undiscounted sum; `info["option_steps"]` = H, `info["option_return"]` = sum gamma^k r_k, the
-  semi-MDP reward the trainer stores). A failed plan holds the joints for one step, as the trainer does.
+  semi-MDP reward the trainer stores). The path is followed with the original's rule as in the trainer
+  (`mopa_jax.rollout.plan_follow_target`). A failed plan holds the joints (and the fingers) for one step,
+  as the trainer does; no path is cut.
 - `MopaVectorEnv` (a `gymnasium.vector.VectorEnv`) steps `num_envs` MJX envs under one `jax.jit`, with the
   same direct action mapping and same-step auto-reset (`info["final_obs"]`, Gymnasium's SAME_STEP mode).
   Routing a batch through the planner pool is the trainer's job (`mopa_jax.rollout`), not this wrapper's.
@@ -136,16 +138,23 @@ def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
     return total
 
 
-def _cpu_step(env: Env, d: mujoco.MjData, target: np.ndarray, ctrl_state: np.ndarray) -> np.ndarray:
-    """One env step of the CPU twin with the task's controller; returns the new controller memory."""
+def _cpu_step(env: Env, d: mujoco.MjData, target: np.ndarray, ctrl_state: np.ndarray,
+              q_ref: np.ndarray | None = None) -> np.ndarray:
+    """One env step of the CPU twin with the task's controller (reference `q_ref`, see `Env.step`); returns the
+    new controller memory."""
     if env.name == "push2d":
         from mopa_jax.envs.push2d import cpu_step
 
-        return cpu_step(env, d, target, ctrl_state)
+        return cpu_step(env, d, target, ctrl_state, q_ref=q_ref)
     from mopa_jax.envs.sawyer import cpu_step
 
     cpu_step(env, d, target)
     return ctrl_state
+
+
+def _plan_increment(task: Env, increment: np.ndarray) -> np.ndarray:
+    """`w_k - q` clipped to +-dq_step where the task clips it (`Env.PLAN_INCREMENT_CLIP`), as `plan_follow_target`."""
+    return np.clip(increment, -task.dq_step, task.dq_step) if task.PLAN_INCREMENT_CLIP else increment
 
 
 class MopaEnv(gymnasium.Env):
@@ -224,11 +233,12 @@ class MopaEnv(gymnasium.Env):
             self._renderer = None
 
     # ---- lower level -------------------------------------------------------------------------------
-    def step_target(self, target: np.ndarray):
-        """One env step towards the absolute `target` (action_size,): robot joints, then raw gripper entries."""
+    def step_target(self, target: np.ndarray, q_ref: np.ndarray | None = None):
+        """One env step towards the absolute `target` (action_size,): robot joints, then raw gripper entries;
+        `q_ref` (dof,) the controller's reference (default: the measured joints; see `Env.step`)."""
         env, d = self.task, self.data
         warnings_before = d.warning[_BADQACC].number
-        self._ctrl_state = _cpu_step(env, d, np.asarray(target, np.float64), self._ctrl_state)
+        self._ctrl_state = _cpu_step(env, d, np.asarray(target, np.float64), self._ctrl_state, q_ref)
         force = cpu_contact_force(env, d)
         self._steps += 1
         unstable = (d.warning[_BADQACC].number > warnings_before
@@ -261,14 +271,14 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
     Args:
       env: a `MopaEnv` (possibly wrapped by `gymnasium.make`'s checkers).
       algorithm: planner algorithm ("rrt_connect" or "rrt_star").
-      max_path_len: longest executed path in waypoints (longer plans are cut, as the trainer's `max_path_len`).
+      max_path_len: longest path in waypoints (None: any); a longer plan fails, as in the trainer (never cut).
       gamma: discount of `info["option_return"]`.
       planner: a ready `MotionPlanner` (default: one built from the task's planner spec).
     Planner seeds are drawn from the env's `np_random`, so `reset(seed=...)` makes episodes reproducible
     (as long as every OMPL solve finishes within its time limit).
     """
 
-    def __init__(self, env: gymnasium.Env, algorithm: str = "rrt_connect", max_path_len: int = 64,
+    def __init__(self, env: gymnasium.Env, algorithm: str = "rrt_connect", max_path_len: int | None = None,
                  gamma: float = 0.99, planner=None):
         gymnasium.utils.RecordConstructorArgs.__init__(self, algorithm=algorithm, max_path_len=max_path_len,
                                                        gamma=gamma)
@@ -303,22 +313,27 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         seed = int(base.np_random.integers(1, 2 ** 31 - 1))
         result = self.planner.plan(d.qpos.copy(), goal, attach=attach, seed=seed)
         path = np.asarray(result.path)
-        if len(path) < 2:  # failed: hold the start for one step
-            path = np.concatenate([path[:1], path[:1]], axis=0)
-        path = path[: self.max_path_len + 1]
+        status = str(getattr(result.status, "value", result.status))
+        if self.max_path_len is not None and len(path) > self.max_path_len + 1:
+            path, status = path[:1], "too_long"
         gripper = u[task.dof:]
+        if len(path) < 2:  # failed: hold the joints and the fingers (gripper command 0) for one step
+            path, gripper = np.concatenate([path[:1], path[:1]], axis=0), np.zeros_like(gripper)
         base.ghost = path[-1].copy()
         total, discounted = 0.0, 0.0
+        q_des = q.copy()
         try:
             for k, waypoint in enumerate(path[1:]):
-                obs, reward, terminated, truncated, info = base.step_target(np.concatenate([waypoint, gripper]))
+                q_ref = q_des  # the original's plan following (rollout.plan_follow_target)
+                q_des = q_ref + _plan_increment(task, waypoint - d.qpos[task.robot_qpos_ids])
+                obs, reward, terminated, truncated, info = base.step_target(np.concatenate([q_des, gripper]),
+                                                                            q_ref=q_ref)
                 total += reward
                 discounted += self.gamma ** k * reward
                 if terminated or truncated:
                     break
         finally:
             base.ghost = None
-        status = str(getattr(result.status, "value", result.status))
         return obs, total, terminated, truncated, {**info, "planner": True, "plan_status": status,
                                                    "plan_goal": np.asarray(result.goal), "option_steps": k + 1,
                                                    "option_return": discounted}

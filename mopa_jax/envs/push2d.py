@@ -169,15 +169,16 @@ def make_push2d(preset: TaskPreset | None = None) -> Push2D:
 
 
 def cpu_step(env: Push2D, d: mujoco.MjData, target: np.ndarray, integral: np.ndarray,
-             model: mujoco.MjModel | None = None) -> np.ndarray:
+             model: mujoco.MjModel | None = None, q_ref: np.ndarray | None = None) -> np.ndarray:
     """One env step of the CPU twin `d` towards `target` ((dof,)), same controller as `Push2D._control`.
 
     `integral` (dof,) is the controller memory (`EnvState.ctrl_state`); returns its new value. `model`
-    replaces `env.mj_model` (e.g. the same scene with another integrator).
+    replaces `env.mj_model` (e.g. the same scene with another integrator). `q_ref` (dof,): the integral
+    term's reference (default: the joints at the step's start; see `Env.step`).
     """
     m, qi, vi = model or env.mj_model, env.robot_qpos_ids, env.robot_qvel_ids
     target = np.asarray(target, np.float64)[: env.dof]
-    q_ref = d.qpos[qi].copy()
+    q_ref = d.qpos[qi].copy() if q_ref is None else np.asarray(q_ref, np.float64).copy()
     integral = np.asarray(integral, np.float64).copy()
     for _ in range(env.n_substeps):
         q, qd = d.qpos[qi], d.qvel[vi]

@@ -10,7 +10,8 @@ dofs]` of the last computed state (one substep stale, as the original). The MJCF
 
 Plan following is the original's (TASKS.md section 5.1): along a planner path the collector sets
 q_des,k = q_des,k-1 + clip(w_k - q, +-0.05) (`mopa_jax.rollout.plan_follow_target`), which makes up for
-the position servo's lag; ctrl = q_des as for direct actions.
+the position servo's lag on joints moving below 0.05 rad per waypoint (a joint moving the full 0.05 still
+ends ~0.044 rad short, as in the original); ctrl = q_des as for direct actions.
 
 Physics settings (shared by the three tasks; `sawyer_mjcf.scene_xml`). Euler at 0.002 s with 75 substeps
 as the original. Pyramidal friction cones instead of the original's elliptic ones: for elliptic cones
