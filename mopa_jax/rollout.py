@@ -24,8 +24,8 @@ at dq_step) gets the clipped increment every step and still ends ~0.044 rad shor
 direct actions in the original) target their waypoint as given.
 
 Differences from the original, on purpose:
-- A failed plan (the planner found no path, or the path does not fit `max_path_len`, see the trainer)
-  executes one env step that holds the current joints and, on Sawyer Lift, the fingers (gripper command
+- A failed plan (the planner found no path; or, with a path buffer shorter than the horizon, a path
+  longer than the buffer, see `train.pack_plans`) executes one env step that holds the current joints and, on Sawyer Lift, the fingers (gripper command
   0: "hold where they are"), where the original advanced the episode counter without simulating
   anything; the stored transition is the same (s, u, r, s', H = 1), u being the policy's action.
 - Sawyer Lift's gripper command of the decision is applied on every waypoint of a planned path (the
@@ -35,7 +35,7 @@ Differences from the original, on purpose:
 - Time-limit truncation bootstraps (`done` = success only) unless `timeout_terminal` reproduces the
   original's terminal timeouts.
 - No path is cut: the trainer sizes the path buffer to the episode horizon by default, so a path ends
-  by its last waypoint or by the episode's end, as in the original.
+  by its last waypoint or by the episode's time limit, as in the original.
 
 The other systems are static switches of `RolloutSpec` on the same mechanism:
 - `direct=False` (the "w/o direct action execution" ablation): every decision goes to the planner
@@ -85,8 +85,8 @@ class RolloutSpec:
     Attributes:
       space: the MoPA action space (rescaling and routing).
       gamma: discount inside options.
-      max_path_len: longest path (waypoints) an env can hold; the trainer fails longer plans (never cuts them)
-        and by default sizes it to the horizon, which no executed path can exceed.
+      max_path_len: longest path (waypoints) an env can hold; the trainer sizes it to the horizon by default,
+        which no env can execute past (`train.pack_plans`).
       reuse_m: reused sub-segments per planner path (M).
       use_planner: False for the plain SAC baseline (every action is direct).
       direct_scale_by_omega: True for MoPA (direct step = f(u) = dq_step u / omega); False for SAC,

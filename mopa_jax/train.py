@@ -14,10 +14,11 @@ every 10,000 *updates* (= stored transitions, which include reused segments); Mo
 stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
 paper's x axis.
 
-Plan delivery: a failed plan becomes the hold path [start, start] (length 0 to `receive_plans`, which also
-holds the gripper). A plan with more waypoints than the path buffer (`TrainConfig.path_buffer_len`,
-by default the horizon, which no executed path can exceed) is never cut: it is failed the same way and
-counted as `plan_too_long` in metrics.csv (also counted in `plans`, not in `plan_failed`).
+Plan delivery (`pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
+`receive_plans`, which also holds the gripper). The path buffer (`TrainConfig.path_buffer_len`) is by
+default the horizon, so no plan is cut where it matters: a longer plan runs until the time limit ends the
+episode, as in the original (an env cannot pass waypoint `horizon`). With a smaller `--max-path-len` such a
+plan fails instead of being cut. Either way it is counted as `plan_too_long` in metrics.csv.
 
 Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3),
 the action space and the collector's static switches (`RolloutSpec`); baselines have no planner pool.
@@ -83,6 +84,7 @@ class Counters:
     next_ckpt: int = 0
     wall_s: float = 0.0
     plan_status: Counter = field(default_factory=Counter)
+    plans_too_long: int = 0
     path_len_sum: int = 0
 
     def to_dict(self) -> dict:
@@ -253,24 +255,15 @@ class Trainer:
         results = [(rid[0] - id_offset, rid, r) for rid, r in self._collect(waiting, block)]
         if not results:
             return rs
-        n, length = rs.mode.shape[0], self.spec.max_path_len
-        ids = np.full((n,), n, np.int32)
-        paths = np.zeros((n, length + 1, self.env.dof), np.float32)
-        lens = np.ones((n,), np.int32)
-        for row, (env_id, rid, result) in enumerate(results[:n]):
-            path = np.asarray(result.path, np.float32)
-            status = str(getattr(result.status, "name", result.status)).lower()
-            if len(path) > length + 1:  # does not fit the buffer: failed, never cut (module docstring)
-                path, status = path[:1], "too_long"
-            failed = len(path) < 2
-            if failed:  # hold the start for one env step (length 0: the gripper holds too)
-                path = np.concatenate([path[:1], path[:1]], axis=0)
-            ids[row], lens[row] = env_id, 0 if failed else len(path) - 1
-            paths[row, : len(path)] = path
+        packed = pack_plans([(env_id, r) for env_id, _, r in results[: rs.mode.shape[0]]], rs.mode.shape[0],
+                            self.spec.max_path_len, self.env.horizon, self.env.dof)
+        ids, paths, lens, statuses, too_long = packed
+        for _, rid, _ in results[: rs.mode.shape[0]]:
             waiting.discard(rid)
-            if counters is not None:
-                counters.plan_status[status] += 1
-                counters.path_len_sum += len(path) - 1
+        if counters is not None:
+            counters.plan_status.update(statuses)
+            counters.plans_too_long += too_long
+            counters.path_len_sum += int(np.sum(np.maximum(lens, 1)[ids < len(ids)]))
         return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -442,8 +435,9 @@ class Trainer:
                "reused_transitions": counters.reused_transitions, "updates": counters.updates, **ev, "steps_per_s": round(sps, 1),
                "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
                "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
-        for s in ("interpolated", "planned", "goal_adjusted", "failed", "too_long"):
+        for s in ("interpolated", "planned", "goal_adjusted", "failed"):
             row[f"plan_{s}"] = status.get(s, 0)
+        row["plan_too_long"] = counters.plans_too_long
         # Time split of the window since the last row (the previous eval is not part of it).
         busy = sum(self.timing.values()) or 1.0
         for phase in ("decide", "planner_wait", "env_step", "update"):
@@ -488,6 +482,38 @@ class Trainer:
         if self.pool is not None:
             self.pool.close()
             self.pool = None
+
+
+def pack_plans(results: list, num_envs: int, length: int, horizon: int, dof: int):
+    """Planner results `[(env index, PlanResult), ...]` as fixed-shape arrays for `rollout.receive_plans`.
+
+    Returns `(ids (N,), paths (N, length + 1, dof), lengths (N,), statuses, too_long)`: rows past the results
+    are padding (id N); a failed plan is the hold [start, start] with length 0 (`receive_plans` then holds
+    the gripper too). A plan with more than `length` waypoints is never cut where that would change what
+    runs: if `length >= horizon` it is installed up to waypoint `length`, which the time limit never lets
+    the env pass (the original's behaviour: the episode ends the plan); otherwise it fails. Such plans are
+    counted in `too_long`; `statuses` is a Counter of the results' statuses (a failed long plan: "failed").
+    """
+    ids = np.full((num_envs,), num_envs, np.int32)
+    paths = np.zeros((num_envs, length + 1, dof), np.float32)
+    lens = np.ones((num_envs,), np.int32)
+    statuses, too_long = Counter(), 0
+    for row, (env_id, result) in enumerate(results[:num_envs]):
+        path = np.asarray(result.path, np.float32)
+        status = str(getattr(result.status, "name", result.status)).lower()
+        if len(path) > length + 1:
+            too_long += 1
+            if length < horizon:  # it would be cut inside the episode: fail it instead
+                path, status = path[:1], "failed"
+            else:
+                path = path[: length + 1]
+        failed = len(path) < 2
+        if failed:  # hold the start for one env step
+            path = np.concatenate([path[:1], path[:1]], axis=0)
+        ids[row], lens[row] = env_id, 0 if failed else len(path) - 1
+        paths[row, : len(path)] = path
+        statuses[status] += 1
+    return ids, paths, lens, statuses, too_long
 
 
 def _append_csv(path: Path, row: dict) -> None:

@@ -96,8 +96,9 @@ class TrainConfig:
       updates_per_transition: gradient updates per stored transition (the original: 1).
       update_chunk: updates run per jitted `lax.scan` call.
       replay_capacity: replay size in transitions.
-      max_path_len: the path buffer in waypoints; 0 (default) = the task's horizon, which no executed path can
-        exceed, so no plan is ever cut. A plan longer than the buffer fails (counted as `plan_too_long`).
+      max_path_len: the path buffer in waypoints; 0 (default) = the task's horizon, which no env can execute
+        past, so no plan is cut where it matters (a longer one runs until the time limit, as the original).
+        With a smaller buffer a longer plan fails instead. Both are counted as `plan_too_long`.
       timeout_terminal: store time-limit ends as terminal (the original's quirk); default bootstraps.
       max_minutes: wall-clock budget in minutes (0 = none): the run stops at the first loop iteration past it,
         writes a final eval row and a checkpoint, and can be continued with --resume.

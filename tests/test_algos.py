@@ -19,7 +19,7 @@ from mopa_jax.rollout import _split_large
 from mopa_jax.envs import TASK_NAMES
 from mopa_jax.train_config import ALGORITHMS, resolve_config
 
-from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less test modules)
+from test_train import TINY, placed_like_the_trainer  # tests/ is on sys.path under pytest (rootdir-less modules)
 
 
 def _rows(log_dir: Path) -> list[dict]:
@@ -315,10 +315,11 @@ def _lift_hold(t, rs, gripper):
     from mopa_jax.rollout import FOLLOW
 
     q = rs.env.mjx_data.qpos[:, t.env.robot_qpos_ids]
-    return rs.replace(mode=jnp.full((2,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
-                      path_len=jnp.ones((2,), jnp.int32), path_pos=jnp.zeros((2,), jnp.int32),
-                      from_planner=jnp.zeros((2,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
-                      option_obs=rs.env.obs, option_action=jnp.zeros_like(rs.option_action))
+    rs = rs.replace(mode=jnp.full((2,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
+                    path_len=jnp.ones((2,), jnp.int32), path_pos=jnp.zeros((2,), jnp.int32),
+                    from_planner=jnp.zeros((2,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
+                    option_obs=rs.env.obs, option_action=jnp.zeros_like(rs.option_action))
+    return placed_like_the_trainer(t, rs)
 
 
 def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
@@ -416,6 +417,6 @@ def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     assert grasped.tolist() == [0.0, 1.0]
     assert int(rs.env.step_count[0]) == 0 and int(rs.env.step_count[1]) == 1
     u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * 2)  # joint 0 beyond omega: both envs call the planner
-    rs, requests = t._route(rs, u)
+    rs, requests = t._route(rs, jax.device_put(u, rs.option_action.sharding))
     assert np.asarray(requests.mask).tolist() == [True, True]
     assert np.asarray(requests.attach).tolist() == [False, True]

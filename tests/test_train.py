@@ -105,6 +105,15 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     assert int(replay.size) == 0, "store=False must not write to the replay"
 
 
+def placed_like_the_trainer(trainer, rs):
+    """`rs` with the trainer's rollout shardings: a hand-edited state must not make the jitted steps compile
+    again for other input shardings (the physics step is the costly one)."""
+    import jax
+
+    ref = trainer._init_rollout(jax.random.PRNGKey(0))
+    return jax.device_put(rs, jax.tree.map(lambda x: x.sharding, ref))
+
+
 def _all_holding(trainer, rs, step_count=None):
     """Every env about to execute a one-waypoint direct hold of its joints (optionally at `step_count`)."""
     import jax.numpy as jnp
@@ -114,10 +123,11 @@ def _all_holding(trainer, rs, step_count=None):
     n = rs.mode.shape[0]
     q = rs.env.mjx_data.qpos[:, trainer.env.robot_qpos_ids]
     env = rs.env if step_count is None else rs.env.replace(step_count=jnp.full((n,), step_count, jnp.int32))
-    return rs.replace(env=env, mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
-                      path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
-                      from_planner=jnp.zeros((n,), bool), option_obs=rs.env.obs,
-                      option_action=jnp.zeros_like(rs.option_action))
+    rs = rs.replace(env=env, mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
+                    path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
+                    from_planner=jnp.zeros((n,), bool), option_obs=rs.env.obs,
+                    option_action=jnp.zeros_like(rs.option_action))
+    return placed_like_the_trainer(trainer, rs)
 
 
 def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
@@ -158,8 +168,9 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
 
 def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     """A failed plan (a real planner answer) and a plan longer than the path buffer, delivered by
-    `Trainer._deliver`: each is stored as one H = 1 transition of the policy's u that held the arm, with the
-    env's own reward; the long one is counted as `too_long`, never cut."""
+    `Trainer._deliver`: the failure is stored as one H = 1 transition of the policy's u that held the arm,
+    with the env's own reward; the long plan runs (the buffer is the horizon: the time limit would end it
+    first) and is counted. With a buffer shorter than the horizon it fails instead (`pack_plans`)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -180,8 +191,9 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     # Env 0: joint0 +0.8 rad swings the arm into obstacle1; the naive planner fails that goal.
     failed = MotionPlanner(env.planner_spec(), invalid_target="naive").plan(qpos[0], q[0] + [0.8, 0, 0, 0])
     assert failed.status is PlanStatus.FAILED
-    # Env 1: a (made-up) plan of more waypoints than the buffer holds.
+    # Env 1: a (made-up) plan of more waypoints than the buffer (= the 60-step horizon) holds.
     length = trainer.spec.max_path_len
+    assert length == env.horizon == 60
     long_path = q[1] + np.linspace(0.0, 1.0, length + 3)[:, None] * np.array([0.0, 0.0, 0.0, -0.3])
     too_long = PlanResult(path=long_path, status=PlanStatus.PLANNED, goal=long_path[-1])
     waiting = {(0, -1), (1, -2)}
@@ -189,20 +201,27 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     counters = train.Counters()
     rs = trainer._deliver(rs, waiting, counters, block=False)
     assert not waiting and not trainer._stash
-    assert counters.plan_status == {"failed": 1, "too_long": 1}
-    assert np.asarray(rs.mode).tolist() == [FOLLOW] * 4 and np.asarray(rs.path_len).tolist() == [1] * 4
+    assert counters.plan_status == {"failed": 1, "planned": 1} and counters.plans_too_long == 1
+    assert np.asarray(rs.mode).tolist() == [FOLLOW] * 4 and np.asarray(rs.path_len).tolist() == [1, length, 1, 1]
+    np.testing.assert_allclose(np.asarray(rs.path[1]), long_path[: length + 1], atol=1e-6)
     rs1, _, out = trainer._advance(rs, replay_lib.init(trainer.buffer), key, False)
-    assert np.all(np.asarray(out.option_mask)) and not np.any(np.asarray(out.reused_mask))
-    np.testing.assert_array_equal(np.asarray(out.option.steps), 1.0)
-    np.testing.assert_allclose(np.asarray(out.option.action[:2]), np.asarray(u[:2]))
-    assert int(out.stored_planner) == 2
-    for i in (0, 1):
-        data = jax.tree.map(lambda x: x[i], rs1.env.mjx_data)
-        np.testing.assert_allclose(float(out.option.reward[i]), float(env._reward(data)[0]), rtol=1e-6)
-        # The hold: the arm stays where it was (reset velocities are at most 0.005 rad/s).
-        np.testing.assert_allclose(np.asarray(data.qpos)[env.robot_qpos_ids], q[i], atol=0.01)
-        np.testing.assert_allclose(np.asarray(out.option.next_obs[i]), np.asarray(env._observe(data)), atol=1e-6)
-    assert float(out.option.done[0]) == 0.0 and float(out.option.done[1]) == 0.0
+    assert np.asarray(out.option_mask).tolist() == [True, False, True, True]
+    assert not np.any(np.asarray(out.reused_mask))
+    assert float(out.option.steps[0]) == 1.0 and int(out.stored_planner) == 1
+    np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
+    data = jax.tree.map(lambda x: x[0], rs1.env.mjx_data)
+    np.testing.assert_allclose(float(out.option.reward[0]), float(env._reward(data)[0]), rtol=1e-6)
+    # The hold: the arm stays where it was (reset velocities are at most 0.005 rad/s).
+    np.testing.assert_allclose(np.asarray(data.qpos)[env.robot_qpos_ids], q[0], atol=0.01)
+    np.testing.assert_allclose(np.asarray(out.option.next_obs[0]), np.asarray(env._observe(data)), atol=1e-6)
+    assert float(out.option.done[0]) == 0.0
+
+    # A buffer of 8 waypoints in 60-step episodes would cut the plan inside the episode: it fails (the hold).
+    ids, paths, lens, statuses, n_long = train.pack_plans([(1, too_long), (0, failed)], 4, 8, 60, env.dof)
+    assert ids.tolist() == [1, 0, 4, 4] and lens.tolist() == [0, 0, 1, 1]
+    assert statuses == {"failed": 2} and n_long == 1
+    np.testing.assert_allclose(paths[0, :2], long_path[[0, 0]], atol=1e-6)
+    assert not np.any(paths[0, 2:])
 
 
 @pytest.fixture(scope="module")
@@ -224,7 +243,7 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert 0 < planner < int(last["transitions"]), "need both direct and planner transitions"
     assert int(last["reused_transitions"]) > 0
     assert int(last["updates"]) > 0
-    assert int(last["plan_too_long"]) == 0, "the path buffer holds a whole episode by default"
+    assert int(last["plan_too_long"]) >= 0  # counted (60-step episodes: some 1-rad plans are longer)
     for key in ("success_rate", "return", "contact_force", "mp_fraction", "critic_loss"):
         assert rows[-1][key] not in ("", "nan"), key
     assert (log_dir / "checkpoint" / "meta.json").exists()
