@@ -8,6 +8,19 @@ with the device once per iteration, to read the requests and the number of store
 One gradient update per stored transition after `start_steps` random warm-up transitions, as the
 original (TASKS.md section 6).
 
+Evaluation protocol (differs from the original): every `eval_interval` env steps (default 10,000) the
+trainer runs `eval_episodes` (default 8) fresh episodes, the first episode of each env, and logs their
+mean success rate, return, length, contact force and planner fraction. The original evaluated 1 episode
+every 10,000 *updates* (= stored transitions, which include reused segments); MoPA scripts evaluate the
+stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
+paper's x axis.
+
+Plan delivery (`pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
+`receive_plans`, which also holds the gripper). The path buffer (`TrainConfig.path_buffer_len`) is by
+default the horizon, so no plan is cut where it matters: a longer plan runs until the time limit ends the
+episode, as in the original (an env cannot pass waypoint `horizon`). With a smaller `--max-path-len` such a
+plan fails instead of being cut. Either way it is counted as `plan_too_long` in metrics.csv.
+
 Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3),
 the action space and the collector's static switches (`RolloutSpec`); baselines have no planner pool.
 """
@@ -47,7 +60,7 @@ from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume,
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
                  "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
                  "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
-                 "plan_goal_adjusted", "plan_failed", "mean_path_len", "decisions_per_s", "time_decide",
+                 "plan_goal_adjusted", "plan_failed", "plan_too_long", "mean_path_len", "decisions_per_s", "time_decide",
                  "time_planner_wait", "time_env_step", "time_update")
 
 
@@ -72,6 +85,7 @@ class Counters:
     next_ckpt: int = 0
     wall_s: float = 0.0
     plan_status: Counter = field(default_factory=Counter)
+    plans_too_long: int = 0
     path_len_sum: int = 0
 
     def to_dict(self) -> dict:
@@ -105,7 +119,7 @@ class Trainer:
         linear = algo.actions == "large" or algo.discrete
         space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
                             dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
-        self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.max_path_len,
+        self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
                                 reuse_m=preset.reuse_m if use_planner else 0,
                                 use_planner=use_planner,
                                 direct_scale_by_omega=use_planner and not algo.discrete,
@@ -152,7 +166,8 @@ class Trainer:
         # program for every algorithm, the tests and the benchmarks of a task) and the bookkeeping
         # with the replay insert. The replay is donated so the insert updates it in place; evaluation reuses
         # the same compiled steps with `store=False`.
-        self._step_targets = jax.jit(functools.partial(step_targets, self.spec), out_shardings=(env_split, env_split))
+        self._step_targets = jax.jit(functools.partial(step_targets, env, self.spec),
+                                     out_shardings=(env_split, env_split, env_split))
         self._step_envs = compile_step_envs(env, self.mesh)
         self._finish_and_store = jax.jit(self._finish_and_store_fn, donate_argnums=(1,),
                                          out_shardings=(rs_sharding, replay_sharding, None))
@@ -171,7 +186,7 @@ class Trainer:
             workers = config.planner_workers or os.cpu_count() or 1
             self.pool = PlannerPool(env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
                                     time_limit=preset.planner_time_limit, seed=config.seed,
-                                    invalid_target=config.invalid_target)
+                                    invalid_target=config.invalid_target, simplify=config.planner_simplify)
 
     @staticmethod
     def _ik_space(config: TrainConfig, env):
@@ -191,8 +206,8 @@ class Trainer:
 
     def _advance(self, rs, replay, key, store=True):
         """`rollout.advance` on the device, storing its transitions in `replay` unless `store` is False."""
-        target, stepping = self._step_targets(rs)
-        env_state, stepped = self._step_envs(rs.env, target, stepping)
+        target, stepping, q_ref = self._step_targets(rs)
+        env_state, stepped = self._step_envs(rs.env, target, stepping, q_ref)
         return self._finish_and_store(rs, replay, env_state, stepped, key, store)
 
     def _finish_and_store_fn(self, rs, replay, env_state, stepped, key, store):
@@ -242,21 +257,15 @@ class Trainer:
         results = [(rid[0] - id_offset, rid, r) for rid, r in self._collect(waiting, block)]
         if not results:
             return rs
-        n, length = rs.mode.shape[0], self.config.max_path_len
-        ids = np.full((n,), n, np.int32)
-        paths = np.zeros((n, length + 1, self.env.dof), np.float32)
-        lens = np.ones((n,), np.int32)
-        for row, (env_id, rid, result) in enumerate(results[:n]):
-            path = np.asarray(result.path, np.float32)
-            if len(path) < 2:  # failed: hold the start for one step
-                path = np.concatenate([path[:1], path[:1]], axis=0)
-            path = path[: length + 1]
-            ids[row], lens[row] = env_id, len(path) - 1
-            paths[row, : len(path)] = path
+        packed = pack_plans([(env_id, r) for env_id, _, r in results[: rs.mode.shape[0]]], rs.mode.shape[0],
+                            self.spec.max_path_len, self.env.horizon, self.env.dof)
+        ids, paths, lens, statuses, too_long = packed
+        for _, rid, _ in results[: rs.mode.shape[0]]:
             waiting.discard(rid)
-            if counters is not None:
-                counters.plan_status[str(getattr(result.status, "name", result.status)).lower()] += 1
-                counters.path_len_sum += len(path) - 1
+        if counters is not None:
+            counters.plan_status.update(statuses)
+            counters.plans_too_long += too_long
+            counters.path_len_sum += int(np.sum(np.maximum(lens, 1)[ids < len(ids)]))
         return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
 
     # ---- evaluation -------------------------------------------------------------------------------
@@ -436,6 +445,7 @@ class Trainer:
                "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
         for s in ("interpolated", "planned", "goal_adjusted", "failed"):
             row[f"plan_{s}"] = status.get(s, 0)
+        row["plan_too_long"] = counters.plans_too_long
         # Time split of the window since the last row (the previous eval is not part of it).
         busy = sum(self.timing.values()) or 1.0
         for phase in ("decide", "planner_wait", "env_step", "update"):
@@ -480,6 +490,38 @@ class Trainer:
         if self.pool is not None:
             self.pool.close()
             self.pool = None
+
+
+def pack_plans(results: list, num_envs: int, length: int, horizon: int, dof: int):
+    """Planner results `[(env index, PlanResult), ...]` as fixed-shape arrays for `rollout.receive_plans`.
+
+    Returns `(ids (N,), paths (N, length + 1, dof), lengths (N,), statuses, too_long)`: rows past the results
+    are padding (id N); a failed plan is the hold [start, start] with length 0 (`receive_plans` then holds
+    the gripper too). A plan with more than `length` waypoints is never cut where that would change what
+    runs: if `length >= horizon` it is installed up to waypoint `length`, which the time limit never lets
+    the env pass (the original's behaviour: the episode ends the plan); otherwise it fails. Such plans are
+    counted in `too_long`; `statuses` is a Counter of the results' statuses (a failed long plan: "failed").
+    """
+    ids = np.full((num_envs,), num_envs, np.int32)
+    paths = np.zeros((num_envs, length + 1, dof), np.float32)
+    lens = np.ones((num_envs,), np.int32)
+    statuses, too_long = Counter(), 0
+    for row, (env_id, result) in enumerate(results[:num_envs]):
+        path = np.asarray(result.path, np.float32)
+        status = str(getattr(result.status, "name", result.status)).lower()
+        if len(path) > length + 1:
+            too_long += 1
+            if length < horizon:  # it would be cut inside the episode: fail it instead
+                path, status = path[:1], "failed"
+            else:
+                path = path[: length + 1]
+        failed = len(path) < 2
+        if failed:  # hold the start for one env step
+            path = np.concatenate([path[:1], path[:1]], axis=0)
+        ids[row], lens[row] = env_id, 0 if failed else len(path) - 1
+        paths[row, : len(path)] = path
+        statuses[status] += 1
+    return ids, paths, lens, statuses, too_long
 
 
 def _append_csv(path: Path, row: dict) -> None:

@@ -36,20 +36,21 @@ class CompiledEnv:
       env: the task.
       batch: number of envs in every call.
       reset: keys (batch, 2) -> EnvState with a leading batch axis.
-      physics: the trainer's compiled `step_envs` (state, targets, stepping) -> (state, step results).
+      physics: the trainer's compiled `step_envs` (state, targets, stepping, q_ref) -> (state, step results).
     """
 
     env: Env
     batch: int
     reset: Callable[[jax.Array], EnvState]
-    physics: Callable[[EnvState, jax.Array, jax.Array], tuple[EnvState, EnvState]]
+    physics: Callable[[EnvState, jax.Array, jax.Array, jax.Array], tuple[EnvState, EnvState]]
 
     sharding: jax.sharding.Sharding
 
     def step(self, state: EnvState, targets: jax.Array) -> EnvState:
         """(EnvState, targets (batch, action_size)) -> EnvState, every env stepped and auto-reset."""
         # Inputs placed as the trainer's are (committed, env axis split): one call signature, no re-trace.
-        args = jax.device_put((state, jnp.asarray(targets), jnp.ones((self.batch,), bool)), self.sharding)
+        q_ref = state.mjx_data.qpos[:, self.env.robot_qpos_ids]  # a direct step's controller reference
+        args = jax.device_put((state, jnp.asarray(targets), jnp.ones((self.batch,), bool), q_ref), self.sharding)
         return self.physics(*args)[0]
 
     @property
