@@ -13,3 +13,30 @@ _CACHE = pathlib.Path(__file__).resolve().parent.parent / ".jax_cache"
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# pytest-xdist groups (`--dist loadgroup`, pyproject.toml): tests that compile or reuse the same MJX programs
+# run on one worker, so a program is compiled once and then served by the session fixtures and the persistent
+# cache; everything else is spread over the workers.
+_PUSH2D_FAMILY = {"test_train.py", "test_algos.py", "test_evaluate.py", "test_benchmarks.py", "test_push2d.py",
+                  "test_registry.py", "test_gym.py"}
+_SAWYER_FAMILY = {"test_sawyer_tasks.py", "test_lean.py", "test_plan_following.py"}
+
+
+def xdist_group(item) -> str | None:
+    """"sawyer" for tests that step a Sawyer task in MJX, "push2d" for the push2d env and trainer tests."""
+    name = item.path.name
+    if name in _SAWYER_FAMILY or (name in _PUSH2D_FAMILY and "sawyer" in item.nodeid):
+        return "sawyer"
+    if name in _PUSH2D_FAMILY:
+        return "push2d"
+    return None
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        group = xdist_group(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
