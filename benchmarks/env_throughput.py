@@ -1,10 +1,13 @@
-"""Batched env throughput: auto-resetting env steps/s per task and batch size, compile time apart.
+"""Batched env throughput: auto-resetting env steps/s per task, model variant and batch size, compile apart.
 
-`python -m benchmarks.env_throughput [--tasks ...] [--batch-sizes 1 8 64] [--steps N] [--repeats R]` runs,
-on whatever device JAX sees, one jitted `mopa_jax.envs.batch_step` (vmapped, with auto-reset) per task
-and batch size on random direct actions (|dq| <= dq_step), and prints env steps/s (= batch x calls / s,
-median over repeats) with the first call's compile time. `run()` returns the same numbers as a dict for
-`benchmarks.run`.
+`python -m benchmarks.env_throughput [--tasks ...] [--batch-sizes 1 8 64] [--physics lean ...] [--steps N]
+[--repeats R]` runs, on whatever device JAX sees, one jitted `mopa_jax.envs.batch_step` (vmapped, with
+auto-reset) per task, physics variant and batch size on random direct actions (|dq| <= dq_step), and prints
+env steps/s (= batch x calls / s, median over repeats) with the first call's compile time and the fraction
+of env steps whose contact budget overflowed (`EnvState.contact_overflow`). `--physics` takes "lean" (the
+default model), "full" (the planner's full model) or `LeanPhysics` overrides of the lean model written
+`k=v,k=v` (e.g. `timestep=0.005,max_contact_points=8`), so one call can sweep variants. `run()` returns the
+same numbers, with each model's contact budget (`mopa_jax.envs.lean.contact_budget`), for `benchmarks.run`.
 
 On CPU, `import mopa_jax` (first, before JAX initialises) adds `--xla_cpu_use_fusion_emitters=false` to
 XLA_FLAGS (see `mopa_jax/__init__.py`); the flags in use are printed and returned.
@@ -13,6 +16,7 @@ XLA_FLAGS (see `mopa_jax/__init__.py`); the flags in use are printed and returne
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import time
 
@@ -30,41 +34,87 @@ def _direct_targets(env, state, key: jax.Array) -> jax.Array:
     return jnp.concatenate([q + env.dq_step * u[:, : env.dof], u[:, env.dof:]], axis=1)
 
 
-def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed: int = 0) -> dict:
+def parse_physics(text: str):
+    """A `--physics` word: "lean", "full" or `k=v,k=v` LeanPhysics overrides (a dict)."""
+    if text in ("lean", "full"):
+        return text
+    from mopa_jax.envs.lean import LeanPhysics
+
+    types = {f.name: f.type for f in dataclasses.fields(LeanPhysics)}
+    out = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        if key not in types:
+            raise ValueError(f"--physics {text!r}: unknown field {key!r}; valid: {sorted(types)}")
+        out[key] = value if types[key] in (str, "str") else (int(value) if types[key] in (int, "int") else float(value))
+    return out
+
+
+def physics_label(physics) -> str:
+    """The JSON key of a physics variant ("lean", "full" or "k=v,k=v")."""
+    return physics if isinstance(physics, str) else ",".join(f"{k}={v}" for k, v in physics.items())
+
+
+def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed: int = 0, physics="lean") -> dict:
     """Env steps/s of task `name` at `batch_size` (each call = one env step of every env)."""
-    env = make(name)
+    from mopa_jax.envs.lean import contact_budget
+
+    env = make(name, physics=physics)
     reset = jax.jit(jax.vmap(env.reset))
-    step = jax.jit(lambda s, k: batch_step(env, s, _direct_targets(env, s, k)))
+
+    def step_fn(s, k, overflows):
+        s = batch_step(env, s, _direct_targets(env, s, k))
+        return s, overflows + jnp.sum(s.contact_overflow)
+
+    step = jax.jit(step_fn)
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
     state = reset(jax.random.split(key, batch_size))
     jax.block_until_ready(state.obs)
     reset_compile = time.perf_counter() - t0
+    overflows = jnp.zeros((), jnp.int32)
     t0 = time.perf_counter()
-    state = step(state, key)
+    state, overflows = step(state, key, overflows)
     jax.block_until_ready(state.obs)
     step_compile = time.perf_counter() - t0
     rates = []
     for r in range(repeats):
         t0 = time.perf_counter()
         for i in range(steps):
-            state = step(state, jax.random.fold_in(key, r * steps + i))
+            state, overflows = step(state, jax.random.fold_in(key, r * steps + i), overflows)
         jax.block_until_ready(state.obs)
         rates.append(batch_size * steps / (time.perf_counter() - t0))
+    total = batch_size * (repeats * steps + 1)
     return {"env_steps_per_s": float(np.median(rates)), "min": float(np.min(rates)), "max": float(np.max(rates)),
             "reset_compile_s": reset_compile, "step_compile_s": step_compile, "steps_per_call": batch_size,
-            "substeps_per_step": env.n_substeps, "physics_steps_per_s": float(np.median(rates)) * env.n_substeps}
+            "substeps_per_step": env.n_substeps, "physics_steps_per_s": float(np.median(rates)) * env.n_substeps,
+            "overflow_fraction": float(overflows) / total, "finite": bool(np.isfinite(np.asarray(state.obs)).all()),
+            "budget": contact_budget(env.mj_model)}
 
 
 def run(tasks: list[str] | None = None, batch_sizes: list[int] | None = None, steps: int = 20,
-        repeats: int = 3) -> dict:
-    """{task: {batch_size: measure(...)}} plus the device description."""
+        repeats: int = 3, physics: list | None = None, on_result=None) -> dict:
+    """{"tasks": {task: {batch_size: measure(...)}}} for the lean model, plus {"variants": {task: {label:
+    {batch_size: ...}}}} for every other `physics` entry, and the device description. `on_result(out)` is
+    called after each measurement (to save partial results)."""
     tasks = list(tasks or TASK_NAMES)
     batch_sizes = list(batch_sizes or [1, 8, 64])
+    physics = list(physics or ["lean"])
     out = {"device": str(jax.devices()[0]), "xla_flags": os.environ.get("XLA_FLAGS", ""), "steps": steps,
-           "repeats": repeats, "tasks": {}}
-    for name in tasks:
-        out["tasks"][name] = {str(b): measure(name, b, steps=steps, repeats=repeats) for b in batch_sizes}
+           "repeats": repeats, "tasks": {}, "variants": {}}
+    for ph in physics:
+        for name in tasks:
+            for b in batch_sizes:
+                r = measure(name, b, steps=steps, repeats=repeats, physics=ph)
+                if ph == "lean":
+                    out["tasks"].setdefault(name, {})[str(b)] = r
+                else:
+                    out["variants"].setdefault(name, {}).setdefault(physics_label(ph), {})[str(b)] = r
+                print(f"env_step {name:<16} {physics_label(ph):<28} batch {b:>6}: {r['env_steps_per_s']:>10.0f} "
+                      f"env steps/s, compile {r['reset_compile_s'] + r['step_compile_s']:.0f} s, overflow "
+                      f"{r['overflow_fraction']:.4f}", flush=True)
+                if on_result is not None:
+                    on_result(out)
     return out
 
 
@@ -74,14 +124,11 @@ def main() -> None:
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 8, 64])
     parser.add_argument("--steps", type=int, default=20, help="timed calls per repeat")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--physics", nargs="+", default=["lean"], help="lean, full or k=v,k=v LeanPhysics overrides")
     args = parser.parse_args()
     print(f"device: {jax.devices()[0]}; XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
-    print(f"{'task':<16} {'batch':>6} {'env steps/s':>12} {'(min-max)':>18} {'compile s':>10}")
-    for name in args.tasks:
-        for b in args.batch_sizes:
-            r = measure(name, b, steps=args.steps, repeats=args.repeats)
-            print(f"{name:<16} {b:>6} {r['env_steps_per_s']:>12.1f} {r['min']:>8.1f}-{r['max']:<9.1f} "
-                  f"{r['reset_compile_s'] + r['step_compile_s']:>10.1f}", flush=True)
+    run(args.tasks, args.batch_sizes, steps=args.steps, repeats=args.repeats,
+        physics=[parse_physics(p) for p in args.physics])
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Run the benchmarks and write `benchmarks/results/<date>-<device>.json`.
 
 `python -m benchmarks.run [--quick] [--only NAME ...] [--tasks ...]` runs, on whatever device JAX sees:
-`env_step` (batched env steps/s), `planner` (collision checks/s, plans/s of the pool), `sac_update`
+`env_step` (batched env steps/s of the lean model and any `--physics` variants), `cpu_peer` (CPU MuJoCo,
+one process per core, same MJCF and env step: the alternative to beat), `planner` (collision checks/s, plans/s of the pool), `sac_update`
 (updates/s, single vs scan), `train` (end-to-end env steps/s of mopa_sac and sac) and `reference`
 (the original unbatched design rebuilt from our parts), prints a summary and saves every figure
 with its spread over repeats. `--quick` uses tiny sizes (for the test suite).
@@ -26,7 +27,17 @@ def _env_step(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import env_throughput
 
     sizes = [4] if quick else opts.batch_sizes
-    return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else 20, repeats=1 if quick else 3)
+    physics = [env_throughput.parse_physics(p) for p in opts.physics]
+    return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else opts.env_steps,
+                              repeats=1 if quick else 3, physics=physics, on_result=opts.save_partial)
+
+
+def _cpu_peer(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
+    from benchmarks import cpu_peer, env_throughput
+
+    physics = [env_throughput.parse_physics(p) for p in opts.peer_physics]
+    return cpu_peer.run(tasks, physics=physics[:1] if quick else physics, procs=1 if quick else opts.peer_procs,
+                        seconds=1.0 if quick else opts.peer_seconds)
 
 
 def _planner(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
@@ -66,7 +77,7 @@ def _reference(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
 
 
 BENCHMARKS: dict[str, Callable[[list[str], bool, argparse.Namespace], dict]] = {
-    "env_step": _env_step, "planner": _planner, "sac_update": _sac_update, "train": _train,
+    "env_step": _env_step, "cpu_peer": _cpu_peer, "planner": _planner, "sac_update": _sac_update, "train": _train,
     "reference": _reference,
 }
 
@@ -99,6 +110,12 @@ def main(argv: list[str] | None = None) -> Path:
     parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: all four; push2d with --quick)")
     parser.add_argument("--out-dir", default=str(RESULTS_DIR))
     parser.add_argument("--batch-sizes", nargs="+", type=int, default=[1, 64, 512, 4096], help="env_step batch sizes")
+    parser.add_argument("--env-steps", type=int, default=20, help="timed calls per repeat of env_step")
+    parser.add_argument("--physics", nargs="+", default=["lean"],
+                        help="env_step models: lean, full or k=v,k=v LeanPhysics overrides (benchmarks.env_throughput)")
+    parser.add_argument("--peer-physics", nargs="+", default=["lean", "full"], help="cpu_peer models")
+    parser.add_argument("--peer-procs", type=int, default=None, help="cpu_peer processes (default: every core)")
+    parser.add_argument("--peer-seconds", type=float, default=5.0, help="timed seconds per cpu_peer model")
     parser.add_argument("--train-steps", type=int, default=100_000, help="env steps per train benchmark run")
     parser.add_argument("--train-envs", type=int, default=512, help="envs per train benchmark run")
     parser.add_argument("--algos", nargs="+", default=["mopa_sac", "sac"], help="algos of the train benchmark")
@@ -115,6 +132,12 @@ def main(argv: list[str] | None = None) -> Path:
     for name in args.only or list(BENCHMARKS):
         t0 = time.perf_counter()
         print(f"== {name}", flush=True)
+
+        def save_partial(partial: dict, name: str = name) -> None:
+            record["results"][name] = partial
+            path.write_text(json.dumps(record, indent=2, default=str))
+
+        args.save_partial = save_partial
         record["results"][name] = BENCHMARKS[name](tasks, args.quick, args)
         record["results"][name + "_wall_s"] = round(time.perf_counter() - t0, 1)
         print(json.dumps(record["results"][name], indent=1, default=str)[:4000], flush=True)

@@ -15,8 +15,9 @@ Task modules subclass `Env` and implement the hooks `_init_qpos_qvel`, `_control
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +27,7 @@ from flax import struct
 from mujoco import mjx
 
 from mopa_jax.config import TaskPreset
+from mopa_jax.envs.lean import overflow_detector
 from mopa_jax.planner.spec import PlannerSpec
 
 
@@ -43,6 +45,9 @@ class EnvState:
       success: () the task's success condition held after the last step.
       step_count: () env steps taken in this episode.
       contact_force: () summed normal contact force on robot geoms at the end of the last step (N).
+      contact_overflow: () bool: in some substep of the last step the lean model's contact budget may
+        have dropped a touching contact (`mopa_jax.envs.lean.overflow_detector`; always False for a model
+        without a budget). Its batch mean is the fraction of env steps that hit the budget.
       ctrl_state: (dof,) controller memory (the 2D Push integral term; zeros for other tasks).
       reward_terms: named reward components of the last step (fixed keys per task).
       key: PRNG key used by auto-reset.
@@ -57,6 +62,7 @@ class EnvState:
     success: jax.Array
     step_count: jax.Array
     contact_force: jax.Array
+    contact_overflow: jax.Array
     ctrl_state: jax.Array
     reward_terms: dict[str, jax.Array]
     key: jax.Array
@@ -68,7 +74,8 @@ class Env:
 
     Attributes:
       name: registry name (e.g. "push2d").
-      mj_model: CPU MuJoCo twin of the MJX model (same MJCF).
+      mj_model: CPU MuJoCo twin of the MJX model (same MJCF: the lean model unless built with
+        physics="full").
       mjx_model: the device model.
       mjcf_xml: the MJCF source both models were compiled from.
       preset: the task's MoPA preset (paper Table 2), with overrides applied.
@@ -78,6 +85,9 @@ class Env:
       gripper_dim: extra raw gripper entries in the action/target (1 for Sawyer Lift, else 0).
       obs_size: length of the observation vector.
       n_substeps: physics steps per env step.
+      planner_xml: the full model's MJCF (original collision semantics), which the planner checks
+        against; "" means `mjcf_xml` is the full model.
+      physics: the `LeanPhysics` of a lean model, None for the full model.
     """
 
     name: str
@@ -92,6 +102,8 @@ class Env:
     gripper_dim: int
     obs_size: int
     n_substeps: int
+    planner_xml: str = ""
+    physics: Any = None
 
     # ---- derived facts -------------------------------------------------------------------------
     @property
@@ -127,6 +139,15 @@ class Env:
     @property
     def reward_scale(self) -> float:
         return self.preset.reward_scale
+
+    @property
+    def full_xml(self) -> str:
+        """The full model's MJCF (the planner's collision model)."""
+        return self.planner_xml or self.mjcf_xml
+
+    @functools.cached_property
+    def _overflow(self) -> Callable[[mjx.Data], jax.Array]:
+        return overflow_detector(self.mj_model)
 
     @property
     def control_dt(self) -> float:
@@ -176,7 +197,7 @@ class Env:
         false = jnp.zeros((), bool)
         return EnvState(
             mjx_data=data, obs=obs, final_obs=obs, reward=zero, done=false, truncated=false,
-            success=false, step_count=jnp.zeros((), jnp.int32), contact_force=zero,
+            success=false, step_count=jnp.zeros((), jnp.int32), contact_force=zero, contact_overflow=false,
             ctrl_state=jnp.zeros((self.dof,), jnp.float32),
             reward_terms=jax.tree.map(jnp.zeros_like, terms), key=key,
         )
@@ -188,13 +209,13 @@ class Env:
         q_ref = data0.qpos[self.robot_qpos_ids]
 
         def substep(carry, _):
-            data, ctrl_state = carry
+            data, ctrl_state, overflow = carry
             data, ctrl_state = self._control(data, target, ctrl_state, q_ref)
             data = mjx.step(self.mjx_model, data)
-            return (data, ctrl_state), None
+            return (data, ctrl_state, overflow | self._overflow(data)), None
 
-        (data, ctrl_state), _ = jax.lax.scan(
-            substep, (data0, state.ctrl_state), None, length=self.n_substeps)
+        (data, ctrl_state, overflow), _ = jax.lax.scan(
+            substep, (data0, state.ctrl_state, jnp.zeros((), bool)), None, length=self.n_substeps)
         force = robot_contact_force(self.mjx_model, data, self.robot_geom_ids)
         data = self._clip_robot_joints(data)
         data = mjx.kinematics(self.mjx_model, data)
@@ -213,7 +234,7 @@ class Env:
         return state.replace(
             mjx_data=data, obs=obs, final_obs=obs, reward=reward.astype(jnp.float32), done=done,
             truncated=truncated, success=success, step_count=step_count,
-            contact_force=jnp.where(unstable, 0.0, force), ctrl_state=ctrl_state,
+            contact_force=jnp.where(unstable, 0.0, force), contact_overflow=overflow, ctrl_state=ctrl_state,
             reward_terms=jax.tree.map(lambda t: jnp.where(unstable, 0.0, t), terms),
         )
 

@@ -34,10 +34,12 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset
 from mopa_jax.envs.base import Env
-from mopa_jax.envs.sawyer_mjcf import ARM, ARM_JOINTS, BASE
+from mopa_jax.envs.lean import LeanPhysics, geom_kinds, uncapped
+from mopa_jax.envs.sawyer_mjcf import ARM_JOINTS
 from mopa_jax.planner.spec import AttachedObject, PlannerSpec
 
-N_SUBSTEPS = 75  # 0.15 s control step / 0.002 s timestep
+CONTROL_DT = 0.15  # s per env step
+N_SUBSTEPS = 75  # full model: 0.15 s control step / 0.002 s timestep
 INIT_NOISE = 0.02  # std of the N(0, 0.02^2) noise on the initial arm joints
 FINGER_JOINTS = ("rc_close", "lc_close")
 ROBOT_OBS_SIZE = 25  # joint_pos 7, joint_vel 7, gripper_qpos 2, gripper_qvel 2, eef_pos 3, eef_quat 4
@@ -98,7 +100,7 @@ class SawyerEnv(Env):
                           attached: AttachedObject | None = None) -> PlannerSpec:
         p = self.preset
         return PlannerSpec(
-            mjcf_xml=self.mjcf_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
+            mjcf_xml=self.full_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
             joint_limits=np.asarray(self.joint_limits), dq_step=p.dq_step,
             contact_threshold=p.contact_threshold, ignored_body_pairs=ignored_body_pairs,
             attached=attached, time_limit=p.planner_time_limit, planner_range=p.planner_range,
@@ -127,7 +129,7 @@ def cpu_step(env: SawyerEnv, d: mujoco.MjData, target: np.ndarray) -> None:
 
 def cpu_reward(env: SawyerEnv, d: mujoco.MjData) -> dict:
     """The env's own reward/success/terms evaluated on CPU twin data `d` (after `cpu_step`; eager JAX)."""
-    reward, success, terms = env._reward(mjx.put_data(env.mj_model, d))
+    reward, success, terms = env._reward(mjx.put_data(uncapped(env.mj_model), d))
     return {"reward": float(reward), "success": bool(success), **{k: float(v) for k, v in terms.items()}}
 
 
@@ -152,26 +154,35 @@ def cpu_reset(env: SawyerEnv, qpos: np.ndarray | None = None) -> mujoco.MjData:
 
 def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPreset, init_arm_qpos,
                  obs_size: int, gripper_dim: int = 0, n_ctrl: int = 7,
-                 task_ids: Callable[[mujoco.MjModel], dict] = lambda m: {}) -> SawyerEnv:
-    """Compile `xml` into the CPU twin and the MJX model and fill the shared ids of a Sawyer task.
+                 task_ids: Callable[[mujoco.MjModel], dict] = lambda m: {},
+                 physics: LeanPhysics | None = None, lean: Callable[[LeanPhysics], str] | None = None) -> SawyerEnv:
+    """Compile the simulated model into the CPU twin and the MJX model and fill the shared ids of a Sawyer task.
 
-    `task_ids(mj_model)` returns the task's own dataclass fields (object body/site/geom ids).
+    Args:
+      xml: the full MJCF (the planner's model, and the simulated one when `physics` is None).
+      physics / lean: the lean settings and the task's `LeanPhysics -> lean MJCF` builder; the env then
+        simulates the lean model at `physics.timestep` (round(0.15 s / timestep) substeps per env step).
+      task_ids: (mj_model) -> the task's own dataclass fields (object body/site/geom ids).
     """
-    mj_model = mujoco.MjModel.from_xml_string(xml)
+    sim_xml = xml if physics is None else lean(physics)
+    mj_model = mujoco.MjModel.from_xml_string(sim_xml)
+    n_substeps = N_SUBSTEPS if physics is None else int(round(CONTROL_DT / physics.timestep))
+    if physics is not None and abs(n_substeps * physics.timestep - CONTROL_DT) > 1e-9:
+        raise ValueError(f"timestep {physics.timestep} does not divide the {CONTROL_DT} s control step")
 
     def jid(n):
         return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
 
     arm = [jid(j) for j in ARM_JOINTS]
     fingers = [jid(j) for j in FINGER_JOINTS]
-    robot_geoms = np.array([g for g in range(mj_model.ngeom)
-                            if mj_model.geom_contype[g] in (ARM, BASE)], np.int32)
+    robot_geoms = np.array([g for g, k in enumerate(geom_kinds(mj_model, "base", ())) if k == "robot"], np.int32)
     return cls(
-        name=name, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=xml, preset=preset,
+        name=name, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=sim_xml, preset=preset,
+        planner_xml="" if physics is None else xml, physics=physics,
         robot_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in arm]),
         robot_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in arm]),
         joint_limits=np.array([mj_model.jnt_range[j] for j in arm], np.float32),
-        robot_geom_ids=robot_geoms, gripper_dim=gripper_dim, obs_size=obs_size, n_substeps=N_SUBSTEPS,
+        robot_geom_ids=robot_geoms, gripper_dim=gripper_dim, obs_size=obs_size, n_substeps=n_substeps,
         init_arm_qpos=np.asarray(init_arm_qpos, np.float32),
         finger_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in fingers]),
         finger_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in fingers]),

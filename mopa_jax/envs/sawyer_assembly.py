@@ -34,7 +34,8 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, sawyer_assembly_preset
 from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer, name_id
-from mopa_jax.envs.sawyer_mjcf import scene_xml
+from mopa_jax.envs.lean import LeanPhysics, resolve_physics
+from mopa_jax.envs.sawyer_mjcf import capsule_claws, sawyer_lean_xml, scene_xml
 from mopa_jax.planner.spec import PlannerSpec
 
 INIT_ARM_QPOS = (0.427, 0.13, 0.0557, 0.114, -0.0622, 0.0276, 0.00356)
@@ -155,8 +156,49 @@ def assembly_xml(obstacles: bool = True, prune: bool = True) -> str:
                      cameras=CAMERAS)
 
 
-def make_sawyer_assembly(preset: TaskPreset | None = None, obstacles: bool = True) -> SawyerAssembly:
-    """Build the Sawyer Assembly env; `obstacles=False` removes the three mounted legs."""
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=12)
+_PLATE_GEOMS = frozenset(n for n, *_ in _PLATE)
+
+
+def _substitute(a, b) -> list[tuple[str, str]]:
+    """Lean stand-ins: the plate and rims are one box for every pair, the socket one box for all but the
+    thin peg end (the only part that enters the hole)."""
+
+    def lean(g, other):
+        if g.name in _PLATE_GEOMS:
+            return "tabletop_lean"
+        if g.name.startswith("socket") and other.name != "peg_thin":
+            return "socket_lean"
+        return g.name
+
+    return [(lean(a, b), lean(b, a))]
+
+
+def _lean_edit(spec: mujoco.MjSpec) -> None:
+    capsule_claws(spec)
+    body = spec.body("4_part4")
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    # Plate + rims (their union's footprint: the rims reach 0.256 m), and the socket's bounding box.
+    body.add_geom(name="tabletop_lean", type=box, size=[0.256, 0.256, 0.01], pos=[0, 0, 0.032],
+                  solref=[0.001, 1], rgba=[0, 0, 0, 0], group=3)
+    body.add_geom(name="socket_lean", type=box, size=[0.0605, 0.0589, 0.03], pos=[0.2225, -0.2241, -0.00268],
+                  solref=[0.001, 1], rgba=[0, 0, 0, 0], group=3)
+
+
+def lean_assembly_xml(physics: LeanPhysics = LEAN_PHYSICS, obstacles: bool = True) -> str:
+    """The lean simulation MJCF of Sawyer Assembly (module docstring)."""
+    return sawyer_lean_xml(assembly_xml(obstacles), physics, objects=("furniture",), substitute=_substitute,
+                           edit=_lean_edit, object_condim=3)
+
+
+def make_sawyer_assembly(preset: TaskPreset | None = None, obstacles: bool = True,
+                         physics: str | LeanPhysics | dict = "lean") -> SawyerAssembly:
+    """Build the Sawyer Assembly env; `obstacles=False` removes the three mounted legs.
+
+    `physics`: "lean" (default, `LEAN_PHYSICS`), "full" (simulate the planner's full model), a
+    `LeanPhysics` or a dict of its fields overriding `LEAN_PHYSICS`.
+    """
+    lean = resolve_physics(physics, LEAN_PHYSICS)
 
     def task_ids(m: mujoco.MjModel) -> dict:
         site = mujoco.mjtObj.mjOBJ_SITE
@@ -170,4 +212,5 @@ def make_sawyer_assembly(preset: TaskPreset | None = None, obstacles: bool = Tru
 
     return build_sawyer(SawyerAssembly, name="sawyer_assembly", xml=assembly_xml(obstacles),
                         preset=preset or sawyer_assembly_preset(), init_arm_qpos=INIT_ARM_QPOS,
-                        obs_size=OBS_SIZE, task_ids=task_ids)
+                        obs_size=OBS_SIZE, task_ids=task_ids, physics=lean,
+                        lean=lambda p: lean_assembly_xml(p, obstacles))

@@ -47,7 +47,8 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, sawyer_lift_preset
 from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer, name_id, xyzw
-from mopa_jax.envs.sawyer_mjcf import FINGER_RANGE, scene_xml
+from mopa_jax.envs.lean import LeanPhysics, resolve_physics
+from mopa_jax.envs.sawyer_mjcf import FINGER_RANGE, sawyer_lean_xml, scene_xml
 from mopa_jax.planner.spec import AttachedObject, PlannerSpec
 
 INIT_ARM_QPOS = (-0.0305, -0.7325, 0.03043, 1.16124, 1.87488, 0.0, 0.0)
@@ -151,8 +152,40 @@ def lift_xml(obstacles: bool = True, prune: bool = True) -> str:
     return scene_xml("mopa_sawyer_lift", "pick", _world(obstacles), excludes=EXCLUDES, prune=prune, cameras=CAMERAS)
 
 
-def make_sawyer_lift(preset: TaskPreset | None = None, obstacles: bool = True) -> SawyerLift:
-    """Build the Sawyer Lift env with `preset` (default: the paper's); `obstacles=False` drops the bin walls."""
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=12)
+_FINGER_LEAN = {g: "l_finger_lean" for g in LEFT_FINGER_GEOMS} | {g: "r_finger_lean" for g in RIGHT_FINGER_GEOMS}
+
+
+def _substitute(a, b) -> list[tuple[str, str]]:
+    """Lean stand-ins: each finger is one capsule for everything but the can (which keeps the boxes)."""
+
+    def lean(g, other):
+        return g.name if other.name == "cube" else _FINGER_LEAN.get(g.name, g.name)
+
+    return [(lean(a, b), lean(b, a))]
+
+
+def _lean_edit(spec: mujoco.MjSpec) -> None:
+    # One capsule per finger over its long box and its fingertip pad (finger frame: z 0.0025-0.0785 m).
+    for body, y in (("rightclaw", 0.0165), ("leftclaw", -0.0165)):
+        name = "l_finger_lean" if body == "rightclaw" else "r_finger_lean"
+        spec.body(body).add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0075, 0.0305, 0],
+                                 pos=[0, y, 0.0405], rgba=[0, 0, 0, 0], group=3)
+
+
+def lean_lift_xml(physics: LeanPhysics = LEAN_PHYSICS, obstacles: bool = True) -> str:
+    """The lean simulation MJCF of Sawyer Lift (module docstring)."""
+    return sawyer_lean_xml(lift_xml(obstacles), physics, objects=("cube",), substitute=_substitute, edit=_lean_edit)
+
+
+def make_sawyer_lift(preset: TaskPreset | None = None, obstacles: bool = True,
+                     physics: str | LeanPhysics | dict = "lean") -> SawyerLift:
+    """Build the Sawyer Lift env with `preset` (default: the paper's); `obstacles=False` drops the bin walls.
+
+    `physics`: "lean" (default, `LEAN_PHYSICS`), "full" (simulate the planner's full model), a
+    `LeanPhysics` or a dict of its fields overriding `LEAN_PHYSICS`.
+    """
+    lean = resolve_physics(physics, LEAN_PHYSICS)
 
     def task_ids(m: mujoco.MjModel) -> dict:
         geom = mujoco.mjtObj.mjOBJ_GEOM
@@ -163,4 +196,5 @@ def make_sawyer_lift(preset: TaskPreset | None = None, obstacles: bool = True) -
         )
 
     return build_sawyer(SawyerLift, name="sawyer_lift", xml=lift_xml(obstacles), preset=preset or sawyer_lift_preset(),
-                        init_arm_qpos=INIT_ARM_QPOS, obs_size=OBS_SIZE, gripper_dim=1, n_ctrl=9, task_ids=task_ids)
+                        init_arm_qpos=INIT_ARM_QPOS, obs_size=OBS_SIZE, gripper_dim=1, n_ctrl=9, task_ids=task_ids,
+                        physics=lean, lean=lambda p: lean_lift_xml(p, obstacles))

@@ -38,12 +38,35 @@ Candidate geom pairs MJX evaluates every substep (`contact_budget`; contact slot
   Lift      284 (675 / 5276) -> 248 -> 195 (501 / 4120); 139 without bin walls;
   Assembly  524 (1155 / 7452) -> 395 -> 346 (819 / 5892); 266 without the mounted legs.
 The original scenes (with ghost robots) have 250 / 301 / 524 (TASKS.md section 9.6).
+
+Two models per task. The *full* model (`scene_xml`, the task's `*_xml()`) keeps the collision semantics
+above; the planner always checks against it (`PlannerSpec.mjcf_xml`), so a path is rejected for every
+contact the original planner rejects. The *lean* model (`sawyer_lean_xml`, the task's `lean_*_xml()`, built
+by `mopa_jax.envs.lean`) is what `make(name)` simulates; `make(name, physics="full")` simulates the full one.
+The lean model has the same bodies, joints, sites, masses and actuators (and the same ids for them) and
+replaces dynamic contacts by explicit pairs (`sawyer_rule`):
+- robot-robot pairs frictionless (condim 1), robot-static pairs condim 3 (the full model's robot geoms have
+  condim 6 for the gripper), pairs with the manipulated object unchanged (condim up to 6);
+- the claw bars and palm of the claw gripper are capsules (`capsule_claws`), the Lift fingers are one
+  capsule each against everything but the can, the Assembly tabletop's plate and rims one box, its socket
+  one box against everything but the thin peg end (task modules);
+- implicitfast at 0.01 s (15 substeps per 0.15 s env step instead of 75), Newton 4 / line search 6 at
+  tolerance 1e-6, and `max_contact_points` 12 per condim group (peak touching contacts in any condim group
+  over the scripted solutions and 6 x 100 random direct steps per task, CPU MuJoCo on the lean model: Push 4,
+  Lift 9 (the grasp), Assembly 6).
+Slots / rows (`contact_budget`): Push 346 / 2650 -> 46 / 232, Lift 501 / 4120 -> 48 / 252, Assembly
+819 / 5892 -> 36 / 180; candidate pairs 147 -> 147, 195 -> 139, 346 -> 210. Measured against the full model
+(tests/envs/test_lean.py): see the task modules and `mopa_jax.envs.sawyer`.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Iterable
+from typing import Callable, Iterable
+
+import mujoco
+
+from mopa_jax.envs.lean import GeomInfo, LeanPhysics, PairRule, contact_budget, geom_kinds, lean_xml
 
 ARM, BASE, WORLD, OBJECT = 1, 2, 4, 8
 _ARM_AFFINITY = ARM | BASE | WORLD | OBJECT
@@ -352,20 +375,60 @@ def scene_xml(model: str, gripper: str, world: str, excludes: Iterable[tuple[str
 """
 
 
-def contact_budget(m) -> dict[str, int]:
-    """What MJX evaluates every substep for model `m`: candidate geom pairs, contact slots, constraint rows.
+# ---- the lean simulation model (mopa_jax.envs.lean) ----------------------------------------------------
+# Substitution: (geom a, geom b) -> the lean geom-name pairs that stand for this candidate pair.
+Substitute = Callable[[GeomInfo, GeomInfo], list[tuple[str, str]]]
 
-    MJX has no broadphase, so every candidate pair runs its narrowphase each substep and each contact slot
-    owns 2 (condim - 1) pyramidal rows in the solver whether it touches or not. Uses MJX's own pair
-    enumeration (`mujoco.mjx._src.collision_driver`, a private module: re-check on MJX upgrades).
+
+def _identity(a: GeomInfo, b: GeomInfo) -> list[tuple[str, str]]:
+    return [(a.name, b.name)]
+
+
+def sawyer_rule(substitute: Substitute = _identity, self_condim: int = 3, scene_condim: int = 3,
+                object_condim: int = 6) -> PairRule:
+    """The pair rule shared by the Sawyer tasks: `substitute`d geoms, and the condim of each pair by kind.
+
+    Args:
+      substitute: maps a candidate pair to the lean geom pairs that stand for it (default: itself).
+      self_condim: robot-robot pairs (default frictionless: self-contacts only stop the arm).
+      scene_condim: robot-static pairs (arm vs table, bin, ground). Friction kept (3): frictionless arm
+        contacts with the Push tunnel roof moved the arm 0.019 rad from the full model over 100 random steps,
+        vs 0.005 rad with friction.
+      object_condim: cap on pairs with a manipulated object (default 6: none; dropping the claws' rolling
+        friction (condim 4) moved the pushed cube 9 mm from the full model along the Push solution).
     """
-    from mujoco.mjx._src import collision_driver
 
-    groups = collision_driver._geom_groups(m)
-    pairs = sum(len(v) for v in groups.values())
-    slots = rows = 0
-    for key, members in groups.items():
-        n = collision_driver._COLLISION_FUNC[key.types].ncon * len(members)
-        slots += n
-        rows += n * max(2 * (key.condim - 1), 1)
-    return {"pairs": pairs, "contacts": slots, "rows": rows}
+    def rule(a: GeomInfo, b: GeomInfo) -> list[tuple[str, str, int]]:
+        kinds = {a.kind, b.kind}
+        full = max(a.condim, b.condim)
+        condim = (min(full, object_condim) if "object" in kinds else min(full, self_condim) if kinds == {"robot"}
+                  else min(full, scene_condim))
+        return [(x, y, condim) for x, y in substitute(a, b)]
+
+    return rule
+
+
+def sawyer_lean_xml(full_xml: str, physics: LeanPhysics, objects: Iterable[str],
+                    substitute: Substitute = _identity,
+                    edit: Callable[[mujoco.MjSpec], None] | None = None, **rule_kw) -> str:
+    """The lean MJCF of a Sawyer task (`objects`: the bodies whose subtrees are manipulated/movable)."""
+    objects = tuple(objects)
+    return lean_xml(full_xml, sawyer_rule(substitute, **rule_kw), physics, kinds=lambda m: geom_kinds(m, "base", objects),
+                    edit=edit)
+
+
+def capsule_claws(spec: mujoco.MjSpec) -> None:
+    """Lean edit of the claw gripper: the claw bars and the palm become capsules of the same length and
+    thickness (capsule-box has 2 contacts and a cheap collider; box-box has 4 and MJX's costliest)."""
+    for name, axis in (("rightclaw_it", "x"), ("leftclaw_it", "x"), ("claw_palm", "y")):
+        g = spec.geom(name)
+        half = list(g.size)
+        long = {"x": 0, "y": 1}[axis]
+        radius = min(h for i, h in enumerate(half) if i != long)
+        g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+        g.size = [radius, half[long] - radius, 0.0]
+        # Capsule axis is local z: turn it onto the bar's long axis.
+        g.quat = [0.7071068, 0.0, 0.7071068, 0.0] if axis == "x" else [0.7071068, -0.7071068, 0.0, 0.0]
+
+
+__all__ = ["contact_budget"]  # re-exported: the budget of any model, full or lean

@@ -31,7 +31,8 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, sawyer_push_preset
 from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer, name_id, xyzw
-from mopa_jax.envs.sawyer_mjcf import scene_xml
+from mopa_jax.envs.lean import LeanPhysics, resolve_physics
+from mopa_jax.envs.sawyer_mjcf import capsule_claws, sawyer_lean_xml, scene_xml
 from mopa_jax.planner.spec import PlannerSpec
 
 INIT_ARM_QPOS = (0.000457, -0.114, 0.0321, -0.00712, 0.0303, -0.0302, -0.00994)
@@ -122,8 +123,21 @@ def push_xml(prune: bool = True) -> str:
     return scene_xml("mopa_sawyer_push", "claw", WORLD, excludes=EXCLUDES, prune=prune, cameras=CAMERAS)
 
 
-def make_sawyer_push(preset: TaskPreset | None = None) -> SawyerPush:
-    """Build the Sawyer Push env (MJX model + CPU twin) with `preset` (default: the paper's)."""
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=12)
+
+
+def lean_push_xml(physics: LeanPhysics = LEAN_PHYSICS) -> str:
+    """The lean simulation MJCF of Sawyer Push (module docstring)."""
+    return sawyer_lean_xml(push_xml(), physics, objects=("cube",), edit=capsule_claws)
+
+
+def make_sawyer_push(preset: TaskPreset | None = None, physics: str | LeanPhysics | dict = "lean") -> SawyerPush:
+    """Build the Sawyer Push env (MJX model + CPU twin) with `preset` (default: the paper's).
+
+    `physics`: "lean" (default, `LEAN_PHYSICS`), "full" (simulate the planner's full model), a
+    `LeanPhysics` or a dict of its fields overriding `LEAN_PHYSICS`.
+    """
+    lean = resolve_physics(physics, LEAN_PHYSICS)
 
     def task_ids(m: mujoco.MjModel) -> dict:
         body, site, joint = mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_JOINT
@@ -134,4 +148,5 @@ def make_sawyer_push(preset: TaskPreset | None = None) -> SawyerPush:
         )
 
     return build_sawyer(SawyerPush, name="sawyer_push", xml=push_xml(), preset=preset or sawyer_push_preset(),
-                        init_arm_qpos=INIT_ARM_QPOS, obs_size=OBS_SIZE, task_ids=task_ids)
+                        init_arm_qpos=INIT_ARM_QPOS, obs_size=OBS_SIZE, task_ids=task_ids, physics=lean,
+                        lean=lean_push_xml)
