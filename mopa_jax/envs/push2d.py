@@ -24,6 +24,12 @@ produced the paper's curves; see TASKS.md section 8):
   (benchmarks script: tests/envs/test_push2d.py::test_implicitfast_matches_rk4 re-measures it). (Euler at 0.01 deviates 0.09
   rad.) Newton solver with 30 iterations and tolerance 1e-6 instead of 100 / 1e-8 (float32 on MJX
   never reaches 1e-8 and would always run the maximum; the contacts here are light planar pushes).
+- Lean model (`lean_push2d_xml`, what `make("push2d")` simulates; the planner and `physics="full"` use the
+  asset): implicitfast at 0.02 s (50 substeps), Newton 8 / line search 6, explicit pairs without the 10
+  link-obstacle pairs beyond the link's reach (`_unreachable`), `max_contact_points` 8 (peak touching
+  contacts over 100 random steps: 3-4): 62 pairs, 8 slots / 32 rows instead of 72 / 149 / 596. CPU MuJoCo,
+  100 random direct steps from 4 reset states, same absolute targets: joints within 0.005 rad of the full
+  model (tests/envs/test_lean.py re-checks 0.02 rad).
 - Reset: rejection sampling of (goal, box) in U([-0.35, -0.24] x [0.13, 0.20]) with
   ||p_box - p_target|| > 0.1 and goal_x <= box_x, done as a vectorised draw of candidates (the
   first accepted one is kept, which has the same distribution); arm qpos noise U(+-0.02), qvel
@@ -44,6 +50,7 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, push2d_preset
 from mopa_jax.envs.base import Env
+from mopa_jax.envs.lean import LeanPhysics, geom_kinds, lean_xml, resolve_physics
 from mopa_jax.planner.spec import PlannerSpec
 
 ASSET = Path(__file__).parent / "assets" / "push2d.xml"
@@ -120,7 +127,7 @@ class Push2D(Env):
 
     def planner_spec(self) -> PlannerSpec:
         return PlannerSpec(
-            mjcf_xml=self.mjcf_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
+            mjcf_xml=self.full_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
             joint_limits=np.asarray(self.joint_limits), dq_step=self.preset.dq_step,
             contact_threshold=self.preset.contact_threshold,
             ignored_geom_pairs=tuple(("box", g) for g in OBSTACLE_GEOMS),
@@ -130,11 +137,46 @@ class Push2D(Env):
         )
 
 
-def make_push2d(preset: TaskPreset | None = None) -> Push2D:
-    """Build the 2D Push env (MJX model + CPU twin) with `preset` (default: the paper's)."""
+LEAN_PHYSICS = LeanPhysics(timestep=0.02, iterations=8, ls_iterations=6, tolerance=1e-6, max_contact_points=8)
+# Largest distance from the base axis each robot geom can reach (m): link i ends 0.1 (i + 1) out, the pusher's
+# prongs sqrt(0.41^2 + 0.03^2) + 0.03 out, plus the 0.01 capsule radius.
+_REACH = {"link0": 0.11, "link1": 0.21, "link2": 0.31, "link3": 0.41}
+
+
+def _unreachable(m: mujoco.MjModel) -> set[tuple[str, str]]:
+    """(robot geom, obstacle) name pairs the arm can never bring into contact (obstacle beyond the reach)."""
+    out = set()
+    for obs in OBSTACLE_GEOMS:
+        g = m.geom(obs)
+        centre, half = m.geom_pos[g.id][:2], m.geom_size[g.id][:2]
+        nearest = float(np.linalg.norm(np.maximum(np.abs(centre) - half, 0.0)))
+        out |= {(link, obs) for link, reach in _REACH.items() if nearest > reach}
+    return out
+
+
+def lean_push2d_xml(physics: LeanPhysics = LEAN_PHYSICS) -> str:
+    """The lean simulation MJCF of 2D Push (module docstring)."""
+    full = ASSET.read_text()
+    far = _unreachable(mujoco.MjModel.from_xml_string(full))
+
+    def rule(a, b):
+        return [] if (a.name, b.name) in far or (b.name, a.name) in far else [(a.name, b.name, max(a.condim, b.condim))]
+
+    return lean_xml(full, rule, physics, kinds=lambda m: geom_kinds(m, "body0", ("box",)))
+
+
+def make_push2d(preset: TaskPreset | None = None, physics: str | LeanPhysics | dict = "lean") -> Push2D:
+    """Build the 2D Push env (MJX model + CPU twin) with `preset` (default: the paper's).
+
+    `physics`: "lean" (default, `LEAN_PHYSICS`), "full" (the asset as it is, which the planner always
+    uses), a `LeanPhysics` or a dict of its fields overriding `LEAN_PHYSICS`.
+    """
     preset = preset or push2d_preset()
-    xml = ASSET.read_text()
+    lean = resolve_physics(physics, LEAN_PHYSICS)
+    full_xml = ASSET.read_text()
+    xml = full_xml if lean is None else lean_push2d_xml(lean)
     mj_model = mujoco.MjModel.from_xml_string(xml)
+    n_substeps = 100 if lean is None else int(round(1.0 / lean.timestep))
     joints = ("joint0", "joint1", "joint2", "joint3")
     jids = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
     qpos_ids = np.array([mj_model.jnt_qposadr[j] for j in jids])
@@ -153,7 +195,8 @@ def make_push2d(preset: TaskPreset | None = None) -> Push2D:
     return Push2D(
         name="push2d", mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=xml, preset=preset,
         robot_qpos_ids=qpos_ids, robot_qvel_ids=qvel_ids, joint_limits=limits, robot_geom_ids=geom_ids,
-        gripper_dim=0, obs_size=20, n_substeps=100,
+        gripper_dim=0, obs_size=20, n_substeps=n_substeps, planner_xml="" if lean is None else full_xml,
+        physics=lean,
         box_body=bid("box"), target_body=bid("target"), fingertip_body=bid("fingertip"),
         fingertip_site=int(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "fingertip")),
         box_qpos=(qadr("box_x"), qadr("box_y")), target_qpos=(qadr("target_x"), qadr("target_y")),

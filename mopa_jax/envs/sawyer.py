@@ -8,17 +8,29 @@ dofs]` of the last computed state (one substep stale, as the original). The MJCF
 
 `cpu_step` runs the same controller on the CPU `mujoco.MjData` twin (tests, scripted policies, render).
 
-Physics settings (shared by the three tasks; `sawyer_mjcf.scene_xml`). Euler at 0.002 s with 75 substeps
-as the original. Pyramidal friction cones instead of the original's elliptic ones: for elliptic cones
-MJX's Newton solver assembles a dense (nefc, nefc) cone Hessian with a Python loop over contacts, for
-pyramidal cones a (nv, nv) one. Newton with 10 iterations and 10 line-search iterations at tolerance 1e-8
-instead of 50 / 50 / 1e-10, and no noslip iterations (MJX has none). Measured on CPU MuJoCo with this
-MJCF, replaying the scripted solutions (`scripted.py`) under both settings: every task succeeds at the
-same env step (Push 68, Lift 91, Assembly 95), final cube-target distance 6.6 vs 6.7 mm, can height
-1.2546 vs 1.2551 m, peg-head-to-hole-bottom 2.1 vs 2.1 mm; arm joints along the solutions within 0.007 rad
-(Push, Assembly) and 0.10 rad (Lift, where the arm brushes a bin wall on the way in); 20 random direct
-steps from the initial pose within 2e-3 rad. 10 vs 50 Newton iterations alone change nothing to 1e-4.
-Free-space tracking equals the original model's to 1e-4 rad per step once l4-l6 carry the same masses.
+Physics: two models per task (`mopa_jax.envs.sawyer_mjcf`). The *full* model (`make(name, physics="full")`,
+and always the planner's) runs Euler at 0.002 s with 75 substeps as the original, pyramidal friction cones
+instead of the original's elliptic ones (for elliptic cones MJX's Newton solver assembles a dense
+(nefc, nefc) cone Hessian with a Python loop over contacts), Newton 10 / line search 10 at tolerance 1e-8
+instead of 50 / 50 / 1e-10, no noslip (MJX has none). Replaying the scripted solutions (`scripted.py`) on
+CPU MuJoCo under both settings: every task succeeds at the same env step, final cube-target distance 6.6 vs
+6.7 mm, can height 1.2546 vs 1.2551 m, peg-head-to-hole-bottom 2.1 vs 2.1 mm; arm joints along the
+solutions within 0.007 rad (Push, Assembly) and 0.10 rad (Lift, where the arm brushes a bin wall).
+
+The *lean* model (`make(name)`, what the MJX env simulates) uses implicitfast at 0.01 s, 15 substeps, Newton
+4 / line search 6 at tolerance 1e-6, explicit contact pairs and a contact budget (`sawyer_mjcf`, `lean`).
+Measured on CPU MuJoCo, lean vs full, same absolute targets (scripted solution; 100 random direct steps
+q + dq_step u, u ~ U(-1, 1)):
+- Push: success at step 69 vs 69, arm within 0.0047 rad, cube within 3.8 mm; random: 0.0051 rad, 0.5 mm.
+- Lift: success at 101 vs 100, arm within 0.030 rad (at the bin-wall brush), can within 1.8 mm; random 0.0040.
+- Assembly: success at 99 vs 99, arm within 0.0043 rad, furniture within 0.12 mm; random 0.0046 rad.
+- Mean robot contact force of the scripted solutions: Push 0.08 vs 0.09 N, Lift 18.3 vs 17.0 N.
+- Timestep alone (full contacts, implicitfast, random steps): 0.005 s 0.0017 rad, 0.0075 s 0.0032, 0.01 s
+  0.0051 (Push), 0.0020 / 0.0028 / 0.0040 (Lift), 0.0017 / 0.0032 / 0.0046 (Assembly).
+- Solver: the lean setting needs at most 4 / 3 / 2 Newton iterations per substep on the scripted solutions
+  (Push reaches the cap of 4 in 8 % of substeps, final gradient p99 7e-3), and its arm trajectory stays
+  within 4e-4 rad (Push), 2e-5 (Lift), 1e-9 (Assembly) of 50 / 50 iterations at tolerance 1e-10.
+The MJX lean model is re-checked against CPU MuJoCo on the full model in tests/envs/test_lean.py.
 """
 
 from __future__ import annotations

@@ -21,6 +21,11 @@ radius); the tabletop's mesh is visual-only in the original, so its collision bo
 Masses follow TASKS.md section 9.3 (tabletop 1.59 kg: the collision boxes' share plus a 2-cm slab standing in
 for the mesh). `obstacles=False` removes the three mounted legs (the paper's uncluttered variant).
 Physics settings (pyramidal cones, 10 Newton iterations, no noslip): see `mopa_jax.envs.sawyer`.
+Lean model (`lean_assembly_xml`, what `make("sawyer_assembly")` simulates; the planner keeps `assembly_xml`):
+the tabletop's plate and four rims are one box (`tabletop_lean`: they rest on the table through 20 box-box
+contacts, now 4), the eight socket boxes one box (`socket_lean`) for every geom but the thin peg end, claws
+as capsules, every pair condim 3 (the peg and claws lose torsional/rolling friction on the furniture), 210
+explicit pairs instead of 346, one condim group of 12 slots / 48 rows instead of 819 / 5,892.
 """
 
 from __future__ import annotations

@@ -32,6 +32,10 @@ initial pose (`CAN_YAW`), so the natural grasp meets flat faces as it met the ca
 Also: after each env step only the 7 arm joints are hard-clipped into range (the original clips every
 limited joint, fingers included; the finger limits are enforced by their joint-limit constraints).
 Physics settings (pyramidal cones, 10 Newton iterations, no noslip): see `mopa_jax.envs.sawyer`.
+Lean model (`lean_lift_xml`, what `make("sawyer_lift")` simulates; the planner keeps `lift_xml`): each finger
+is one capsule (`l_finger_lean`, `r_finger_lean`, over the long box and the pad) against everything but the
+can, which keeps the six finger boxes (the grasp flag reads them); 139 explicit pairs instead of 195, 36
+slots / 240 rows instead of 501 / 4,120.
 """
 
 from __future__ import annotations

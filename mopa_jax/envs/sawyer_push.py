@@ -17,6 +17,10 @@ Task definition follows the original code where the paper disagrees (TASKS.md se
 
 Physics: primitive-only collision (the four table legs are capsules); pyramidal cones, 10 Newton
 iterations, no noslip: see `mopa_jax.envs.sawyer` for the settings and the numbers behind them.
+Lean model (`lean_push_xml`, what `make("sawyer_push")` simulates; the planner keeps `push_xml`): the claw
+bars and palm are capsules (with box claws the pushed cube ended 11 mm from the full model at 0.01 s, with
+capsules 2 mm), claw-cube pairs keep condim 6 (condim 4 moved the cube 9 mm), 147 explicit pairs, 34 slots /
+220 rows instead of 346 / 2,650.
 """
 
 from __future__ import annotations

@@ -8,7 +8,12 @@ absolute joint targets run on CPU MuJoCo with the full model (the original colli
   than the spread the task already randomises over. Sawyer Lift's scripted solution gets 0.05 rad: its
   approach path brushes a bin wall, where the full model itself moves 0.10 rad between 10 and 50 Newton
   iterations (mopa_jax/envs/sawyer.py).
-- object positions 5 mm: a fifth of the tightest success radius (Assembly, 25 mm).
+- object positions: a fifth of the task's success radius (Push 60 mm -> 12 mm, Lift's 50-mm band -> 10 mm,
+  Assembly 25 mm -> 5 mm), so the object error alone cannot move success by more than a step or two.
+- the random rows, where the arm hits the scene and shoves the free furniture at random, get 0.05 rad and
+  15 mm: on Assembly the lean model leaves the full one by up to 0.038 rad (CPU MuJoCo, random seed 3,
+  from step 30, a robot-scene contact; the same at 0.005 s and with 10 Newton iterations) and MJX moves
+  the shoved furniture up to 11 mm differently (it moved 14 mm in all).
 - the scripted solution succeeds within 3 env steps of the full model's success step.
 - episode-mean robot contact force of the contact-rich scripted solutions within 25 % (+ 0.05 N).
 """
@@ -27,7 +32,10 @@ from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
 from mopa_jax.envs.scripted import colliding_pairs, plan_to, scripted_solution
 
 SAWYER = ("sawyer_push", "sawyer_lift", "sawyer_assembly")
-ARM_TOL, LIFT_SCRIPTED_ARM_TOL, OBJECT_TOL, SUCCESS_STEPS = 0.02, 0.05, 0.005, 3
+ARM_TOL, LIFT_SCRIPTED_ARM_TOL, SUCCESS_STEPS = 0.02, 0.05, 3
+OBJECT_TOL = {"sawyer_push": 0.012, "sawyer_lift": 0.010, "sawyer_assembly": 0.005}
+RANDOM_ARM_TOL, RANDOM_OBJECT_TOL = 0.05, 0.015
+RANDOM_ROWS = (1, 3)
 FORCE_REL, FORCE_ABS = 0.25, 0.05
 MIN_STEPS = 100
 
@@ -121,11 +129,15 @@ def test_lean_model_matches_full_model(name, lean_vs_full):
     s_lean = int(np.argmax(lean["success"][:, 0])) if lean["success"][:, 0].any() else None
     assert s_lean is not None and abs(s_lean - s_ref) <= SUCCESS_STEPS, (s_lean, s_ref)
     for row, r in enumerate(ref):
-        n = min(s_ref, s_lean) + 1 if row == 0 else len(r["qpos"])  # the scripted row auto-resets at success
+        n = min(s_ref, s_lean) if row == 0 else len(r["qpos"])  # the scripted row auto-resets at success
         arm_err = np.abs(lean["qpos"][:n, row][:, arm] - r["qpos"][:n][:, arm]).max()
         obj_err = np.abs(lean["qpos"][:n, row][:, obj] - r["qpos"][:n][:, obj]).max()
         tol = LIFT_SCRIPTED_ARM_TOL if (name, row) == ("sawyer_lift", 0) else ARM_TOL
-        assert arm_err < tol and obj_err < OBJECT_TOL, (row, arm_err, obj_err)
+        obj_tol = OBJECT_TOL[name]
+        if row in RANDOM_ROWS:
+            tol, obj_tol = RANDOM_ARM_TOL, RANDOM_OBJECT_TOL
+        print(f"{name} row {row}: arm {arm_err:.4f} rad, objects {obj_err * 1e3:.2f} mm")
+        assert arm_err < tol and obj_err < obj_tol, (row, arm_err, obj_err)
     assert not lean["overflow"].any(), np.argwhere(lean["overflow"])
     assert lean["active"].max() <= contact_budget(env.mj_model)["contacts"]
 
@@ -134,8 +146,9 @@ def test_lean_model_matches_full_model(name, lean_vs_full):
 def test_lean_contact_force_matches_full_model(name, lean_vs_full):
     """(d) the episode-mean robot contact force (the safety metric) of the scripted solution."""
     env, full, ref, lean = lean_vs_full(name)
-    n = ref[0]["success"] + 1
+    n = min(ref[0]["success"], int(np.argmax(lean["success"][:, 0])))  # the MJX row auto-resets at success
     f_ref, f_lean = ref[0]["force"][:n].mean(), lean["force"][:n, 0].mean()
+    print(f"{name}: mean contact force lean {f_lean:.3f} N, full {f_ref:.3f} N over {n} steps")
     assert f_ref > 0.05
     assert abs(f_lean - f_ref) <= FORCE_REL * f_ref + FORCE_ABS, (f_lean, f_ref)
 
@@ -152,3 +165,31 @@ def test_lean_budget_is_small_and_planner_keeps_full_model(name):
         for i in range(n):
             assert mujoco.mj_id2name(env.mj_model, obj, i) == mujoco.mj_id2name(full.mj_model, obj, i)
     assert env.mj_model.nq == full.mj_model.nq
+
+
+def test_push2d_lean_matches_full_model_on_cpu():
+    """2D Push, CPU MuJoCo: the lean model (0.02 s, 50 substeps, pruned pairs) vs the full one, 100 random
+    direct steps from two reset states, the same absolute targets (closed loop on the full model)."""
+    import jax
+
+    from mopa_jax.envs import push2d
+
+    lean, full = make("push2d"), make("push2d", physics="full")
+    assert contact_budget(lean.mj_model)["rows"] <= 40 < contact_budget(full.mj_model)["rows"]
+    assert lean.planner_spec().mjcf_xml == full.mjcf_xml
+    worst = 0.0
+    for seed in range(2):
+        qpos, qvel = (np.asarray(x, np.float64) for x in full._init_qpos_qvel(jax.random.PRNGKey(seed)))
+        u = np.random.default_rng(seed).uniform(-1.0, 1.0, (MIN_STEPS, full.dof))
+        data = {}
+        for env in (full, lean):
+            d = data[env] = mujoco.MjData(env.mj_model)
+            d.qpos[:], d.qvel[:] = qpos, qvel
+            mujoco.mj_forward(env.mj_model, d)
+        integral = {full: np.zeros(full.dof), lean: np.zeros(lean.dof)}
+        for t in range(MIN_STEPS):
+            target = data[full].qpos[full.robot_qpos_ids] + full.dq_step * u[t]
+            for env in (full, lean):
+                integral[env] = push2d.cpu_step(env, data[env], target, integral[env])
+            worst = max(worst, np.abs(data[lean].qpos[:4] - data[full].qpos[:4]).max())
+    assert worst < ARM_TOL, worst

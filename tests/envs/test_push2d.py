@@ -151,8 +151,8 @@ def test_controller_reaches_target_in_free_space(get_compiled):
 
 
 def test_implicitfast_matches_rk4():
-    """The implicitfast integrator push2d uses tracks the original's RK4 over 40 random direct actions."""
-    env = push2d.make_push2d()
+    """The full model's implicitfast integrator tracks the original's RK4 over 40 random direct actions."""
+    env = push2d.make_push2d(physics="full")
     fast = env.mj_model
     rk4 = mujoco.MjModel.from_xml_string(env.mjcf_xml)
     rk4.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
