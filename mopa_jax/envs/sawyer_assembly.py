@@ -25,7 +25,7 @@ Lean model (`lean_assembly_xml`, what `make("sawyer_assembly")` simulates; the p
 the tabletop's plate and four rims are one box (`tabletop_lean`: they rest on the table through 20 box-box
 contacts, now 4), the eight socket boxes one box (`socket_lean`) for every geom but the thin peg end, claws
 as capsules, every pair condim 3 (the peg and claws lose torsional/rolling friction on the furniture), 210
-explicit pairs instead of 346, one condim group of 12 slots / 48 rows instead of 819 / 5,892.
+explicit pairs instead of 346, one condim group of 24 slots / 96 rows instead of 819 / 5,892.
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ def assembly_xml(obstacles: bool = True, prune: bool = True) -> str:
                      cameras=CAMERAS)
 
 
-LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=12)
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=24)
 _PLATE_GEOMS = frozenset(n for n, *_ in _PLATE)
 
 

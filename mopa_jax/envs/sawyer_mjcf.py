@@ -45,17 +45,21 @@ contact the original planner rejects. The *lean* model (`sawyer_lean_xml`, the t
 by `mopa_jax.envs.lean`) is what `make(name)` simulates; `make(name, physics="full")` simulates the full one.
 The lean model has the same bodies, joints, sites, masses and actuators (and the same ids for them) and
 replaces dynamic contacts by explicit pairs (`sawyer_rule`):
-- robot-robot pairs frictionless (condim 1), robot-static pairs condim 3 (the full model's robot geoms have
-  condim 6 for the gripper), pairs with the manipulated object unchanged (condim up to 6);
+- robot-robot and robot-static pairs condim 3 (the full model's gripper geoms have condim 6; frictionless
+  condim 1 would be cheaper but moved the arm 0.019 rad from the full model where it slides along the Push
+  tunnel roof, vs 0.005 rad with friction, and a separate condim group costs its own slots), pairs with the
+  manipulated object unchanged (condim up to 6; Assembly: 3);
 - the claw bars and palm of the claw gripper are capsules (`capsule_claws`), the Lift fingers are one
   capsule each against everything but the can, the Assembly tabletop's plate and rims one box, its socket
   one box against everything but the thin peg end (task modules);
 - implicitfast at 0.01 s (15 substeps per 0.15 s env step instead of 75), Newton 4 / line search 6 at
   tolerance 1e-6, and `max_contact_points` 12 per condim group (peak touching contacts in any condim group
   over the scripted solutions and 6 x 100 random direct steps per task, CPU MuJoCo on the lean model: Push 4,
-  Lift 9 (the grasp), Assembly 6).
-Slots / rows (`contact_budget`): Push 346 / 2650 -> 46 / 232, Lift 501 / 4120 -> 48 / 252, Assembly
-819 / 5892 -> 36 / 180; candidate pairs 147 -> 147, 195 -> 139, 346 -> 210. Measured against the full model
+  Lift 9 (the grasp), Assembly 6). Assembly gets 24: in MJX, random steps that shove the free furniture
+  filled all 12 slots at one substep (CPU MuJoCo on the same model and targets counted at most 6; not yet
+  explained).
+Slots / rows (`contact_budget`): Push 346 / 2650 -> 34 / 220, Lift 501 / 4120 -> 36 / 240, Assembly
+819 / 5892 -> 24 / 96; candidate pairs 147 -> 147, 195 -> 139, 346 -> 210. Measured against the full model
 (tests/envs/test_lean.py): see the task modules and `mopa_jax.envs.sawyer`.
 """
 
@@ -390,7 +394,7 @@ def sawyer_rule(substitute: Substitute = _identity, self_condim: int = 3, scene_
 
     Args:
       substitute: maps a candidate pair to the lean geom pairs that stand for it (default: itself).
-      self_condim: robot-robot pairs (default frictionless: self-contacts only stop the arm).
+      self_condim: robot-robot pairs (1 would make them frictionless).
       scene_condim: robot-static pairs (arm vs table, bin, ground). Friction kept (3): frictionless arm
         contacts with the Push tunnel roof moved the arm 0.019 rad from the full model over 100 random steps,
         vs 0.005 rad with friction.
