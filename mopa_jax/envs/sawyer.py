@@ -18,18 +18,20 @@ CPU MuJoCo under both settings: every task succeeds at the same env step, final 
 solutions within 0.007 rad (Push, Assembly) and 0.10 rad (Lift, where the arm brushes a bin wall).
 
 The *lean* model (`make(name)`, what the MJX env simulates) uses implicitfast at 0.01 s, 15 substeps, Newton
-4 / line search 6 at tolerance 1e-6, explicit contact pairs and a contact budget (`sawyer_mjcf`, `lean`).
+8 / line search 8 at tolerance 1e-6, explicit contact pairs and a contact budget (`sawyer_mjcf`, `lean`).
 Measured on CPU MuJoCo, lean vs full, same absolute targets (scripted solution; 100 random direct steps
 q + dq_step u, u ~ U(-1, 1)):
-- Push: success at step 69 vs 69, arm within 0.0047 rad, cube within 3.8 mm; random: 0.0051 rad, 0.5 mm.
+- Push: success at step 69 vs 69, arm within 0.0047 rad, cube within 2.1 mm; random: 0.0051 rad, 0.5 mm.
 - Lift: success at 101 vs 100, arm within 0.030 rad (at the bin-wall brush), can within 1.8 mm; random 0.0040.
 - Assembly: success at 99 vs 99, arm within 0.0043 rad, furniture within 0.12 mm; random 0.0046 rad.
-- Mean robot contact force of the scripted solutions: Push 0.08 vs 0.09 N, Lift 18.3 vs 17.0 N.
+- Mean robot contact force of the scripted solutions: Push 0.12 vs 0.09 N, Lift 14.8 vs 17.0 N.
 - Timestep alone (full contacts, implicitfast, random steps): 0.005 s 0.0017 rad, 0.0075 s 0.0032, 0.01 s
   0.0051 (Push), 0.0020 / 0.0028 / 0.0040 (Lift), 0.0017 / 0.0032 / 0.0046 (Assembly).
-- Solver: the lean setting needs at most 4 / 3 / 2 Newton iterations per substep on the scripted solutions
-  (Push reaches the cap of 4 in 8 % of substeps, final gradient p99 7e-3), and its arm trajectory stays
-  within 4e-4 rad (Push), 2e-5 (Lift), 1e-9 (Assembly) of 50 / 50 iterations at tolerance 1e-10.
+- Solver: Newton 4 / line search 6 tracked the scripted solutions as well, but a claw hitting the Push cube
+  at speed (tests/envs/test_sawyer_tasks.py, hand-built press) launched the cube 1.7 cm up and 3 cm ahead
+  of the full model; 6 / 8 and more end within 2 mm of it. With 8 / 8 the scripted solutions need at most
+  8 / 3 / 2 iterations per substep (Push hits the cap in 0.1 % of substeps, final gradient p99 3e-4), and
+  the arm stays within 3e-4 rad (Push), 2e-5 (Lift), 1e-9 (Assembly) of 50 / 50 at tolerance 1e-10.
 The MJX lean model is re-checked against CPU MuJoCo on the full model in tests/envs/test_lean.py.
 """
 

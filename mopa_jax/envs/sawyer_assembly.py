@@ -161,7 +161,7 @@ def assembly_xml(obstacles: bool = True, prune: bool = True) -> str:
                      cameras=CAMERAS)
 
 
-LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=24)
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=8, ls_iterations=8, max_contact_points=24)
 _PLATE_GEOMS = frozenset(n for n, *_ in _PLATE)
 
 

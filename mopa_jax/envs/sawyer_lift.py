@@ -156,7 +156,7 @@ def lift_xml(obstacles: bool = True, prune: bool = True) -> str:
     return scene_xml("mopa_sawyer_lift", "pick", _world(obstacles), excludes=EXCLUDES, prune=prune, cameras=CAMERAS)
 
 
-LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=12)
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=8, ls_iterations=8, max_contact_points=12)
 _FINGER_LEAN = {g: "l_finger_lean" for g in LEFT_FINGER_GEOMS} | {g: "r_finger_lean" for g in RIGHT_FINGER_GEOMS}
 
 

@@ -52,7 +52,7 @@ replaces dynamic contacts by explicit pairs (`sawyer_rule`):
 - the claw bars and palm of the claw gripper are capsules (`capsule_claws`), the Lift fingers are one
   capsule each against everything but the can, the Assembly tabletop's plate and rims one box, its socket
   one box against everything but the thin peg end (task modules);
-- implicitfast at 0.01 s (15 substeps per 0.15 s env step instead of 75), Newton 4 / line search 6 at
+- implicitfast at 0.01 s (15 substeps per 0.15 s env step instead of 75), Newton 8 / line search 8 at
   tolerance 1e-6, and `max_contact_points` 12 per condim group (peak touching contacts in any condim group
   over the scripted solutions and 6 x 100 random direct steps per task, CPU MuJoCo on the lean model: Push 4,
   Lift 9 (the grasp), Assembly 6). Assembly gets 24: in MJX, random steps that shove the free furniture

@@ -127,7 +127,7 @@ def push_xml(prune: bool = True) -> str:
     return scene_xml("mopa_sawyer_push", "claw", WORLD, excludes=EXCLUDES, prune=prune, cameras=CAMERAS)
 
 
-LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=4, ls_iterations=6, max_contact_points=12)
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=8, ls_iterations=8, max_contact_points=12)
 
 
 def lean_push_xml(physics: LeanPhysics = LEAN_PHYSICS) -> str:

@@ -8,12 +8,14 @@ absolute joint targets run on CPU MuJoCo with the full model (the original colli
   than the spread the task already randomises over. Sawyer Lift's scripted solution gets 0.05 rad: its
   approach path brushes a bin wall, where the full model itself moves 0.10 rad between 10 and 50 Newton
   iterations (mopa_jax/envs/sawyer.py).
-- object positions: a fifth of the task's success radius (Push 60 mm -> 12 mm, Lift's 50-mm band -> 10 mm,
-  Assembly 25 mm -> 5 mm), so the object error alone cannot move success by more than a step or two.
-- the random rows, where the arm hits the scene and shoves the free furniture at random, get 0.05 rad and
-  15 mm: on Assembly the lean model leaves the full one by up to 0.038 rad (CPU MuJoCo, random seed 3,
-  from step 30, a robot-scene contact; the same at 0.005 s and with 10 Newton iterations) and MJX moves
-  the shoved furniture up to 11 mm differently (it moved 14 mm in all).
+- object positions 5 mm: a fifth of the tightest success radius (Assembly, 25 mm).
+- the random rows, where the arm hits the scene and shoves the free furniture at random, get 0.05 rad: on
+  Assembly the lean model leaves the full one by up to 0.038 rad (random seed 3, from step 30, a robot-scene
+  contact; the same on CPU MuJoCo, at 0.005 s and with 10 Newton iterations).
+Measured (MJX lean vs CPU full, 2026-12-16): arm / objects, rows 0-3: Push 0.0047 / 0.0054 / 0.0046 /
+0.0045 rad, 2.2 / 0.5 / 0.5 / 0.5 mm; Lift 0.030 / 0.0048 / 0.0044 / 0.0043 rad, 0.8 / 0.03 / 0.03 / 0.03 mm;
+Assembly 0.0043 / 0.016 / 0.0043 / 0.038 rad, 0.1 / 1.9 / 0.2 / 3.7 mm; success at the same step +- 1; mean
+contact force Push 0.131 vs 0.084 N, Lift 9.03 vs 9.22 N; no contact-budget overflow.
 - the scripted solution succeeds within 3 env steps of the full model's success step.
 - episode-mean robot contact force of the contact-rich scripted solutions within 25 % (+ 0.05 N).
 """
@@ -33,8 +35,7 @@ from mopa_jax.envs.scripted import colliding_pairs, plan_to, scripted_solution
 
 SAWYER = ("sawyer_push", "sawyer_lift", "sawyer_assembly")
 ARM_TOL, LIFT_SCRIPTED_ARM_TOL, SUCCESS_STEPS = 0.02, 0.05, 3
-OBJECT_TOL = {"sawyer_push": 0.012, "sawyer_lift": 0.010, "sawyer_assembly": 0.005}
-RANDOM_ARM_TOL, RANDOM_OBJECT_TOL = 0.05, 0.015
+OBJECT_TOL, RANDOM_ARM_TOL = 0.005, 0.05
 RANDOM_ROWS = (1, 3)
 FORCE_REL, FORCE_ABS = 0.25, 0.05
 MIN_STEPS = 100
@@ -133,11 +134,9 @@ def test_lean_model_matches_full_model(name, lean_vs_full):
         arm_err = np.abs(lean["qpos"][:n, row][:, arm] - r["qpos"][:n][:, arm]).max()
         obj_err = np.abs(lean["qpos"][:n, row][:, obj] - r["qpos"][:n][:, obj]).max()
         tol = LIFT_SCRIPTED_ARM_TOL if (name, row) == ("sawyer_lift", 0) else ARM_TOL
-        obj_tol = OBJECT_TOL[name]
-        if row in RANDOM_ROWS:
-            tol, obj_tol = RANDOM_ARM_TOL, RANDOM_OBJECT_TOL
+        tol = RANDOM_ARM_TOL if row in RANDOM_ROWS else tol
         print(f"{name} row {row}: arm {arm_err:.4f} rad, objects {obj_err * 1e3:.2f} mm")
-        assert arm_err < tol and obj_err < obj_tol, (row, arm_err, obj_err)
+        assert arm_err < tol and obj_err < OBJECT_TOL, (row, arm_err, obj_err)
     assert not lean["overflow"].any(), np.argwhere(lean["overflow"])
     assert lean["active"].max() <= contact_budget(env.mj_model)["contacts"]
 

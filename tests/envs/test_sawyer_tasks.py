@@ -234,10 +234,12 @@ def test_push_contact_force(hand_built_steps):
     env, s1, s2 = hand_built_steps("sawyer_push")
     force = np.asarray(s2.contact_force)
     assert force[0] < 1e-3, force  # free space
-    assert force[1] > 1.0 and force[2] > 1.0 and force[3] > 0.1, force  # table, tunnel roof, cube
+    assert force[1] > 1.0 and force[2] > 1.0, force  # table, tunnel roof
     assert any("table_top" in p for p in _contact_pairs(env, s2, 1))
     assert any("bin_roof" in p for p in _contact_pairs(env, s2, 2))
-    assert any("cube" in p for p in _contact_pairs(env, s2, 3))
+    # The claw pressing the cube pushes it ahead; the contact is there at one of the two step ends.
+    pressed = [s for s in (s1, s2) if any("cube" in p and "claw" in " ".join(p) for p in _contact_pairs(env, s, 3))]
+    assert pressed and max(float(s.contact_force[3]) for s in pressed) > 0.1, (s1.contact_force, force)
 
 
 def test_lift_grasp_lift_success_in_mjx(hand_built_steps):
