@@ -67,8 +67,6 @@ class LeanPhysics:
         return dataclasses.replace(self, **kw)
 
 
-PhysicsArg = "str | LeanPhysics | dict"
-
 
 def resolve_physics(physics: "str | LeanPhysics | dict", default: LeanPhysics) -> LeanPhysics | None:
     """The task builders' `physics` argument: "lean" (the task's `default`), "full" (None: simulate the
