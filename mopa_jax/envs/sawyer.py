@@ -13,17 +13,31 @@ q_des,k = q_des,k-1 + clip(w_k - q, +-0.05) (`mopa_jax.rollout.plan_follow_targe
 the position servo's lag on joints moving below 0.05 rad per waypoint (a joint moving the full 0.05 still
 ends ~0.044 rad short, as in the original); ctrl = q_des as for direct actions.
 
-Physics settings (shared by the three tasks; `sawyer_mjcf.scene_xml`). Euler at 0.002 s with 75 substeps
-as the original. Pyramidal friction cones instead of the original's elliptic ones: for elliptic cones
-MJX's Newton solver assembles a dense (nefc, nefc) cone Hessian with a Python loop over contacts, for
-pyramidal cones a (nv, nv) one. Newton with 10 iterations and 10 line-search iterations at tolerance 1e-8
-instead of 50 / 50 / 1e-10, and no noslip iterations (MJX has none). Measured on CPU MuJoCo with this
-MJCF, replaying the scripted solutions (`scripted.py`) under both settings: every task succeeds at the
-same env step (Push 68, Lift 91, Assembly 95), final cube-target distance 6.6 vs 6.7 mm, can height
-1.2546 vs 1.2551 m, peg-head-to-hole-bottom 2.1 vs 2.1 mm; arm joints along the solutions within 0.007 rad
-(Push, Assembly) and 0.10 rad (Lift, where the arm brushes a bin wall on the way in); 20 random direct
-steps from the initial pose within 2e-3 rad. 10 vs 50 Newton iterations alone change nothing to 1e-4.
-Free-space tracking equals the original model's to 1e-4 rad per step once l4-l6 carry the same masses.
+Physics: two models per task (`mopa_jax.envs.sawyer_mjcf`). The *full* model (`make(name, physics="full")`,
+and always the planner's) runs Euler at 0.002 s with 75 substeps as the original, pyramidal friction cones
+instead of the original's elliptic ones (for elliptic cones MJX's Newton solver assembles a dense
+(nefc, nefc) cone Hessian with a Python loop over contacts), Newton 10 / line search 10 at tolerance 1e-8
+instead of 50 / 50 / 1e-10, no noslip (MJX has none). Replaying the scripted solutions (`scripted.py`) on
+CPU MuJoCo under both settings: every task succeeds at the same env step, final cube-target distance 6.6 vs
+6.7 mm, can height 1.2546 vs 1.2551 m, peg-head-to-hole-bottom 2.1 vs 2.1 mm; arm joints along the
+solutions within 0.007 rad (Push, Assembly) and 0.10 rad (Lift, where the arm brushes a bin wall).
+
+The *lean* model (`make(name)`, what the MJX env simulates) uses implicitfast at 0.01 s, 15 substeps, Newton
+8 / line search 8 at tolerance 1e-6, explicit contact pairs and a contact budget (`sawyer_mjcf`, `lean`).
+Measured on CPU MuJoCo, lean vs full, same absolute targets (scripted solution; 100 random direct steps
+q + dq_step u, u ~ U(-1, 1)):
+- Push: success at step 69 vs 69, arm within 0.0047 rad, cube within 2.1 mm; random: 0.0051 rad, 0.5 mm.
+- Lift: success at 101 vs 100, arm within 0.030 rad (at the bin-wall brush), can within 1.8 mm; random 0.0040.
+- Assembly: success at 99 vs 99, arm within 0.0043 rad, furniture within 0.12 mm; random 0.0046 rad.
+- Mean robot contact force of the scripted solutions: Push 0.12 vs 0.09 N, Lift 14.8 vs 17.0 N.
+- Timestep alone (full contacts, implicitfast, random steps): 0.005 s 0.0017 rad, 0.0075 s 0.0032, 0.01 s
+  0.0051 (Push), 0.0020 / 0.0028 / 0.0040 (Lift), 0.0017 / 0.0032 / 0.0046 (Assembly).
+- Solver: Newton 4 / line search 6 tracked the scripted solutions as well, but a claw hitting the Push cube
+  at speed (tests/envs/test_sawyer_tasks.py, hand-built press) launched the cube 1.7 cm up and 3 cm ahead
+  of the full model; 6 / 8 and more end within 2 mm of it. With 8 / 8 the scripted solutions need at most
+  8 / 3 / 2 iterations per substep (Push hits the cap in 0.1 % of substeps, final gradient p99 3e-4), and
+  the arm stays within 3e-4 rad (Push), 2e-5 (Lift), 1e-9 (Assembly) of 50 / 50 at tolerance 1e-10.
+The MJX lean model is re-checked against CPU MuJoCo on the full model in tests/envs/test_lean.py.
 """
 
 from __future__ import annotations
@@ -39,10 +53,12 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset
 from mopa_jax.envs.base import Env
-from mopa_jax.envs.sawyer_mjcf import ARM, ARM_JOINTS, BASE
+from mopa_jax.envs.lean import LeanPhysics, geom_kinds, uncapped
+from mopa_jax.envs.sawyer_mjcf import ARM_JOINTS
 from mopa_jax.planner.spec import AttachedObject, PlannerSpec
 
-N_SUBSTEPS = 75  # 0.15 s control step / 0.002 s timestep
+CONTROL_DT = 0.15  # s per env step
+N_SUBSTEPS = 75  # full model: 0.15 s control step / 0.002 s timestep
 INIT_NOISE = 0.02  # std of the N(0, 0.02^2) noise on the initial arm joints
 FINGER_JOINTS = ("rc_close", "lc_close")
 ROBOT_OBS_SIZE = 25  # joint_pos 7, joint_vel 7, gripper_qpos 2, gripper_qvel 2, eef_pos 3, eef_quat 4
@@ -103,7 +119,7 @@ class SawyerEnv(Env):
                           attached: AttachedObject | None = None) -> PlannerSpec:
         p = self.preset
         return PlannerSpec(
-            mjcf_xml=self.mjcf_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
+            mjcf_xml=self.full_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
             joint_limits=np.asarray(self.joint_limits), dq_step=p.dq_step,
             contact_threshold=p.contact_threshold, ignored_body_pairs=ignored_body_pairs,
             attached=attached, time_limit=p.planner_time_limit, planner_range=p.planner_range,
@@ -132,7 +148,7 @@ def cpu_step(env: SawyerEnv, d: mujoco.MjData, target: np.ndarray) -> None:
 
 def cpu_reward(env: SawyerEnv, d: mujoco.MjData) -> dict:
     """The env's own reward/success/terms evaluated on CPU twin data `d` (after `cpu_step`; eager JAX)."""
-    reward, success, terms = env._reward(mjx.put_data(env.mj_model, d))
+    reward, success, terms = env._reward(mjx.put_data(uncapped(env.mj_model), d))
     return {"reward": float(reward), "success": bool(success), **{k: float(v) for k, v in terms.items()}}
 
 
@@ -157,26 +173,35 @@ def cpu_reset(env: SawyerEnv, qpos: np.ndarray | None = None) -> mujoco.MjData:
 
 def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPreset, init_arm_qpos,
                  obs_size: int, gripper_dim: int = 0, n_ctrl: int = 7,
-                 task_ids: Callable[[mujoco.MjModel], dict] = lambda m: {}) -> SawyerEnv:
-    """Compile `xml` into the CPU twin and the MJX model and fill the shared ids of a Sawyer task.
+                 task_ids: Callable[[mujoco.MjModel], dict] = lambda m: {},
+                 physics: LeanPhysics | None = None, lean: Callable[[LeanPhysics], str] | None = None) -> SawyerEnv:
+    """Compile the simulated model into the CPU twin and the MJX model and fill the shared ids of a Sawyer task.
 
-    `task_ids(mj_model)` returns the task's own dataclass fields (object body/site/geom ids).
+    Args:
+      xml: the full MJCF (the planner's model, and the simulated one when `physics` is None).
+      physics / lean: the lean settings and the task's `LeanPhysics -> lean MJCF` builder; the env then
+        simulates the lean model at `physics.timestep` (round(0.15 s / timestep) substeps per env step).
+      task_ids: (mj_model) -> the task's own dataclass fields (object body/site/geom ids).
     """
-    mj_model = mujoco.MjModel.from_xml_string(xml)
+    sim_xml = xml if physics is None else lean(physics)
+    mj_model = mujoco.MjModel.from_xml_string(sim_xml)
+    n_substeps = N_SUBSTEPS if physics is None else int(round(CONTROL_DT / physics.timestep))
+    if physics is not None and abs(n_substeps * physics.timestep - CONTROL_DT) > 1e-9:
+        raise ValueError(f"timestep {physics.timestep} does not divide the {CONTROL_DT} s control step")
 
     def jid(n):
         return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
 
     arm = [jid(j) for j in ARM_JOINTS]
     fingers = [jid(j) for j in FINGER_JOINTS]
-    robot_geoms = np.array([g for g in range(mj_model.ngeom)
-                            if mj_model.geom_contype[g] in (ARM, BASE)], np.int32)
+    robot_geoms = np.array([g for g, k in enumerate(geom_kinds(mj_model, "base", ())) if k == "robot"], np.int32)
     return cls(
-        name=name, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=xml, preset=preset,
+        name=name, mj_model=mj_model, mjx_model=mjx.put_model(mj_model), mjcf_xml=sim_xml, preset=preset,
+        planner_xml="" if physics is None else xml, physics=physics,
         robot_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in arm]),
         robot_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in arm]),
         joint_limits=np.array([mj_model.jnt_range[j] for j in arm], np.float32),
-        robot_geom_ids=robot_geoms, gripper_dim=gripper_dim, obs_size=obs_size, n_substeps=N_SUBSTEPS,
+        robot_geom_ids=robot_geoms, gripper_dim=gripper_dim, obs_size=obs_size, n_substeps=n_substeps,
         init_arm_qpos=np.asarray(init_arm_qpos, np.float32),
         finger_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in fingers]),
         finger_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in fingers]),
