@@ -1,7 +1,7 @@
 """Batched env throughput: auto-resetting env steps/s per task, model variant and batch size, compile apart.
 
 `python -m benchmarks.env_throughput [--tasks ...] [--batch-sizes 1 8 64] [--physics lean ...] [--steps N]
-[--repeats R]` runs, on whatever device JAX sees, one jitted `mopa_jax.envs.batch_step` (vmapped, with
+[--repeats R]` runs, on whatever device JAX sees, the trainer's compiled physics step (`compile_step_envs`: vmapped `batch_step` with
 auto-reset) per task, physics variant and batch size on random direct actions (|dq| <= dq_step), and prints
 env steps/s (= batch x calls / s, median over repeats) with the first call's compile time and the fraction
 of env steps whose contact budget overflowed (`EnvState.contact_overflow`). `--physics` takes "lean" (the
@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mopa_jax.envs import TASK_NAMES, batch_step, make
+from mopa_jax.envs import TASK_NAMES, make
 
 
 def _direct_targets(env, state, key: jax.Array) -> jax.Array:
@@ -55,18 +55,39 @@ def physics_label(physics) -> str:
     return physics if isinstance(physics, str) else ",".join(f"{k}={v}" for k, v in physics.items())
 
 
-def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed: int = 0, physics="lean") -> dict:
-    """Env steps/s of task `name` at `batch_size` (each call = one env step of every env)."""
+def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed: int = 0, physics="lean",
+            overrides: dict | None = None) -> dict:
+    """Env steps/s of task `name` at `batch_size` (each call = one env step of every env).
+
+    The step is the trainer's own compiled physics step (`mopa_jax.rollout.compile_step_envs`: controller,
+    substeps and auto-reset), fed random direct targets by a small jitted function; two warm-up calls come
+    before the timing (a second call can compile again). `overrides`: task preset fields (e.g. the trainer
+    tests' `horizon`, so that `--quick` times the program the test suite compiles anyway).
+    """
+    from mopa_jax import parallel
     from mopa_jax.envs.lean import contact_budget
+    from mopa_jax.rollout import compile_step_envs
 
-    env = make(name, physics=physics)
-    reset = jax.jit(jax.vmap(env.reset))
+    env = make(name, physics=physics, **(overrides or {}))
+    mesh = parallel.make_mesh(1)
+    split = parallel.split_leading(mesh)
+    reset = jax.jit(jax.vmap(env.reset), out_shardings=split)
+    physics_step = compile_step_envs(env, mesh)
+    stepping = jax.device_put(jnp.ones((batch_size,), bool), split)
 
-    def step_fn(s, k, overflows):
-        s = batch_step(env, s, _direct_targets(env, s, k))
-        return s, overflows + jnp.sum(s.contact_overflow)
+    @jax.jit
+    def targets(state, key):
+        return _direct_targets(env, state, key), state.mjx_data.qpos[:, env.robot_qpos_ids]
 
-    step = jax.jit(step_fn)
+    @jax.jit
+    def count(total, state):
+        return total + jnp.sum(state.contact_overflow)
+
+    def step(state, key, overflows):
+        target, q_ref = targets(state, key)
+        state = physics_step(state, target, stepping, q_ref)[0]
+        return state, count(overflows, state)
+
     key = jax.random.PRNGKey(seed)
     t0 = time.perf_counter()
     state = reset(jax.random.split(key, batch_size))
@@ -74,7 +95,8 @@ def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed:
     reset_compile = time.perf_counter() - t0
     overflows = jnp.zeros((), jnp.int32)
     t0 = time.perf_counter()
-    state, overflows = step(state, key, overflows)
+    for i in range(2):
+        state, overflows = step(state, jax.random.fold_in(key, 10_000 + i), overflows)
     jax.block_until_ready(state.obs)
     step_compile = time.perf_counter() - t0
     rates = []
@@ -84,7 +106,7 @@ def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed:
             state, overflows = step(state, jax.random.fold_in(key, r * steps + i), overflows)
         jax.block_until_ready(state.obs)
         rates.append(batch_size * steps / (time.perf_counter() - t0))
-    total = batch_size * (repeats * steps + 1)
+    total = batch_size * (repeats * steps + 2)
     return {"env_steps_per_s": float(np.median(rates)), "min": float(np.min(rates)), "max": float(np.max(rates)),
             "reset_compile_s": reset_compile, "step_compile_s": step_compile, "steps_per_call": batch_size,
             "substeps_per_step": env.n_substeps, "physics_steps_per_s": float(np.median(rates)) * env.n_substeps,
@@ -93,7 +115,7 @@ def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed:
 
 
 def run(tasks: list[str] | None = None, batch_sizes: list[int] | None = None, steps: int = 20,
-        repeats: int = 3, physics: list | None = None, on_result=None) -> dict:
+        repeats: int = 3, physics: list | None = None, on_result=None, overrides: dict | None = None) -> dict:
     """{"tasks": {task: {batch_size: measure(...)}}} for the lean model, plus {"variants": {task: {label:
     {batch_size: ...}}}} for every other `physics` entry, and the device description. `on_result(out)` is
     called after each measurement (to save partial results)."""
@@ -105,7 +127,7 @@ def run(tasks: list[str] | None = None, batch_sizes: list[int] | None = None, st
     for ph in physics:
         for name in tasks:
             for b in batch_sizes:
-                r = measure(name, b, steps=steps, repeats=repeats, physics=ph)
+                r = measure(name, b, steps=steps, repeats=repeats, physics=ph, overrides=overrides)
                 if ph == "lean":
                     out["tasks"].setdefault(name, {})[str(b)] = r
                 else:

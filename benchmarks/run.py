@@ -28,8 +28,11 @@ def _env_step(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
 
     sizes = [4] if quick else opts.batch_sizes
     physics = [env_throughput.parse_physics(p) for p in opts.physics]
+    # --quick times the trainer tests' physics program (push2d, batch 4, 60-step episodes: tests/test_train.py),
+    # which the test suite compiles anyway.
     return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else opts.env_steps,
-                              repeats=1 if quick else 3, physics=physics, on_result=opts.save_partial)
+                              repeats=1 if quick else 3, physics=physics, on_result=opts.save_partial,
+                              overrides={"horizon": 60} if quick else None)
 
 
 def _cpu_peer(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:

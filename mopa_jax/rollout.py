@@ -184,6 +184,7 @@ class StepOutput:
     stored: jax.Array           # () transitions stored
     stored_planner: jax.Array   # () of which planner options (successful or failed plans)
     stored_reused: jax.Array    # () of which reused sub-segments
+    contact_overflow: jax.Array  # () stepping envs whose step may have dropped a contact (lean model's budget full)
 
 
 def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
@@ -492,4 +493,5 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
     stored = jnp.sum(option_mask) + jnp.sum(reused_mask)
     return rs, StepOutput(option=option, option_mask=option_mask, reused=reused, reused_mask=reused_mask,
                           episodes=episodes, env_steps=jnp.sum(stepping), stored=stored,
-                          stored_planner=jnp.sum(option_mask & rs_from_planner), stored_reused=jnp.sum(reused_mask))
+                          stored_planner=jnp.sum(option_mask & rs_from_planner), stored_reused=jnp.sum(reused_mask),
+                          contact_overflow=jnp.sum(stepping & stepped.contact_overflow))

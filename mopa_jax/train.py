@@ -60,7 +60,7 @@ from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume,
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
                  "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
                  "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
-                 "plan_goal_adjusted", "plan_failed", "plan_too_long", "mean_path_len", "decisions_per_s", "time_decide",
+                 "plan_goal_adjusted", "plan_failed", "plan_too_long", "contact_overflow_steps", "mean_path_len", "decisions_per_s", "time_decide",
                  "time_planner_wait", "time_env_step", "time_update")
 
 
@@ -86,6 +86,7 @@ class Counters:
     wall_s: float = 0.0
     plan_status: Counter = field(default_factory=Counter)
     plans_too_long: int = 0
+    contact_overflow_steps: int = 0
     path_len_sum: int = 0
 
     def to_dict(self) -> dict:
@@ -369,9 +370,10 @@ class Trainer:
                     tick = self._lap("planner_wait", tick)
                 rs, replay, out = self._advance(rs, replay, k_adv)
                 small = jax.device_get((out.env_steps, out.stored, out.stored_planner, out.stored_reused,
-                                        out.episodes.mask, out.episodes.success))
+                                        out.contact_overflow, out.episodes.mask, out.episodes.success))
                 tick = self._lap("env_step", tick)
-                steps, stored, stored_planner, stored_reused, ep_mask, ep_succ = small
+                steps, stored, stored_planner, stored_reused, overflow, ep_mask, ep_succ = small
+                counters.contact_overflow_steps += int(overflow)
                 counters.env_steps += int(steps)
                 counters.transitions += int(stored)
                 counters.planner_transitions += int(stored_planner)
@@ -446,6 +448,7 @@ class Trainer:
         for s in ("interpolated", "planned", "goal_adjusted", "failed"):
             row[f"plan_{s}"] = status.get(s, 0)
         row["plan_too_long"] = counters.plans_too_long
+        row["contact_overflow_steps"] = counters.contact_overflow_steps
         # Time split of the window since the last row (the previous eval is not part of it).
         busy = sum(self.timing.values()) or 1.0
         for phase in ("decide", "planner_wait", "env_step", "update"):

@@ -152,6 +152,26 @@ def _all_holding(trainer, rs, step_count=None):
     return placed_like_the_trainer(trainer, rs)
 
 
+def test_contact_budget_overflows_are_counted_for_stepping_envs_only(trainer):
+    """`StepOutput.contact_overflow` (the metrics column `contact_overflow_steps`) counts the stepping envs
+    whose step reported a full contact budget (`EnvState.contact_overflow`)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mopa_jax.rollout import WAIT
+
+    key = jax.random.PRNGKey(6)
+    rs = _all_holding(trainer, trainer._init_rollout(key))
+    rs = placed_like_the_trainer(trainer, rs.replace(mode=rs.mode.at[3].set(WAIT)))  # env 3 waits for a plan
+    target, stepping, q_ref = trainer._step_targets(rs)
+    assert np.asarray(stepping).tolist() == [True, True, True, False]
+    env_state, stepped = trainer._step_envs(rs.env, target, stepping, q_ref)
+    stepped = stepped.replace(contact_overflow=jnp.array([True, False, True, True]))
+    _, _, out = trainer._finish_and_store(rs, replay_lib.init(trainer.buffer), env_state, stepped, key, False)
+    assert int(out.contact_overflow) == 2
+
+
 def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
     """An option that ends at the horizon is stored with done = 0 (bootstrapped); `--timeout-terminal` stores
     done = 1 (the original's quirk)."""
@@ -315,6 +335,7 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert int(last["reused_transitions"]) > 0
     assert int(last["updates"]) > 0
     assert int(last["plan_too_long"]) >= 0  # counted (60-step episodes: some 1-rad plans are longer)
+    assert 0 <= int(last["contact_overflow_steps"]) <= int(last["env_steps"])
     for key in ("success_rate", "return", "contact_force", "mp_fraction", "critic_loss"):
         assert rows[-1][key] not in ("", "nan"), key
     assert (log_dir / "checkpoint" / "meta.json").exists()
