@@ -87,8 +87,9 @@ def test_every_system_traces_on_every_task(task):
             rs2, requests = jax.eval_shape(functools.partial(trainer._decide, **flags), rs, agent.policy_params, key)
             assert rs2.option_action.shape == (2, trainer.spec.action_size)
             assert requests.goal.shape == (2, trainer.env.dof)
-        target, stepping = jax.eval_shape(trainer._step_targets, rs)
+        target, stepping, q_ref = jax.eval_shape(trainer._step_targets, rs)
         assert target.shape == (2, trainer.env.dof + trainer.env.gripper_dim)
+        assert stepping.shape == (2,) and q_ref.shape == (2, trainer.env.dof)
         # `step_envs` returns the batch state and the step's results (the same fields, mjx_data dropped).
         env_state, stepped = rs.env, rs.env.replace(mjx_data=None)
         rs3, replay3, out = jax.eval_shape(trainer._finish_and_store, rs, replay, env_state, stepped, key, True)
@@ -377,7 +378,10 @@ def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
     np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
     after = np.asarray(out.option.next_obs)
     np.testing.assert_allclose(after[0, 14:16], obs0[14:16], atol=1e-3)  # fingers held (start at 0)
-    np.testing.assert_allclose(after[0, :7], q0, atol=5e-3)  # arm held
+    # Arm held: the position servo sags up to 5.2e-3 rad on the gravity-loaded shoulder / elbow over one 0.15 s
+    # step of the lean model (implicitfast 0.01 s substeps; its tracking tolerance vs the full model is 0.02 rad,
+    # tests/envs/test_lean.py); a moving arm would leave by far more (dq_step = 0.05 rad per step).
+    np.testing.assert_allclose(after[0, :7], q0, atol=1e-2)
     assert np.all(after[1, 14:16] > 0.015), "env 1's direct step did close its fingers (command 1.0)"
 
 
