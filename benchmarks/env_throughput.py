@@ -1,8 +1,9 @@
 """Batched env throughput: auto-resetting env steps/s per task, model variant and batch size, compile apart.
 
 `python -m benchmarks.env_throughput [--tasks ...] [--batch-sizes 1 8 64] [--physics lean ...] [--steps N]
-[--repeats R]` runs, on whatever device JAX sees, the trainer's compiled physics step (`compile_step_envs`: vmapped `batch_step` with
-auto-reset) per task, physics variant and batch size on random direct actions (|dq| <= dq_step), and prints
+[--repeats R]` runs, on whatever device JAX sees, the trainer's compiled physics step
+(`mopa_jax.rollout.compile_step_envs`: the vmapped env step with the controller, substeps and auto-reset)
+per task, physics variant and batch size on random direct actions (|dq| <= dq_step), and prints
 env steps/s (= batch x calls / s, median over repeats) with the first call's compile time and the fraction
 of env steps whose contact budget overflowed (`EnvState.contact_overflow`). `--physics` takes "lean" (the
 default model), "full" (the planner's full model) or `LeanPhysics` overrides of the lean model written
