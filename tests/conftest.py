@@ -40,3 +40,23 @@ def pytest_collection_modifyitems(config, items):
         group = xdist_group(item)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+
+
+# Profiling aid: MOPA_COMPILE_LOG=DIR writes every trace / lowering / XLA compile over 0.2 s, with the test
+# that caused it, to DIR/<worker>.tsv (tab-separated: test, event, function, seconds).
+_COMPILE_LOG = os.environ.get("MOPA_COMPILE_LOG")
+_current_test = ["(collection)"]
+
+if _COMPILE_LOG:
+    def _on_duration(event: str, duration: float, **kwargs) -> None:
+        if duration >= 0.2 and "fun_name" in kwargs:
+            worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+            with open(pathlib.Path(_COMPILE_LOG) / f"{worker}.tsv", "a") as f:
+                f.write(f"{_current_test[0]}\t{event.rsplit('/', 1)[-1]}\t{kwargs['fun_name']}\t{duration:.2f}\n")
+
+    pathlib.Path(_COMPILE_LOG).mkdir(parents=True, exist_ok=True)
+    jax.monitoring.register_event_duration_secs_listener(_on_duration)
+
+
+def pytest_runtest_setup(item):
+    _current_test[0] = item.nodeid

@@ -272,12 +272,14 @@ def mopa_run(tmp_path_factory, trainer):
 
     Part 1 (the Trainer, real pool): at the first eval row (step 400) its planner worker is SIGKILLed; once
     the pool has started the replacement, Ctrl-C (SIGINT) stops the run. Part 2: `--log-dir DIR --resume`
-    and nothing else finishes it from the checkpoint. (800 steps: two eval rows; the 200-transition warm-up
-    ends near step 300, updates follow.) Returns what the tests below check.
+    and nothing else finishes it from the checkpoint. 800 steps: two eval rows. The warm-up is 100 transitions:
+    by step 400 a run has stored about 230 (seed 0: 234 on 2026-12-16), but the count follows the plans'
+    lengths, which follow the planner's timing, and TINY's 200 left a CI run without any update before the
+    interrupt. Returns what the tests below check.
     """
     log_dir = tmp_path_factory.mktemp("mopa") / "run"
     config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
-                                                          "--log-dir", str(log_dir)]))
+                                                          "--start-steps", "100", "--log-dir", str(log_dir)]))
     before = _children()  # the module's `trainer` fixture's worker
     part1 = train.Trainer(config)
     seen, stop, events = set(part1.pool.worker_pids), threading.Event(), []
