@@ -67,12 +67,12 @@ def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed:
     """
     from mopa_jax import parallel
     from mopa_jax.envs.lean import contact_budget
-    from mopa_jax.rollout import compile_step_envs
+    from mopa_jax.rollout import compile_reset, compile_step_envs
 
     env = make(name, physics=physics, **(overrides or {}))
     mesh = parallel.make_mesh(1)
     split = parallel.split_leading(mesh)
-    reset = jax.jit(jax.vmap(env.reset), out_shardings=split)
+    reset = compile_reset(env, mesh)
     physics_step = compile_step_envs(env, mesh)
     stepping = jax.device_put(jnp.ones((batch_size,), bool), split)
 

@@ -73,7 +73,7 @@ from jax.sharding import Mesh
 from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_command, needs_planner,
                                    rescale_action)
 from mopa_jax.agents.networks import Params, SACNetworks
-from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
+from mopa_jax.envs.base import Env, EnvState, autoreset_step
 from mopa_jax.ik import IKSpace, ik_joint_target, ik_segment_action
 from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
@@ -190,7 +190,7 @@ class StepOutput:
 def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
     """Reset `num_envs` envs, all waiting for a decision."""
     key, reset_key = jax.random.split(key)
-    env_state = batch_reset(env, reset_key, num_envs)
+    env_state = _vmapped_reset(env)(jax.random.split(reset_key, num_envs))  # = batch_reset(env, reset_key, num_envs)
     n, length = num_envs, spec.max_path_len
     zeros_f = jnp.zeros((n,), jnp.float32)
     zeros_i = jnp.zeros((n,), jnp.int32)
@@ -205,6 +205,20 @@ def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> 
         ep_return=zeros_f, ep_contact=zeros_f, ep_length=zeros_i, ep_decisions=zeros_i, ep_planner=zeros_i,
         key=key,
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _vmapped_reset(env: Env) -> Callable[[jax.Array], EnvState]:
+    """`jax.vmap(env.reset)` under jit, one per env object: `init_rollout` of every algorithm (and each shape
+    query of it) then traces the MJX reset once per task and batch size, not once per caller."""
+    return jax.jit(jax.vmap(env.reset))
+
+
+@functools.lru_cache(maxsize=64)
+def compile_reset(env: Env, mesh: Mesh) -> Callable[[jax.Array], EnvState]:
+    """Keys (N, 2) -> a batch of N fresh `EnvState`s, the env axis split over `mesh` (`batch_reset` with the
+    keys already split); one jitted function per env object and mesh, shared like `compile_step_envs`."""
+    return jax.jit(jax.vmap(env.reset), out_shardings=split_leading(mesh))
 
 
 def robot_q(env: Env, env_state: EnvState) -> jax.Array:
@@ -402,6 +416,7 @@ def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Ar
     return new_state, stepped.replace(mjx_data=None)
 
 
+@functools.lru_cache(maxsize=64)
 def compile_step_envs(env: Env, mesh: Mesh) -> Callable[..., tuple[EnvState, EnvState]]:
     """`step_envs` of `env` under `jax.jit`, the env axis split over `mesh`: the one physics program of a task.
 
@@ -409,8 +424,11 @@ def compile_step_envs(env: Env, mesh: Mesh) -> Callable[..., tuple[EnvState, Env
 
     Training, evaluation, the Gymnasium vector env, the benchmarks and the tests all step a task through
     this function, so each (task, batch size) compiles once and the persistent compilation cache serves the
-    same program to every later user (its key includes the jitted function's name and shardings). Inputs
-    committed to another sharding of `mesh` are refused by jit: give them the env-axis split.
+    same program to every later user (its key includes the jitted function's name and shardings). Within a
+    process the jitted function itself is shared (one per `env` object and mesh; `envs.make` returns one
+    object per task configuration), so it is traced once, not once per caller: an MJX step takes 10-40 s
+    to trace on a 2-core CPU. Inputs committed to another sharding of `mesh` are refused by jit: give them
+    the env-axis split.
     """
     split = split_leading(mesh)
     # Explicit input shardings: every caller gets the same program (and cache key) however it placed its inputs.

@@ -101,102 +101,169 @@ class Counters:
         return cls(**d)
 
 
+# TrainConfig fields that only the host loop and the planner pool read: two configs that differ in these alone
+# build the same device programs (`device_steps`).
+HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner_workers", "planner_algorithm", "invalid_target",
+                    "planner_simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
+                    "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every")
+
+
+@dataclass(frozen=True)
+class DeviceSteps:
+    """The env, agent and replay layout of a config, and its jitted device steps (`device_steps`).
+
+    `sample_actions` -> `route` is `rollout.decide`; `step_targets` -> `step_envs` -> `finish_and_store` is
+    `rollout.advance` plus the replay insert; `receive` installs planner paths; `update` runs
+    `update_chunk` agent updates in one `lax.scan`.
+    """
+
+    env: envs.Env
+    spec: RolloutSpec
+    networks: object
+    agent_config: object
+    buffer: replay_lib.ReplayBuffer
+    mesh: jax.sharding.Mesh
+    replicated: jax.sharding.Sharding
+    replay_sharding: object
+    init_agent: object
+    eval_deterministic: bool
+    sample_actions: object
+    route: object
+    receive: object
+    step_targets: object
+    step_envs: object
+    finish_and_store: object
+    init_rollout: object
+    init_replay: object
+    update: object
+
+
+def device_steps(config: TrainConfig) -> DeviceSteps:
+    """The `DeviceSteps` of `config`, shared by every Trainer of this process whose config differs only in
+    `HOST_ONLY_FIELDS`: each jitted step is traced (and compiled, or read from the persistent cache) once
+    per process, not once per Trainer (tracing an MJX step alone takes 10-40 s on a 2-core CPU)."""
+    return _device_steps(dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(TrainConfig)
+                                                        if f.name in HOST_ONLY_FIELDS}))
+
+
+@functools.lru_cache(maxsize=64)
+def _device_steps(config: TrainConfig) -> DeviceSteps:
+    preset = config.preset
+    algo = config.algorithm
+    task_options = {} if config.obstacles else {"obstacles": False}
+    env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__}, **task_options)
+    use_planner = algo.planner
+    # SAC Large and the discrete variant's planner actions use the linear map u * dq_mp: that is f with
+    # omega = dq_step / dq_mp.
+    linear = algo.actions == "large" or algo.discrete
+    space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
+                        dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
+    spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
+                       reuse_m=preset.reuse_m if use_planner else 0,
+                       use_planner=use_planner,
+                       direct_scale_by_omega=use_planner and not algo.discrete,
+                       timeout_terminal=config.timeout_terminal, direct=config.direct,
+                       split_large=algo.actions == "large", store_h1=config.sac_large_h1,
+                       discrete=algo.discrete, ik=ik_space(config, env))
+    action_size = spec.action_size
+    if algo.agent == "td3":
+        agent_config = td3_lib.TD3Config.from_sac(
+            config.sac, target_noise=config.td3_target_noise, noise_clip=config.td3_noise_clip,
+            action_noise=config.td3_action_noise, policy_delay=config.td3_policy_delay)
+        networks = td3_lib.make_networks(agent_config, env.obs_size, action_size)
+        init_agent, update_many = td3_lib.init_td3_state, td3_lib.td3_update_many
+    else:
+        agent_config = (dataclasses.replace(config.sac, discrete_actions=DISCRETE_SIZE) if algo.discrete
+                        else config.sac)
+        networks = sac_lib.make_networks(agent_config, env.obs_size, action_size)
+        init_agent, update_many = sac_lib.init_sac_state, sac_lib.sac_update_many
+    buffer = replay_lib.ReplayBuffer(capacity=config.replay_capacity, obs_size=env.obs_size, action_size=action_size)
+    # Data parallelism (`parallel`): a 1-D mesh of `devices` devices (a no-op for one); the env batch and
+    # the replay rows are split across it, the agent is replicated, jit partitions the steps.
+    parallel.check_single_host()
+    mesh = parallel.make_mesh(parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
+                                                       config.replay_capacity))
+    init_rollout_fn = functools.partial(init_rollout, env, spec, num_envs=config.num_envs)
+    init_replay_fn = functools.partial(replay_lib.init, buffer)
+    rs_sharding = parallel.rollout_shardings(mesh, jax.eval_shape(init_rollout_fn, jax.random.PRNGKey(0)))
+    replay_sharding = parallel.replay_shardings(mesh, jax.eval_shape(init_replay_fn))
+    replicated = parallel.replicated(mesh)
+    env_split = parallel.split_leading(mesh)
+    return DeviceSteps(
+        env=env, spec=spec, networks=networks, agent_config=agent_config, buffer=buffer, mesh=mesh,
+        replicated=replicated, replay_sharding=replay_sharding,
+        init_agent=functools.partial(init_agent, config=agent_config, obs_size=env.obs_size, action_size=action_size),
+        # MoPA scripts evaluate the stochastic policy, the baselines (and TD3) the deterministic one.
+        eval_deterministic=not use_planner or algo.agent == "td3",
+        # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
+        sample_actions=jax.jit(functools.partial(sample_actions, spec, networks),
+                               static_argnames=("random_actions", "deterministic"), out_shardings=env_split),
+        route=jax.jit(functools.partial(route_decisions, env, spec), out_shardings=(rs_sharding, env_split)),
+        receive=jax.jit(receive_plans, out_shardings=rs_sharding),
+        # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
+        # program for every algorithm, the tests and the benchmarks of a task) and the bookkeeping with the
+        # replay insert. The replay is donated so the insert updates it in place; evaluation reuses the same
+        # compiled steps with `store=False`.
+        step_targets=jax.jit(functools.partial(step_targets, env, spec), out_shardings=(env_split,) * 3),
+        step_envs=compile_step_envs(env, mesh),
+        finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
+                                 out_shardings=(rs_sharding, replay_sharding, None)),
+        init_rollout=jax.jit(init_rollout_fn, out_shardings=rs_sharding),
+        init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
+        update=jax.jit(functools.partial(update_many, config=agent_config, num_updates=config.update_chunk,
+                                         batch_sharding=env_split), out_shardings=(replicated, None)),
+    )
+
+
+def ik_space(config: TrainConfig, env):
+    """sac_ik / mopa_sac_ik's end-effector action space (rotation weight 2 / 1, TASKS.md section 6); else None."""
+    algo = config.algorithm
+    if algo.actions != "ik":
+        return None
+    action_range = config.ik_action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
+    return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
+
+
+def finish_and_store(env, spec: RolloutSpec, rs, replay, env_state, stepped, key, store):
+    """`rollout.finish_step`, then the option and reused transitions into `replay` (masked by `store`)."""
+    rs, out = finish_step(env, spec, rs, env_state, stepped, key)
+    replay = replay_lib.insert(replay, out.option, out.option_mask & store)
+    if out.reused_mask.shape[0]:
+        replay = replay_lib.insert(replay, out.reused, out.reused_mask & store)
+    return rs, replay, out
+
+
 class Trainer:
     """Builds env, agent, replay, planner pool and the jitted steps from a `TrainConfig`, and runs them."""
 
     def __init__(self, config: TrainConfig, planner_pool: bool = True):
-        """Build the env, agent and compiled steps of `config`; `planner_pool=False` starts no planner
-        workers (for inspecting shapes or restoring a checkpoint; `run` then cannot plan)."""
+        """Build the env, agent and compiled steps of `config` (`device_steps`: shared with earlier Trainers of
+        the same shapes in this process); `planner_pool=False` starts no planner workers (for inspecting
+        shapes or restoring a checkpoint; `run` then cannot plan)."""
         self.config = config
         preset = config.preset
-        algo = config.algorithm
-        task_options = {} if config.obstacles else {"obstacles": False}
-        self.env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__},
-                             **task_options)
-        env = self.env
-        use_planner = algo.planner
-        # SAC Large and the discrete variant's planner actions use the linear map u * dq_mp: that is f with
-        # omega = dq_step / dq_mp.
-        linear = algo.actions == "large" or algo.discrete
-        space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
-                            dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
-        self.spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
-                                reuse_m=preset.reuse_m if use_planner else 0,
-                                use_planner=use_planner,
-                                direct_scale_by_omega=use_planner and not algo.discrete,
-                                timeout_terminal=config.timeout_terminal, direct=config.direct,
-                                split_large=algo.actions == "large", store_h1=config.sac_large_h1,
-                                discrete=algo.discrete, ik=self._ik_space(config, env))
-        action_size = self.spec.action_size
-        if algo.agent == "td3":
-            agent_config = td3_lib.TD3Config.from_sac(
-                config.sac, target_noise=config.td3_target_noise, noise_clip=config.td3_noise_clip,
-                action_noise=config.td3_action_noise, policy_delay=config.td3_policy_delay)
-            self.networks = td3_lib.make_networks(agent_config, env.obs_size, action_size)
-            init_agent, update_many = td3_lib.init_td3_state, td3_lib.td3_update_many
-        else:
-            agent_config = (dataclasses.replace(config.sac, discrete_actions=DISCRETE_SIZE) if algo.discrete
-                            else config.sac)
-            self.networks = sac_lib.make_networks(agent_config, env.obs_size, action_size)
-            init_agent, update_many = sac_lib.init_sac_state, sac_lib.sac_update_many
-        self.agent_config = agent_config
-        self._init_agent = functools.partial(init_agent, config=agent_config, obs_size=env.obs_size,
-                                             action_size=action_size)
-        # MoPA scripts evaluate the stochastic policy, the baselines (and TD3) the deterministic one.
-        self._eval_deterministic = not use_planner or algo.agent == "td3"
-        self.buffer = replay_lib.ReplayBuffer(capacity=config.replay_capacity, obs_size=env.obs_size,
-                                              action_size=action_size)
-        # Data parallelism (`parallel`): a 1-D mesh of `devices` devices (a no-op for one); the env batch and
-        # the replay rows are split across it, the agent is replicated, jit partitions the steps.
-        parallel.check_single_host()
-        self.mesh = parallel.make_mesh(parallel.resolve_devices(config.devices, config.num_envs,
-                                                                config.sac.batch_size, config.replay_capacity))
-        init_rollout_fn = functools.partial(init_rollout, env, self.spec, num_envs=config.num_envs)
-        init_replay_fn = functools.partial(replay_lib.init, self.buffer)
-        rs_sharding = parallel.rollout_shardings(self.mesh, jax.eval_shape(init_rollout_fn, jax.random.PRNGKey(0)))
-        replay_sharding = parallel.replay_shardings(self.mesh, jax.eval_shape(init_replay_fn))
-        self._replicated = parallel.replicated(self.mesh)
-        self._replay_sharding = replay_sharding
-        env_split = parallel.split_leading(self.mesh)
-        # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
-        self._sample_actions = jax.jit(functools.partial(sample_actions, self.spec, self.networks),
-                                       static_argnames=("random_actions", "deterministic"), out_shardings=env_split)
-        self._route = jax.jit(functools.partial(route_decisions, env, self.spec), out_shardings=(rs_sharding, env_split))
-        self._receive = jax.jit(receive_plans, out_shardings=rs_sharding)
-        # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
-        # program for every algorithm, the tests and the benchmarks of a task) and the bookkeeping
-        # with the replay insert. The replay is donated so the insert updates it in place; evaluation reuses
-        # the same compiled steps with `store=False`.
-        self._step_targets = jax.jit(functools.partial(step_targets, env, self.spec),
-                                     out_shardings=(env_split, env_split, env_split))
-        self._step_envs = compile_step_envs(env, self.mesh)
-        self._finish_and_store = jax.jit(self._finish_and_store_fn, donate_argnums=(1,),
-                                         out_shardings=(rs_sharding, replay_sharding, None))
-        self._init_rollout = jax.jit(init_rollout_fn, out_shardings=rs_sharding)
-        self._init_replay = jax.jit(init_replay_fn, out_shardings=replay_sharding)
-        self._update = jax.jit(functools.partial(update_many, config=agent_config, num_updates=config.update_chunk,
-                                                 batch_sharding=env_split), out_shardings=(self._replicated, None))
+        steps = device_steps(config)
+        self.steps = steps
+        self.env, self.spec, self.networks, self.buffer = steps.env, steps.spec, steps.networks, steps.buffer
+        self.agent_config, self.mesh = steps.agent_config, steps.mesh
+        self._init_agent, self._eval_deterministic = steps.init_agent, steps.eval_deterministic
+        self._replicated, self._replay_sharding = steps.replicated, steps.replay_sharding
+        self._sample_actions, self._route, self._receive = steps.sample_actions, steps.route, steps.receive
+        self._step_targets, self._step_envs = steps.step_targets, steps.step_envs
+        self._finish_and_store = steps.finish_and_store
+        self._init_rollout, self._init_replay, self._update = steps.init_rollout, steps.init_replay, steps.update
         self.pool = None
         self.timing: Counter = Counter()  # host seconds per loop phase since the last eval (see _lap)
         self._window_decisions = 0
         self._serial = 0
         self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
-        if use_planner and planner_pool:
+        if config.algorithm.planner and planner_pool:
             from mopa_jax.planner import PlannerPool
 
             workers = config.planner_workers or os.cpu_count() or 1
-            self.pool = PlannerPool(env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
+            self.pool = PlannerPool(self.env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
                                     time_limit=preset.planner_time_limit, seed=config.seed,
                                     invalid_target=config.invalid_target, simplify=config.planner_simplify)
-
-    @staticmethod
-    def _ik_space(config: TrainConfig, env):
-        """sac_ik / mopa_sac_ik's end-effector action space (rotation weight 2 / 1, TASKS.md section 6); else None."""
-        algo = config.algorithm
-        if algo.actions != "ik":
-            return None
-        action_range = config.ik_action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
-        return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
 
     # ---- device steps -----------------------------------------------------------------------------
     def _decide(self, rs, policy_params, key, random_actions: bool = False, deterministic: bool = False):
@@ -210,13 +277,6 @@ class Trainer:
         target, stepping, q_ref = self._step_targets(rs)
         env_state, stepped = self._step_envs(rs.env, target, stepping, q_ref)
         return self._finish_and_store(rs, replay, env_state, stepped, key, store)
-
-    def _finish_and_store_fn(self, rs, replay, env_state, stepped, key, store):
-        rs, out = finish_step(self.env, self.spec, rs, env_state, stepped, key)
-        replay = replay_lib.insert(replay, out.option, out.option_mask & store)
-        if out.reused_mask.shape[0]:
-            replay = replay_lib.insert(replay, out.reused, out.reused_mask & store)
-        return rs, replay, out
 
     # ---- planner round trip -----------------------------------------------------------------------
     def _submit(self, requests, waiting: set, id_offset: int) -> None:

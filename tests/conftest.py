@@ -26,7 +26,8 @@ _SAWYER_FAMILY = {"test_sawyer_tasks.py", "test_lean.py", "test_plan_following.p
 def xdist_group(item) -> str | None:
     """"sawyer" for tests that step a Sawyer task in MJX, "push2d" for the push2d env and trainer tests."""
     name = item.path.name
-    if name in _SAWYER_FAMILY or (name in _PUSH2D_FAMILY and "sawyer" in item.nodeid):
+    sawyer = "sawyer" in item.nodeid or "lift_trainer" in getattr(item, "fixturenames", ())
+    if name in _SAWYER_FAMILY or (name in _PUSH2D_FAMILY and sawyer):
         return "sawyer"
     if name in _PUSH2D_FAMILY:
         return "push2d"

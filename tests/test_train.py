@@ -38,6 +38,19 @@ def trainer():
     t.close()
 
 
+def test_trainers_of_the_same_shapes_share_their_compiled_steps(trainer):
+    """A config that differs only in host-side settings reuses the trainer's jitted steps (traced once per
+    process); one with other shapes gets its own steps, but the same env and physics step."""
+    host_only = ["--seed", "7", "--start-steps", "10", "--eval-episodes", "8", "--planner-workers", "3"]
+    other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", *host_only, "--log-dir", "x"]),
+                          planner_pool=False)
+    assert other.steps is trainer.steps and other._update is trainer._update
+    wider = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--update-chunk", "8", "--log-dir", "x"]),
+                          planner_pool=False)
+    assert wider.steps is not trainer.steps and wider._update is not trainer._update
+    assert wider.env is trainer.env and wider._step_envs is trainer._step_envs
+
+
 def _env0(tree):
     """Env 0's slice of a batched pytree (e.g. its MJX data)."""
     import jax

@@ -3,11 +3,16 @@
 Overrides are either `TaskPreset` fields (`dq_step`, `dq_mp`, `omega`, `reuse_m`, `reward_scale`,
 `horizon`, planner constants, ...) or options of the task's builder (e.g. `obstacles=False` where a
 task offers it). Unknown names raise a `ValueError` that lists what is accepted.
+
+`make` returns the same frozen `Env` for the same task, preset and options, so every user of a task in a
+process (the trainer, the evaluator, the Gymnasium wrapper, the benchmarks, the tests) shares its jitted
+steps (`rollout.compile_step_envs`) instead of tracing and compiling them again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import inspect
 from typing import Any, Callable
@@ -52,7 +57,7 @@ def make(name: str, **overrides: Any) -> Env:
       name: registry name.
       **overrides: TaskPreset fields and task-builder options.
     Returns:
-      The frozen `Env`.
+      The frozen `Env`; the same object for the same resolved preset and options (module docstring).
     """
     builder = _builder(name)
     preset_fields = {f.name for f in dataclasses.fields(TaskPreset)}
@@ -63,8 +68,18 @@ def make(name: str, **overrides: Any) -> Env:
             f"unknown option(s) {unknown} for task {name!r}; valid: preset fields {sorted(preset_fields)}"
             + (f" and task options {sorted(builder_options)}" if builder_options else ""))
     preset = TASK_PRESETS[name]().replace(**{k: v for k, v in overrides.items() if k in preset_fields})
-    options = {k: v for k, v in overrides.items() if k in builder_options}
-    return builder(preset=preset, **options)
+    options = tuple(sorted((k, v) for k, v in overrides.items() if k in builder_options))
+    try:
+        hash((preset, options))
+    except TypeError:  # an unhashable option value: build a private Env
+        return builder(preset=preset, **dict(options))
+    return _build(name, preset, options)
+
+
+@functools.lru_cache(maxsize=32)
+def _build(name: str, preset: TaskPreset, options: tuple) -> Env:
+    """The task built once per (name, resolved preset, builder options): see the module docstring."""
+    return _builder(name)(preset=preset, **dict(options))
 
 
 def render(env: Env, qpos, **kwargs):

@@ -41,7 +41,7 @@ from gymnasium.vector.utils import batch_space
 from mujoco import mjx
 
 from mopa_jax.action_space import ActionSpace, direct_joint_delta, gripper_command, needs_planner, rescale_action
-from mopa_jax.envs import TASK_NAMES, Env, EnvState, batch_reset, make
+from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
 
 # registry name -> Gymnasium id
 GYM_IDS: dict[str, str] = {
@@ -395,10 +395,7 @@ class MopaVectorEnv(VectorEnv):
 def _batch_functions(env: Env, num_envs: int, direct_scale_by_omega: bool):
     """Jitted (reset(key) -> batched EnvState, step(state, u) -> EnvState) for a batch of `num_envs`."""
     from mopa_jax.parallel import make_mesh, split_leading
-    from mopa_jax.rollout import compile_step_envs
-
-    def reset(key):
-        return batch_reset(env, key, num_envs)
+    from mopa_jax.rollout import compile_reset, compile_step_envs
 
     def targets(state, u):
         return direct_targets(env, state.mjx_data.qpos[:, env.robot_qpos_ids], u, direct_scale_by_omega)
@@ -413,7 +410,12 @@ def _batch_functions(env: Env, num_envs: int, direct_scale_by_omega: bool):
         q = state.mjx_data.qpos[:, env.robot_qpos_ids]  # a direct step's controller reference
         return physics(state, targets_fn(state, u), stepping, q)[0]
 
-    return jax.jit(reset, out_shardings=split), step
+    batch_reset_fn = compile_reset(env, mesh)
+
+    def reset(key):  # = batch_reset(env, key, num_envs)
+        return batch_reset_fn(jax.random.split(key, num_envs))
+
+    return reset, step
 
 
 def make_gym(name: str, use_planner: bool = False, render_mode: str | None = None,

@@ -18,7 +18,7 @@ import pytest
 
 from mopa_jax import parallel
 from mopa_jax.envs import Env, EnvState, make
-from mopa_jax.rollout import compile_step_envs
+from mopa_jax.rollout import compile_reset, compile_step_envs
 
 # One batch shape per task, used by every test (a different shape would compile again): the envs of the
 # trainer tests (tests/test_train.py TINY, tests/test_algos.py SAWYER_TINY).
@@ -77,10 +77,8 @@ def compiled(name: str) -> CompiledEnv:
     if name not in _CACHE:
         env = make(name, **OVERRIDES.get(name, {}))
         mesh = parallel.make_mesh(1)
-        split = parallel.split_leading(mesh)
-        reset = jax.jit(jax.vmap(env.reset), out_shardings=split)
-        _CACHE[name] = CompiledEnv(env=env, batch=BATCH[name], reset=reset, physics=compile_step_envs(env, mesh),
-                                   sharding=split)
+        _CACHE[name] = CompiledEnv(env=env, batch=BATCH[name], reset=compile_reset(env, mesh),
+                                   physics=compile_step_envs(env, mesh), sharding=parallel.split_leading(mesh))
     return _CACHE[name]
 
 

@@ -44,6 +44,18 @@ def test_registry_smoke(name, get_compiled):
     assert c.traces == {"reset": 1, "step": 1}, f"{name} retraced: {c.traces}"
 
 
+def test_make_returns_one_env_per_configuration():
+    """The same resolved preset and options give the same Env object (so its jitted steps are shared)."""
+    from mopa_jax.config import TASK_PRESETS
+
+    env = make("push2d", horizon=60)
+    preset = TASK_PRESETS["push2d"]().replace(horizon=60)
+    assert make("push2d", **{f: getattr(preset, f) for f in preset.__dataclass_fields__}) is env
+    assert make("push2d", horizon=61) is not env and make("push2d", horizon=61).horizon == 61
+    assert make("push2d") is make("push2d") is not env
+    assert make("push2d", physics="full") is not make("push2d")
+
+
 def test_unknown_task_raises_listing_valid_names():
     with pytest.raises(ValueError) as err:
         make("nope")
