@@ -36,7 +36,7 @@ import os
 import signal
 import sys
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -138,16 +138,26 @@ class DeviceSteps:
     update: object
 
 
+_DEVICE_STEPS: "OrderedDict[tuple, DeviceSteps]" = OrderedDict()
+_DEVICE_STEPS_KEPT = 64
+
+
 def device_steps(config: TrainConfig) -> DeviceSteps:
     """The `DeviceSteps` of `config`, shared by every Trainer of this process whose config differs only in
     `HOST_ONLY_FIELDS`: each jitted step is traced (and compiled, or read from the persistent cache) once
-    per process, not once per Trainer (tracing an MJX step alone takes 10-40 s on a 2-core CPU)."""
-    return _device_steps(dataclasses.replace(config, **{f.name: f.default for f in dataclasses.fields(TrainConfig)
-                                                        if f.name in HOST_ONLY_FIELDS}))
+    per process, not once per Trainer (tracing an MJX step alone takes 10-40 s on a 2-core CPU). The last
+    `_DEVICE_STEPS_KEPT` configurations are kept."""
+    key = tuple((f.name, getattr(config, f.name)) for f in dataclasses.fields(TrainConfig)
+                if f.name not in HOST_ONLY_FIELDS)
+    if key not in _DEVICE_STEPS:
+        _DEVICE_STEPS[key] = _build_device_steps(config)
+        while len(_DEVICE_STEPS) > _DEVICE_STEPS_KEPT:
+            _DEVICE_STEPS.popitem(last=False)
+    _DEVICE_STEPS.move_to_end(key)
+    return _DEVICE_STEPS[key]
 
 
-@functools.lru_cache(maxsize=64)
-def _device_steps(config: TrainConfig) -> DeviceSteps:
+def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     preset = config.preset
     algo = config.algorithm
     task_options = {} if config.obstacles else {"obstacles": False}

@@ -59,5 +59,19 @@ if _COMPILE_LOG:
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
+def _log_event(what: str) -> None:
+    if _COMPILE_LOG:
+        import time
+
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        with open(pathlib.Path(_COMPILE_LOG) / f"{worker}.tsv", "a") as f:
+            f.write(f"{_current_test[0]}\t{what}\t-\t{time.time():.1f}\n")
+
+
 def pytest_runtest_setup(item):
     _current_test[0] = item.nodeid
+    _log_event("start")
+
+
+def pytest_runtest_teardown(item):
+    _log_event("end")

@@ -83,10 +83,15 @@ def test_every_system_traces_on_every_task(task):
         agent = jax.eval_shape(trainer._init_agent, key)
         rs = jax.eval_shape(trainer._init_rollout, key)
         replay = jax.eval_shape(trainer._init_replay)
+        # `decide` = sample (per sampling mode) -> route: the route's shapes follow u's, traced once (under
+        # eval_shape a stochastic sample's u would make it trace again: 8 s per IK system and task).
         for flags in ({"random_actions": True}, {}, {"deterministic": True}):
-            rs2, requests = jax.eval_shape(functools.partial(trainer._decide, **flags), rs, agent.policy_params, key)
-            assert rs2.option_action.shape == (2, trainer.spec.action_size)
-            assert requests.goal.shape == (2, trainer.env.dof)
+            u = jax.eval_shape(functools.partial(trainer._sample_actions, **flags), rs.env.obs, agent.policy_params,
+                               key)
+            assert u.shape == (2, trainer.spec.action_size) and u.dtype == jnp.float32
+        rs2, requests = jax.eval_shape(trainer._route, rs, u)
+        assert rs2.option_action.shape == (2, trainer.spec.action_size)
+        assert requests.goal.shape == (2, trainer.env.dof)
         target, stepping, q_ref = jax.eval_shape(trainer._step_targets, rs)
         assert target.shape == (2, trainer.env.dof + trainer.env.gripper_dim)
         assert stepping.shape == (2,) and q_ref.shape == (2, trainer.env.dof)

@@ -34,7 +34,10 @@ def _random_joints(env, key, num, spread=None):
 
 
 def _states(env, key, num):
-    return jax.vmap(env.reset)(jax.random.split(key, num))
+    from mopa_jax.parallel import make_mesh
+    from mopa_jax.rollout import compile_reset
+
+    return compile_reset(env, make_mesh(1))(jax.random.split(key, num))  # compiled once per task (eager: ~20 s)
 
 
 def _check(env, states, q_goal, result, pos_dims, tol, with_rotation=False):

@@ -80,7 +80,9 @@ NEWEST_PYTHON = os.environ.get("MOPA_JAX_NEWEST_PYTHON")
 def test_import_and_one_jitted_env_step_on_the_newest_jax():
     """On the second interpreter (.ci/run: Python 3.12, newest jax) the package imports and steps push2d."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "MOPA_JAX_KEEP_XLA_FLAGS", "PYTHONPATH")}
+    # LLVM at -O0: the smoke check runs its two programs once, so the compile is what costs (-O0 halves it).
     proc = subprocess.run([NEWEST_PYTHON, str(ROOT / ".ci" / "newest_jax_smoke.py")], cwd=ROOT,
-                          env=dict(env, JAX_PLATFORMS="cpu"), capture_output=True, text=True, timeout=900)
+                          env=dict(env, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_backend_optimization_level=0"),
+                          capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert "newest-jax smoke check passed" in proc.stdout

@@ -38,10 +38,10 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
-from mujoco import mjx
 
 from mopa_jax.action_space import ActionSpace, direct_joint_delta, gripper_command, needs_planner, rescale_action
 from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
+from mopa_jax.envs.twin import twin_observe_reward
 
 # registry name -> Gymnasium id
 GYM_IDS: dict[str, str] = {
@@ -50,9 +50,6 @@ GYM_IDS: dict[str, str] = {
     "sawyer_lift": "mopa_jax/SawyerLift-v0",
     "sawyer_assembly": "mopa_jax/SawyerAssembly-v0",
 }
-# mjx.Data fields the task hooks `_observe` / `_reward` read, copied from the CPU twin (tests check the
-# copy gives the same numbers as a full `mjx.put_data`).
-_MIRRORED = ("qpos", "qvel", "xpos", "xquat", "xmat", "site_xpos", "site_xmat", "geom_xpos", "geom_xmat")
 _BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
 
@@ -88,42 +85,13 @@ def direct_targets(env: Env, q: jax.Array, u: jax.Array, direct_scale_by_omega: 
 
 @functools.cache
 def _cpu_functions(env: Env):
-    """Jitted (init qpos/qvel from a key, observation + reward from CPU twin arrays, direct targets) of `env`."""
-    template = mjx.make_data(env.mjx_model)
-    n_contacts = template._impl.contact.dist.shape[0]
-
-    def as_mjx(fields: dict, contact_geom, contact_dist, contact_margin) -> mjx.Data:
-        data = template.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()})
-        contact = template._impl.contact.replace(
-            geom=contact_geom, dist=contact_dist.astype(jnp.float32), includemargin=contact_margin.astype(jnp.float32))
-        return data.replace(_impl=data._impl.replace(contact=contact))
-
-    def observe_reward(fields, contact_geom, contact_dist, contact_margin):
-        data = as_mjx(fields, contact_geom, contact_dist, contact_margin)
-        reward, success, terms = env._reward(data)
-        return env._observe(data), reward, success, terms
+    """Jitted (init qpos/qvel from a key, direct targets) of `env`."""
 
     def init(key):
         return env._init_qpos_qvel(jax.random.split(key)[1])  # the same split as `Env.reset`
 
     targets = jax.jit(direct_targets, static_argnums=(0, 3))
-    return jax.jit(init), jax.jit(observe_reward), functools.partial(targets, env), n_contacts
-
-
-def _mirror(env: Env, d: mujoco.MjData, n_contacts: int) -> tuple:
-    """The CPU twin's arrays in the fixed shapes `_cpu_functions` expects (contacts padded, inactive)."""
-    fields = {k: np.asarray(getattr(d, k), np.float32) for k in _MIRRORED}
-    for k in ("xmat", "site_xmat", "geom_xmat"):  # MuJoCo stores (n, 9), MJX (n, 3, 3)
-        fields[k] = fields[k].reshape(-1, 3, 3)
-    geom = np.zeros((n_contacts, 2), np.int32)
-    dist = np.full((n_contacts,), 1e9, np.float32)  # padding rows: far apart, never touching
-    margin = np.zeros((n_contacts,), np.float32)
-    n = min(d.ncon, n_contacts)
-    if n:
-        geom[:n] = d.contact.geom[:n]
-        dist[:n] = d.contact.dist[:n]
-        margin[:n] = d.contact.includemargin[:n]
-    return fields, geom, dist, margin
+    return jax.jit(init), functools.partial(targets, env)
 
 
 def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
@@ -186,7 +154,7 @@ class MopaEnv(gymnasium.Env):
         env = self.task
         self.observation_space = spaces.Box(-np.inf, np.inf, (env.obs_size,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
-        self._init, self._observe_reward, self._targets, self._n_contacts = _cpu_functions(env)
+        self._init, self._targets = _cpu_functions(env)
         self.data = mujoco.MjData(env.mj_model)
         self.ghost: np.ndarray | None = None
         self._ctrl_state = np.zeros(env.dof)
@@ -259,8 +227,9 @@ class MopaEnv(gymnasium.Env):
         return dict(self._terms)
 
     def _evaluate(self) -> tuple[np.ndarray, float, bool, dict[str, float]]:
-        obs, reward, success, terms = jax.device_get(self._observe_reward(*_mirror(self.task, self.data,
-                                                                                       self._n_contacts)))
+        # The task's own JAX observation and reward on the CPU state (`twin`: tests check the copied fields
+        # give the same numbers as a full `mjx.put_data`).
+        obs, reward, success, terms = jax.device_get(twin_observe_reward(self.task, self.data))
         return (np.asarray(obs, np.float32), float(reward), bool(success),
                 {k: float(v) for k, v in terms.items()})
 

@@ -53,7 +53,7 @@ from mujoco import mjx
 
 from mopa_jax.config import TaskPreset
 from mopa_jax.envs.base import Env
-from mopa_jax.envs.lean import LeanPhysics, geom_kinds, uncapped
+from mopa_jax.envs.lean import LeanPhysics, geom_kinds
 from mopa_jax.envs.sawyer_mjcf import ARM_JOINTS
 from mopa_jax.planner.spec import AttachedObject, PlannerSpec
 
@@ -147,8 +147,11 @@ def cpu_step(env: SawyerEnv, d: mujoco.MjData, target: np.ndarray) -> None:
 
 
 def cpu_reward(env: SawyerEnv, d: mujoco.MjData) -> dict:
-    """The env's own reward/success/terms evaluated on CPU twin data `d` (after `cpu_step`; eager JAX)."""
-    reward, success, terms = env._reward(mjx.put_data(uncapped(env.mj_model), d))
+    """The env's own reward/success/terms evaluated on CPU twin data `d` (after `cpu_step`; one jitted call,
+    `twin.twin_observe_reward`)."""
+    from mopa_jax.envs.twin import twin_observe_reward
+
+    _, reward, success, terms = jax.device_get(twin_observe_reward(env, d))
     return {"reward": float(reward), "success": bool(success), **{k: float(v) for k, v in terms.items()}}
 
 

@@ -66,6 +66,28 @@ def test_cpu_twin_obs_and_reward_equal_the_task_functions(name):
         np.testing.assert_allclose(reward, float(ref_reward), atol=1e-5)
 
 
+def test_cpu_twin_keeps_every_contact_beyond_the_mjx_slots():
+    """A CPU state with more contacts than the MJX model has slots is padded to the next power of two, not cut."""
+    from types import SimpleNamespace
+
+    from mopa_jax.envs import make
+    from mopa_jax.envs.twin import MIRRORED, contact_slots, mirror
+
+    env = make("push2d")
+    slots = contact_slots(env)
+    d = mujoco.MjData(env.mj_model)
+    n = slots + 3
+    fake = SimpleNamespace(**{k: getattr(d, k) for k in MIRRORED}, ncon=n, contact=SimpleNamespace(
+        geom=np.arange(2 * n).reshape(n, 2), dist=-np.ones(n), includemargin=np.zeros(n)))
+    _, geom, dist, margin = mirror(env, fake)
+    rows = 1 << (n - 1).bit_length()
+    assert geom.shape == (rows, 2) and dist.shape == margin.shape == (rows,) and rows >= n
+    np.testing.assert_array_equal(geom[:n], fake.contact.geom)
+    assert np.all(dist[:n] == -1.0) and np.all(dist[n:] == 1e9)  # padding rows never touch
+    fake.ncon = 2
+    assert mirror(env, fake)[2].shape == (slots,)  # within the slots: the MJX model's shape
+
+
 def test_scripted_lift_succeeds_through_the_gym_env():
     """Replaying the scripted Sawyer Lift solution: same rewards as `scripted.run_cpu`, grasp (contacts) included."""
     from mopa_jax.envs import scripted
