@@ -39,6 +39,7 @@ import time
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -119,23 +120,23 @@ class DeviceSteps:
 
     env: envs.Env
     spec: RolloutSpec
-    networks: object
-    agent_config: object
+    networks: Any  # sac_lib.SACNetworks or td3_lib's networks
+    agent_config: sac_lib.SACConfig | td3_lib.TD3Config
     buffer: replay_lib.ReplayBuffer
     mesh: jax.sharding.Mesh
     replicated: jax.sharding.Sharding
-    replay_sharding: object
-    init_agent: object
+    replay_sharding: Any  # a pytree of shardings shaped like the replay
+    init_agent: Callable[[jax.Array], Any]
     eval_deterministic: bool
-    sample_actions: object
-    route: object
-    receive: object
-    step_targets: object
-    step_envs: object
-    finish_and_store: object
-    init_rollout: object
-    init_replay: object
-    update: object
+    sample_actions: Callable[..., jax.Array]
+    route: Callable[..., Any]
+    receive: Callable[..., Any]
+    step_targets: Callable[..., Any]
+    step_envs: Callable[..., Any]
+    finish_and_store: Callable[..., Any]
+    init_rollout: Callable[[jax.Array], Any]
+    init_replay: Callable[[], Any]
+    update: Callable[..., Any]
 
 
 _DEVICE_STEPS: "OrderedDict[tuple, DeviceSteps]" = OrderedDict()

@@ -44,7 +44,8 @@ def pytest_collection_modifyitems(config, items):
 
 
 # Profiling aid: MOPA_COMPILE_LOG=DIR writes every trace / lowering / XLA compile over 0.2 s, with the test
-# that caused it, to DIR/<worker>.tsv (tab-separated: test, event, function, seconds).
+# that caused it, to DIR/<worker>.tsv (tab-separated: test, event, function, seconds), and each test's start
+# and end (test, "start" / "end", "-", Unix time).
 _COMPILE_LOG = os.environ.get("MOPA_COMPILE_LOG")
 _current_test = ["(collection)"]
 
