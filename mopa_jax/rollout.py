@@ -73,7 +73,7 @@ from jax.sharding import Mesh
 from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_command, needs_planner,
                                    rescale_action)
 from mopa_jax.agents.networks import Params, SACNetworks
-from mopa_jax.envs.base import Env, EnvState, autoreset_step
+from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
 from mopa_jax.ik import IKSpace, ik_joint_target, ik_segment_action
 from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
@@ -190,7 +190,7 @@ class StepOutput:
 def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
     """Reset `num_envs` envs, all waiting for a decision."""
     key, reset_key = jax.random.split(key)
-    env_state = _vmapped_reset(env)(jax.random.split(reset_key, num_envs))  # = batch_reset(env, reset_key, num_envs)
+    env_state = batch_reset(env, reset_key, num_envs)
     n, length = num_envs, spec.max_path_len
     zeros_f = jnp.zeros((n,), jnp.float32)
     zeros_i = jnp.zeros((n,), jnp.int32)
@@ -205,13 +205,6 @@ def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> 
         ep_return=zeros_f, ep_contact=zeros_f, ep_length=zeros_i, ep_decisions=zeros_i, ep_planner=zeros_i,
         key=key,
     )
-
-
-@functools.lru_cache(maxsize=64)
-def _vmapped_reset(env: Env) -> Callable[[jax.Array], EnvState]:
-    """`jax.vmap(env.reset)` under jit, one per env object: `init_rollout` of every algorithm (and each shape
-    query of it) then traces the MJX reset once per task and batch size, not once per caller."""
-    return jax.jit(jax.vmap(env.reset))
 
 
 @functools.lru_cache(maxsize=64)

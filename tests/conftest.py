@@ -2,6 +2,7 @@
 
 import os
 import pathlib
+import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -49,30 +50,27 @@ def pytest_collection_modifyitems(config, items):
 _COMPILE_LOG = os.environ.get("MOPA_COMPILE_LOG")
 _current_test = ["(collection)"]
 
+
+def _log(event: str, function: str, value: str) -> None:
+    if _COMPILE_LOG:
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        with open(pathlib.Path(_COMPILE_LOG) / f"{worker}.tsv", "a") as f:
+            f.write(f"{_current_test[0]}\t{event}\t{function}\t{value}\n")
+
+
 if _COMPILE_LOG:
     def _on_duration(event: str, duration: float, **kwargs) -> None:
         if duration >= 0.2 and "fun_name" in kwargs:
-            worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
-            with open(pathlib.Path(_COMPILE_LOG) / f"{worker}.tsv", "a") as f:
-                f.write(f"{_current_test[0]}\t{event.rsplit('/', 1)[-1]}\t{kwargs['fun_name']}\t{duration:.2f}\n")
+            _log(event.rsplit("/", 1)[-1], kwargs["fun_name"], f"{duration:.2f}")
 
     pathlib.Path(_COMPILE_LOG).mkdir(parents=True, exist_ok=True)
     jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
-def _log_event(what: str) -> None:
-    if _COMPILE_LOG:
-        import time
-
-        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
-        with open(pathlib.Path(_COMPILE_LOG) / f"{worker}.tsv", "a") as f:
-            f.write(f"{_current_test[0]}\t{what}\t-\t{time.time():.1f}\n")
-
-
 def pytest_runtest_setup(item):
     _current_test[0] = item.nodeid
-    _log_event("start")
+    _log("start", "-", f"{time.time():.1f}")
 
 
 def pytest_runtest_teardown(item):
-    _log_event("end")
+    _log("end", "-", f"{time.time():.1f}")

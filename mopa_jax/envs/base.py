@@ -313,8 +313,18 @@ def robot_contact_force(m: mjx.Model, d: mjx.Data, robot_geom_ids: np.ndarray) -
 
 # ---- batching and auto-reset ------------------------------------------------------------------------
 def batch_reset(env: Env, key: jax.Array, num_envs: int) -> EnvState:
-    """Reset `num_envs` environments: an EnvState with a leading (num_envs,) axis."""
-    return jax.vmap(env.reset)(jax.random.split(key, num_envs))
+    """Reset `num_envs` environments: an EnvState with a leading (num_envs,) axis.
+
+    The vmapped reset is one jitted function per env object, so every caller (each algorithm's
+    `rollout.init_rollout` and each shape query of it among them) traces the MJX reset once per task and
+    batch size, not once per call.
+    """
+    return _vmapped_reset(env)(jax.random.split(key, num_envs))
+
+
+@functools.lru_cache(maxsize=64)
+def _vmapped_reset(env: Env):
+    return jax.jit(jax.vmap(env.reset))
 
 
 def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:

@@ -36,12 +36,11 @@ def mirror(env: Env, d: mujoco.MjData) -> tuple[dict, np.ndarray, np.ndarray, np
     fields = {k: np.asarray(getattr(d, k), np.float32) for k in MIRRORED}
     for k in ("xmat", "site_xmat", "geom_xmat"):  # MuJoCo stores (n, 9), MJX (n, 3, 3)
         fields[k] = fields[k].reshape(-1, 3, 3)
-    slots = contact_slots(env)
-    rows = slots if d.ncon <= slots else 1 << (int(d.ncon) - 1).bit_length()
+    slots, n = contact_slots(env), int(d.ncon)
+    rows = slots if n <= slots else 1 << (n - 1).bit_length()
     geom = np.zeros((rows, 2), np.int32)
     dist = np.full((rows,), 1e9, np.float32)
     margin = np.zeros((rows,), np.float32)
-    n = int(d.ncon)
     if n:
         geom[:n] = d.contact.geom[:n]
         dist[:n] = d.contact.dist[:n]
@@ -63,7 +62,7 @@ def _jitted(env: Env):
         data = template.replace(**{k: jnp.asarray(v, jnp.float32) for k, v in fields.items()})
         contact = template._impl.contact
         n = contact_dist.shape[0]
-        contact = jax.tree.map(lambda x: _resize(x, n), contact).replace(
+        contact = jax.tree.map(lambda x: _pad(x, n), contact).replace(
             geom=contact_geom, dist=contact_dist.astype(jnp.float32), includemargin=contact_margin.astype(jnp.float32))
         data = data.replace(_impl=data._impl.replace(contact=contact))
         reward, success, terms = env._reward(data)
@@ -72,10 +71,8 @@ def _jitted(env: Env):
     return jax.jit(observe_reward), int(template._impl.contact.dist.shape[0])
 
 
-def _resize(x: jax.Array, n: int) -> jax.Array:
-    """`x` with its leading (contact) axis cut or zero-padded to `n` rows."""
+def _pad(x: jax.Array, n: int) -> jax.Array:
+    """`x` with its leading (contact) axis zero-padded to `n` rows (`mirror` never gives fewer than the slots)."""
     if x.ndim == 0 or x.shape[0] == n:
         return x
-    if x.shape[0] > n:
-        return x[:n]
     return jnp.concatenate([x, jnp.zeros((n - x.shape[0],) + x.shape[1:], x.dtype)])
