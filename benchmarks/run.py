@@ -62,9 +62,9 @@ def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     out = {}
     for task in tasks:
         for algo in opts.algos:
-            if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared
+            if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared; one window
                 out[f"{task}/{algo}"] = train_throughput.run(
-                    task, algo, steps=240, num_envs=4, planner_workers=1,
+                    task, algo, steps=240, num_envs=4, planner_workers=1, windows=1,
                     extra=["--horizon", "60", "--start-steps", "200", "--update-chunk", "32", "--batch-size", "64",
                            "--replay-capacity", "20000", "--eval-episodes", "4"])
             else:

@@ -19,12 +19,13 @@ from mopa_jax.train_config import resolve_config
 
 
 def run(task: str = "push2d", algo: str = "mopa_sac", steps: int = 100_000, num_envs: int = 256,
-        planner_workers: int = 0, extra: list[str] | None = None) -> dict:
-    """Train for `steps` env steps; figures of the window after the first half (compile + warm-up excluded)."""
+        planner_workers: int = 0, extra: list[str] | None = None, windows: int = 2) -> dict:
+    """Train for `steps` env steps; figures of the last of `windows` equal windows (with the default 2, the
+    second half: the compile and the warm-up excluded; 1 = the whole run, one evaluation, for smoke tests)."""
     with tempfile.TemporaryDirectory() as tmp:
         log_dir = Path(tmp) / "run"
         argv = ["--env", task, "--algo", algo, "--total-steps", str(steps), "--num-envs", str(num_envs),
-                "--eval-interval", str(max(steps // 2, 1)), "--eval-episodes", str(min(num_envs, 32)),
+                "--eval-interval", str(max(steps // windows, 1)), "--eval-episodes", str(min(num_envs, 32)),
                 "--ckpt-interval", str(10 * steps), "--planner-workers", str(planner_workers),
                 "--profile", "--no-progress", "--log-dir", str(log_dir)] + list(extra or [])
         config = train.prepare_log_dir(resolve_config(argv))

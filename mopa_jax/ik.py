@@ -28,6 +28,7 @@ Differences from the original, on purpose:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -160,10 +161,11 @@ def site_pose_at(env: Env, data: mjx.Data, q: jax.Array) -> tuple[jax.Array, jax
 
 
 def solve_ik(env: Env, data: mjx.Data, target_pos: jax.Array, target_quat: jax.Array | None,
-             config: IKConfig, pos_dims: int = 3) -> IKResult:
+             config: "IKConfig | IKNumbers", pos_dims: int = 3) -> IKResult:
     """Robot joints that put the IK site at `target_pos` (pos_dims,) (and `target_quat` (4,) wxyz), from `data`'s joints.
 
-    Single env (vmap it); non-robot joints of `data` stay fixed.
+    Single env (vmap it); non-robot joints of `data` stay fixed. `config`: the solver settings, as Python
+    numbers (`IKConfig`) or device data (`IKNumbers`).
     """
     m, site = env.mjx_model, ik_site(env)
     body = int(env.mj_model.site_bodyid[site])
@@ -208,14 +210,61 @@ def ik_joint_target(env: Env, space: IKSpace, data: mjx.Data, u: jax.Array) -> I
     target orientation: the rotation vector `action_range * u[pos_dims:pos_dims + 3]` applied (in the world
     frame) to the site's current orientation.
     """
+    return _joint_target(env, space.pos_dims, space.rot_dims, data, u, IKNumbers.of(space))
+
+
+@struct.dataclass
+class IKNumbers:
+    """The numeric settings of an `IKSpace` (and its `IKConfig`) as device data (float32 / int32 scalars and
+    the box), so that one traced IK serves every setting of one action layout (`batch_joint_targets`)."""
+
+    action_range: jax.Array
+    box_lo: jax.Array
+    box_hi: jax.Array
+    max_iterations: jax.Array
+    tolerance: jax.Array
+    damping: jax.Array
+    damping_threshold: jax.Array
+    min_damping: jax.Array
+    max_update_norm: jax.Array
+    rot_weight: jax.Array
+
+    @classmethod
+    def of(cls, space: IKSpace) -> "IKNumbers":
+        c, f = space.config, np.float32
+        return cls(action_range=f(space.action_range), box_lo=np.asarray(space.box_lo, f),
+                   box_hi=np.asarray(space.box_hi, f), max_iterations=np.int32(c.max_iterations),
+                   tolerance=f(c.tolerance), damping=f(c.damping), damping_threshold=f(c.damping_threshold),
+                   min_damping=f(c.min_damping), max_update_norm=f(c.max_update_norm), rot_weight=f(c.rot_weight))
+
+
+def _joint_target(env: Env, pos_dims: int, rot_dims: int, data: mjx.Data, u: jax.Array, n: IKNumbers) -> IKResult:
     site = ik_site(env)
     pos, quat = site_pose(env, data, site)
-    p = space.pos_dims
-    target_pos = jnp.clip(pos[:p] + space.action_range * u[:p], jnp.asarray(space.box_lo), jnp.asarray(space.box_hi))
+    p = pos_dims
+    target_pos = jnp.clip(pos[:p] + n.action_range * u[:p], n.box_lo, n.box_hi)
     target_quat = None
-    if space.rot_dims:
-        target_quat = mjx_math.quat_mul(_rotation_quat(space.action_range * u[p:p + 3]), quat)
-    return solve_ik(env, data, target_pos, target_quat, space.config, pos_dims=p)
+    if rot_dims:
+        target_quat = mjx_math.quat_mul(_rotation_quat(n.action_range * u[p:p + 3]), quat)
+    return solve_ik(env, data, target_pos, target_quat, n, pos_dims=p)
+
+
+def batch_joint_targets(env: Env, space: IKSpace, data: mjx.Data, u: jax.Array) -> jax.Array:
+    """(N, dof) IK joint targets of end-effector actions `u` (N, action_dim) from a batch of forward-computed
+    `data` (`ik_joint_target` per env).
+
+    One jitted function per task physics and action layout, with the numeric settings as data: the
+    systems on a task (SAC IK, MoPA-SAC IK, their three sampling modes) trace the MJX IK loop once.
+    """
+    return _batched_joint_targets(env.physics_env, space.pos_dims, space.rot_dims)(data, u, IKNumbers.of(space))
+
+
+@functools.lru_cache(maxsize=32)
+def _batched_joint_targets(env: Env, pos_dims: int, rot_dims: int):
+    def q_of(data, u, numbers):
+        return _joint_target(env, pos_dims, rot_dims, data, u, numbers).q
+
+    return jax.jit(jax.vmap(q_of, in_axes=(0, 0, None)))
 
 
 def ik_segment_action(env: Env, space: IKSpace, data: mjx.Data, dq_step: float, gripper: jax.Array | None = None):

@@ -74,7 +74,7 @@ from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_comm
                                    rescale_action)
 from mopa_jax.agents.networks import Params, SACNetworks
 from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
-from mopa_jax.ik import IKSpace, ik_joint_target, ik_segment_action
+from mopa_jax.ik import IKSpace, batch_joint_targets, ik_segment_action
 from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
 
@@ -210,8 +210,19 @@ def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> 
 @functools.lru_cache(maxsize=64)
 def compile_reset(env: Env, mesh: Mesh) -> Callable[[jax.Array], EnvState]:
     """Keys (N, 2) -> a batch of N fresh `EnvState`s, the env axis split over `mesh` (`batch_reset` with the
-    keys already split); one jitted function per env object and mesh, shared like `compile_step_envs`."""
-    return jax.jit(jax.vmap(env.reset), out_shardings=split_leading(mesh))
+    keys already split); one jitted function per physics (`Env.physics_env`) and mesh, shared like
+    `compile_step_envs` (the time limit, `env.horizon`, is bound as data)."""
+    return functools.partial(_compile_reset(env.physics_env, mesh), time_limit=jnp.int32(env.horizon))
+
+
+@functools.lru_cache(maxsize=64)
+def _compile_reset(env: Env, mesh: Mesh) -> Callable[..., EnvState]:
+    return jax.jit(functools.partial(reset_envs, env), out_shardings=split_leading(mesh))
+
+
+def reset_envs(env: Env, keys: jax.Array, time_limit: jax.Array) -> EnvState:
+    """Fresh episodes of `time_limit` steps, one per key (keys (N, 2))."""
+    return jax.vmap(env.reset, in_axes=(0, None))(keys, time_limit)
 
 
 def robot_q(env: Env, env_state: EnvState) -> jax.Array:
@@ -305,7 +316,7 @@ def _ik_routing(env: Env, spec: RolloutSpec, data, u: jax.Array, acting: jax.Arr
                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """SAC IK / MoPA-SAC IK: end-effector actions `u` (N, A) -> (planner (N,), direct target (N, dof),
     planner goal (N, dof), gripper (N, gripper_dim)) through the device IK from the current joints `q`."""
-    q_ik = jax.vmap(lambda d, a: ik_joint_target(env, spec.ik, d, a).q)(data, u)
+    q_ik = batch_joint_targets(env, spec.ik, data, u)
     lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
     dq = q_ik - q
     if not spec.use_planner:
@@ -409,7 +420,6 @@ def step_envs(env: Env, env_state: EnvState, target: jax.Array, stepping: jax.Ar
     return new_state, stepped.replace(mjx_data=None)
 
 
-@functools.lru_cache(maxsize=64)
 def compile_step_envs(env: Env, mesh: Mesh) -> Callable[..., tuple[EnvState, EnvState]]:
     """`step_envs` of `env` under `jax.jit`, the env axis split over `mesh`: the one physics program of a task.
 
@@ -418,11 +428,16 @@ def compile_step_envs(env: Env, mesh: Mesh) -> Callable[..., tuple[EnvState, Env
     Training, evaluation, the Gymnasium vector env, the benchmarks and the tests all step a task through
     this function, so each (task, batch size) compiles once and the persistent compilation cache serves the
     same program to every later user (its key includes the jitted function's name and shardings). Within a
-    process the jitted function itself is shared (one per `env` object and mesh; `envs.make` returns one
-    object per task configuration), so it is traced once, not once per caller: an MJX step takes 10-40 s
-    to trace on a 2-core CPU. Inputs committed to another sharding of `mesh` are refused by jit: give them
-    the env-axis split.
+    process the jitted function itself is shared (one per physics, `Env.physics_env`, and mesh: `envs.make`
+    returns one object per task configuration, and horizons share one), so it is traced once, not once per
+    caller: an MJX step takes 10-40 s to trace on a 2-core CPU. Inputs committed to another sharding of
+    `mesh` are refused by jit: give them the env-axis split.
     """
+    return _compile_step_envs(env.physics_env, mesh)
+
+
+@functools.lru_cache(maxsize=64)
+def _compile_step_envs(env: Env, mesh: Mesh) -> Callable[..., tuple[EnvState, EnvState]]:
     split = split_leading(mesh)
     # Explicit input shardings: every caller gets the same program (and cache key) however it placed its inputs.
     return jax.jit(functools.partial(step_envs, env), in_shardings=(split,) * 4, out_shardings=(split, None))

@@ -241,7 +241,9 @@ def test_mopa_sac_ik_routes_ik_targets_to_both_branches(tmp_path):
 
 # ---- every system on a Sawyer task ----------------------------------------------------------------
 
-SAWYER_TINY = ["--env", "sawyer_lift", "--num-envs", "2", "--horizon", "20", "--start-steps", "16",
+# Batch 4: the env tests' batch (tests/envs/conftest.py), so the trainer's physics step is their program (the
+# horizon is data of the compiled step, not part of it).
+SAWYER_TINY = ["--env", "sawyer_lift", "--num-envs", "4", "--horizon", "20", "--start-steps", "16",
                "--eval-interval", "60", "--eval-episodes", "2", "--replay-capacity", "2000", "--planner-workers", "1",
                "--update-chunk", "8", "--batch-size", "16", "--ckpt-interval", "60", "--no-progress"]
 
@@ -306,8 +308,8 @@ def test_mopa_sac_ik_on_uncluttered_sawyer_lift(tmp_path):
 
 
 # ---- Sawyer Lift collector: gripper labels, failed plans, the grasp flag after an auto-reset --------------
-# One MoPA-SAC trainer at SAWYER_TINY's shapes: its physics step is the program the Sawyer Lift run above
-# compiles (same task settings and batch), so it comes from the compilation cache.
+# One MoPA-SAC trainer at SAWYER_TINY's shapes: its physics step is the program of the env tests and of the
+# Sawyer Lift run above (same task settings and batch), shared in the process.
 
 @pytest.fixture(scope="module")
 def lift_trainer():
@@ -316,14 +318,19 @@ def lift_trainer():
     t.close()
 
 
+N_LIFT = 4  # SAWYER_TINY's --num-envs
+
+
 def _lift_hold(t, rs, gripper):
-    """Both envs about to execute a one-waypoint direct hold of their arm joints with gripper command `gripper` (2,)."""
+    """Every env about to execute a one-waypoint direct hold of its arm joints with gripper command `gripper`
+    (N_LIFT,)."""
     from mopa_jax.rollout import FOLLOW
 
+    n = N_LIFT
     q = rs.env.mjx_data.qpos[:, t.env.robot_qpos_ids]
-    rs = rs.replace(mode=jnp.full((2,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
-                    path_len=jnp.ones((2,), jnp.int32), path_pos=jnp.zeros((2,), jnp.int32),
-                    from_planner=jnp.zeros((2,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
+    rs = rs.replace(mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
+                    path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
+                    from_planner=jnp.zeros((n,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
                     option_obs=rs.env.obs, option_action=jnp.zeros_like(rs.option_action))
     return placed_like_the_trainer(t, rs)
 
@@ -336,14 +343,16 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
 
     t = lift_trainer
     key = jax.random.PRNGKey(21)
-    rs = _lift_hold(t, t._init_rollout(key), [1.0, 1.0])
+    rs = _lift_hold(t, t._init_rollout(key), [1.0] * N_LIFT)
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True),
                     option_action=rs.option_action.at[0].set(jnp.array([0.9, 0, 0, 0, 0, 0, 0, 1.0])))
     q0 = np.asarray(rs.path[0, 0])
     n_way, length = 6, t.spec.max_path_len
-    path = np.zeros((2, length + 1, 7), np.float32)
+    path = np.zeros((N_LIFT, length + 1, 7), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.27, 0, 0, 0, 0, 0, 0])
-    rs = t._receive(rs, jnp.array([0, 2]), jnp.asarray(path), jnp.array([n_way, 1]))
+    ids = np.full(N_LIFT, N_LIFT)  # one result (env 0); the other rows are padding (`pack_plans`)
+    ids[0] = 0
+    rs = t._receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
     replay = replay_lib.init(t.buffer)
     for k in range(n_way):
         rs, replay, out = t._advance(rs, replay, jax.random.fold_in(key, k), False)
@@ -351,9 +360,9 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
     fingers = np.asarray(out.option.next_obs[0, 14:16])
     assert np.all(fingers > 0.015), f"the closing command was executed along the path: {fingers}"
     m = t.spec.reuse_m
-    mask = np.asarray(out.reused_mask).reshape(2, m)[0]
-    action = np.asarray(out.reused.action).reshape(2, m, 8)[0][mask]
-    steps = np.asarray(out.reused.steps).reshape(2, m)[0][mask]
+    mask = np.asarray(out.reused_mask).reshape(N_LIFT, m)[0]
+    action = np.asarray(out.reused.action).reshape(N_LIFT, m, 8)[0][mask]
+    steps = np.asarray(out.reused.steps).reshape(N_LIFT, m)[0][mask]
     assert mask.any()
     np.testing.assert_array_equal(action[:, 7], 1.0)
     # The joint part is f^-1 of the planned displacement (0.045 rad per waypoint on joint 0).
@@ -370,8 +379,8 @@ def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
 
     t = lift_trainer
     key = jax.random.PRNGKey(22)
-    rs = _lift_hold(t, t._init_rollout(key), [1.0, 1.0])
-    u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 1.0], [0.0] * 8])
+    rs = _lift_hold(t, t._init_rollout(key), [1.0] * N_LIFT)
+    u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 1.0]] + [[0.0] * 8] * (N_LIFT - 1))
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True), option_action=u)
     obs0 = np.asarray(rs.env.obs[0])
     q0 = obs0[:7]
@@ -410,22 +419,23 @@ def _grasped_can_qpos(env, can_z: float) -> np.ndarray:
 def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     """Env 0 holds the can at the success height: its step succeeds and the env auto-resets, and its next
     planner request must not attach the can (it lies in the bin, far from the new episode's gripper). Env 1
-    holds it on the bin floor: still grasped, so its request attaches the can."""
+    holds it on the bin floor: still grasped, so its request attaches the can. Envs 2 and 3 repeat 0 and 1."""
     t = lift_trainer
     env = t.env
     key = jax.random.PRNGKey(23)
     rs = t._init_rollout(key)
-    qpos = np.stack([_grasped_can_qpos(env, 1.25), _grasped_can_qpos(env, 0.8603)]).astype(np.float32)
+    qpos = np.stack([_grasped_can_qpos(env, 1.25), _grasped_can_qpos(env, 0.8603)] * 2).astype(np.float32)
     data = rs.env.mjx_data.replace(qpos=jnp.asarray(qpos), qvel=jnp.zeros_like(rs.env.mjx_data.qvel))
     rs = rs.replace(env=rs.env.replace(mjx_data=data))
-    rs = _lift_hold(t, rs, [1.0, 1.0])
+    rs = _lift_hold(t, rs, [1.0] * N_LIFT)
     rs, _, out = t._advance(rs, replay_lib.init(t.buffer), key, False)
-    assert bool(out.episodes.success[0]) and bool(out.option.done[0]), "env 0 succeeded: a new episode began"
-    assert not bool(out.episodes.mask[1])
+    for e in (0, 2):
+        assert bool(out.episodes.success[e]) and bool(out.option.done[e]), f"env {e} succeeded: a new episode began"
+        assert not bool(out.episodes.mask[e + 1])
     grasped = np.asarray(rs.env.reward_terms["grasped"])
-    assert grasped.tolist() == [0.0, 1.0]
-    assert int(rs.env.step_count[0]) == 0 and int(rs.env.step_count[1]) == 1
-    u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * 2)  # joint 0 beyond omega: both envs call the planner
+    assert grasped.tolist() == [0.0, 1.0] * 2
+    assert np.asarray(rs.env.step_count).tolist() == [0, 1] * 2
+    u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * N_LIFT)  # joint 0 beyond omega: every env calls the planner
     rs, requests = t._route(rs, jax.device_put(u, rs.option_action.sharding))
-    assert np.asarray(requests.mask).tolist() == [True, True]
-    assert np.asarray(requests.attach).tolist() == [False, True]
+    assert np.asarray(requests.mask).tolist() == [True] * N_LIFT
+    assert np.asarray(requests.attach).tolist() == [False, True] * 2

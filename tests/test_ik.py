@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from mopa_jax import envs
-from mopa_jax.ik import IKConfig, ik_joint_target, ik_segment_action, ik_site, make_ik_space, solve_ik
+from mopa_jax.ik import (IKConfig, batch_joint_targets, ik_segment_action, ik_site,
+                         make_ik_space, solve_ik)
 
 NUM = 16
 
@@ -57,6 +58,12 @@ def _check(env, states, q_goal, result, pos_dims, tol, with_rotation=False):
             assert angle < tol, (i, angle)
 
 
+@functools.lru_cache(maxsize=None)
+def _solve_2d(env):
+    """The batched 2-D position IK with the default settings, one jitted function for the tests that use it."""
+    return jax.jit(jax.vmap(functools.partial(solve_ik, env, target_quat=None, config=IKConfig(), pos_dims=2)))
+
+
 def test_push2d_ik_reaches_random_fingertip_targets_within_limits():
     env = envs.make("push2d")
     states = _states(env, jax.random.PRNGKey(0), NUM)
@@ -67,8 +74,7 @@ def test_push2d_ik_reaches_random_fingertip_targets_within_limits():
         full = qpos[i].copy()
         full[env.robot_qpos_ids] = q_goal[i]
         targets.append(_cpu_site(env, full)[0][:2])
-    solve = jax.jit(jax.vmap(functools.partial(solve_ik, env, target_quat=None, config=IKConfig(), pos_dims=2)))
-    result = solve(states.mjx_data, jnp.asarray(np.stack(targets), jnp.float32))
+    result = _solve_2d(env)(states.mjx_data, jnp.asarray(np.stack(targets), jnp.float32))
     assert np.all(np.asarray(result.error) < 0.01), np.asarray(result.error)
     _check(env, states, q_goal, result, pos_dims=2, tol=0.0105)
 
@@ -79,12 +85,12 @@ def test_push2d_ik_action_moves_the_fingertip_by_the_scaled_offset():
     space = make_ik_space(env, action_range=0.05, rot_weight=1.0)
     assert space.action_dim == 2
     u = jax.random.uniform(jax.random.PRNGKey(3), (NUM, 2), minval=-1, maxval=1)
-    result = jax.jit(jax.vmap(functools.partial(ik_joint_target, env, space)))(states.mjx_data, u)
+    result_q = batch_joint_targets(env, space, states.mjx_data, u)  # the rollout's IK (one program per layout)
     qpos = np.asarray(states.mjx_data.qpos)
     for i in range(NUM):
         start = _cpu_site(env, qpos[i])[0][:2]
         full = qpos[i].copy()
-        full[env.robot_qpos_ids] = np.asarray(result.q[i])
+        full[env.robot_qpos_ids] = np.asarray(result_q[i])
         moved = _cpu_site(env, full)[0][:2]
         want = np.clip(start + 0.05 * np.asarray(u[i]), -0.41, 0.41)
         assert np.linalg.norm(moved - want) < 0.0105
@@ -94,8 +100,7 @@ def test_unreachable_targets_stay_within_joint_limits():
     env = envs.make("push2d")
     states = _states(env, jax.random.PRNGKey(4), 4)
     far = jnp.array([[2.0, 0.0], [0.0, -2.0], [-3.0, 3.0], [0.0, 0.0]])
-    result = jax.jit(jax.vmap(functools.partial(solve_ik, env, target_quat=None, config=IKConfig(), pos_dims=2)))(
-        states.mjx_data, far)
+    result = _solve_2d(env)(states.mjx_data, far)
     lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
     q = np.asarray(result.q)
     assert np.all(np.isfinite(q)) and np.all(q >= lo - 1e-6) and np.all(q <= hi + 1e-6)
@@ -152,10 +157,10 @@ def test_push2d_segment_action_is_the_fingertip_move_and_ik_reproduces_it():
     # The IK from the segment's start with that action lands where the segment ends.
     inside = np.all(np.abs(np.asarray(action[:, 0])) <= 1.0, axis=1)
     assert inside.sum() >= NUM // 2
-    result = jax.jit(jax.vmap(functools.partial(ik_joint_target, env, space)))(states.mjx_data, action[:, 0])
+    result_q = batch_joint_targets(env, space, states.mjx_data, action[:, 0])
     for i in np.flatnonzero(inside):
         full, got = qpos[i].copy(), qpos[i].copy()
-        full[env.robot_qpos_ids], got[env.robot_qpos_ids] = q_b[i], np.asarray(result.q[i])
+        full[env.robot_qpos_ids], got[env.robot_qpos_ids] = q_b[i], np.asarray(result_q[i])
         assert np.linalg.norm(_cpu_site(env, got)[0][:2] - _cpu_site(env, full)[0][:2]) < 0.0105
 
 

@@ -6,7 +6,8 @@ task offers it). Unknown names raise a `ValueError` that lists what is accepted.
 
 `make` returns the same frozen `Env` for the same task, preset and options, so every user of a task in a
 process (the trainer, the evaluator, the Gymnasium wrapper, the benchmarks, the tests) shares its jitted
-steps (`rollout.compile_step_envs`) instead of tracing and compiling them again.
+steps (`rollout.compile_step_envs`) instead of tracing and compiling them again. Envs that differ only in the
+horizon share one object's models and compiled physics (`Env.with_horizon`: the time limit is data).
 """
 
 from __future__ import annotations
@@ -73,7 +74,13 @@ def make(name: str, **overrides: Any) -> Env:
         hash((preset, options))
     except TypeError:  # an unhashable option value: build a private Env
         return builder(preset=preset, **dict(options))
-    return _build(name, preset, options)
+    return _with_horizon(_build(name, preset.replace(horizon=TASK_PRESETS[name]().horizon), options),
+                         preset.horizon)
+
+
+@functools.lru_cache(maxsize=32)
+def _with_horizon(env: Env, horizon: int) -> Env:
+    return env.with_horizon(horizon)
 
 
 @functools.lru_cache(maxsize=32)

@@ -56,6 +56,9 @@ class EnvState:
       truncated: () the episode ended by the time limit or a physics instability, not by success.
       success: () the task's success condition held after the last step.
       step_count: () env steps taken in this episode.
+      time_limit: () int32 the episode's step limit (the preset's horizon). Data, not a constant of the
+        compiled step, so one physics program serves every horizon (`Env.shared_physics`); an auto-reset
+        keeps it.
       contact_force: () summed normal contact force on robot geoms at the end of the last step (N).
       contact_overflow: () bool: in some substep of the last step the lean model's contact budget may
         have dropped a touching contact (`mopa_jax.envs.lean.overflow_detector`; always False for a model
@@ -75,6 +78,7 @@ class EnvState:
     truncated: jax.Array
     success: jax.Array
     step_count: jax.Array
+    time_limit: jax.Array
     contact_force: jax.Array
     contact_overflow: jax.Array
     ctrl_state: jax.Array
@@ -102,6 +106,9 @@ class Env:
       planner_xml: the full model's MJCF (original collision semantics), which the planner checks
         against; "" means `mjcf_xml` is the full model.
       physics: the `LeanPhysics` of a lean model, None for the full model.
+      shared_physics: the env whose compiled reset and step this one uses: the same task, physics and options
+        at the preset's default horizon, which differs from this one only in `preset.horizon` (the time
+        limit is `EnvState` data). None: this env is its own (`physics_env`).
     """
 
     # Whether the plan-following increment w_k - q is clipped to +-dq_step (the original's Sawyer envs);
@@ -122,6 +129,7 @@ class Env:
     n_substeps: int
     planner_xml: str = ""
     physics: Any = None
+    shared_physics: "Env | None" = None
 
     # ---- derived facts -------------------------------------------------------------------------
     @property
@@ -137,6 +145,18 @@ class Env:
     @property
     def horizon(self) -> int:
         return self.preset.horizon
+
+    @property
+    def physics_env(self) -> "Env":
+        """The env object that keys this env's compiled reset / step (`shared_physics`, else itself)."""
+        return self.shared_physics or self
+
+    def with_horizon(self, horizon: int) -> "Env":
+        """This task with episodes of `horizon` env steps, sharing the models and compiled physics."""
+        base = self.physics_env
+        if horizon == base.horizon:
+            return base
+        return dataclasses.replace(base, preset=base.preset.replace(horizon=horizon), shared_physics=base)
 
     @property
     def dq_step(self) -> float:
@@ -203,8 +223,9 @@ class Env:
         raise NotImplementedError
 
     # ---- pure API ------------------------------------------------------------------------------
-    def reset(self, key: jax.Array) -> EnvState:
-        """A new episode. `key`: PRNG key. Pure; jit/vmap it."""
+    def reset(self, key: jax.Array, time_limit: jax.Array | int | None = None) -> EnvState:
+        """A new episode. `key`: PRNG key; `time_limit`: its step limit (default the preset's horizon). Pure;
+        jit/vmap it."""
         key, init_key = jax.random.split(key)
         qpos, qvel = self._init_qpos_qvel(init_key)
         data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
@@ -215,7 +236,9 @@ class Env:
         false = jnp.zeros((), bool)
         return EnvState(
             mjx_data=data, obs=obs, final_obs=obs, reward=zero, done=false, truncated=false,
-            success=false, step_count=jnp.zeros((), jnp.int32), contact_force=zero, contact_overflow=false,
+            success=false, step_count=jnp.zeros((), jnp.int32),
+            time_limit=jnp.asarray(self.horizon if time_limit is None else time_limit, jnp.int32),
+            contact_force=zero, contact_overflow=false,
             ctrl_state=jnp.zeros((self.dof,), jnp.float32),
             reward_terms=jax.tree.map(jnp.zeros_like, terms), key=key,
         )
@@ -246,7 +269,7 @@ class Env:
         obs = self._observe(data)
         reward, success, terms = self._reward(data)
         step_count = state.step_count + 1
-        timeout = step_count >= self.horizon
+        timeout = step_count >= state.time_limit
         truncated = (timeout & ~success) | unstable
         done = success | truncated
         # A NaN state ends the episode; keep finite numbers in the outputs so the learner is never poisoned.
@@ -315,16 +338,16 @@ def robot_contact_force(m: mjx.Model, d: mjx.Data, robot_geom_ids: np.ndarray) -
 def batch_reset(env: Env, key: jax.Array, num_envs: int) -> EnvState:
     """Reset `num_envs` environments: an EnvState with a leading (num_envs,) axis.
 
-    The vmapped reset is one jitted function per env object, so every caller (each algorithm's
-    `rollout.init_rollout` and each shape query of it among them) traces the MJX reset once per task and
-    batch size, not once per call.
+    The vmapped reset is one jitted function per physics (`Env.physics_env`; the time limit is an
+    argument), so every caller (each algorithm's `rollout.init_rollout` and each shape query of it among
+    them, at any horizon) traces the MJX reset once per task and batch size, not once per call.
     """
-    return _vmapped_reset(env)(jax.random.split(key, num_envs))
+    return _vmapped_reset(env.physics_env)(jax.random.split(key, num_envs), jnp.int32(env.horizon))
 
 
 @functools.lru_cache(maxsize=64)
 def _vmapped_reset(env: Env):
-    return jax.jit(jax.vmap(env.reset))
+    return jax.jit(jax.vmap(env.reset, in_axes=(0, None)))
 
 
 def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:
@@ -336,7 +359,7 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
     """
     stepped = env.step(state, target, q_ref)
     key, reset_key = jax.random.split(stepped.key)
-    fresh = env.reset(reset_key)
+    fresh = env.reset(reset_key, state.time_limit)
 
     def pick(new, old):
         return jnp.where(stepped.done, new, old)

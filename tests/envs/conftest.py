@@ -23,8 +23,8 @@ from mopa_jax.rollout import compile_reset, compile_step_envs
 # One batch shape per task, used by every test (a different shape would compile again): the envs of the
 # trainer tests (tests/test_train.py TINY, tests/test_algos.py SAWYER_TINY).
 BATCH = {"push2d": 4, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
-# Preset overrides baked into the compiled step: push2d with the trainer tests' horizon (TINY's 60 steps), so
-# that the env tests, the trainer tests and the Gymnasium vector env test step one program.
+# Preset overrides of the env tests: push2d at the trainer tests' horizon (TINY's 60 steps). The horizon is data
+# of the compiled step (`EnvState.time_limit`), so every horizon steps the same program.
 OVERRIDES = {"push2d": {"horizon": 60}}
 
 
@@ -56,7 +56,7 @@ class CompiledEnv:
     @property
     def traces(self) -> dict[str, int]:
         """Executables compiled for reset / step so far (more than one means a silent recompile)."""
-        return {"reset": self.reset._cache_size(), "step": self.physics._cache_size()}
+        return {"reset": self.reset.func._cache_size(), "step": self.physics._cache_size()}
 
     def reset_seed(self, seed: int) -> EnvState:
         return self.reset(jax.random.split(jax.random.PRNGKey(seed), self.batch))

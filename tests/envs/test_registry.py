@@ -56,6 +56,29 @@ def test_make_returns_one_env_per_configuration():
     assert make("push2d", physics="full") is not make("push2d")
 
 
+def test_horizons_share_one_compiled_physics_and_the_time_limit_is_data(get_compiled):
+    """Envs that differ only in the horizon share models and compiled reset / step; each episode ends at its
+    own limit, and an auto-reset keeps it."""
+    from mopa_jax import parallel
+    from mopa_jax.rollout import compile_reset, compile_step_envs
+
+    c = get_compiled("push2d")
+    short = make("push2d", horizon=3)
+    assert short.physics_env is make("push2d") is c.env.physics_env and short.mj_model is c.env.mj_model
+    mesh = parallel.make_mesh(1)
+    assert compile_step_envs(short, mesh) is c.physics and compile_reset(short, mesh).func is c.reset.func
+    s = compile_reset(short, mesh)(jax.random.split(jax.random.PRNGKey(0), c.batch))
+    np.testing.assert_array_equal(np.asarray(s.time_limit), 3)
+    truncated = []
+    for _ in range(7):
+        s = c.step(s, np.asarray(s.mjx_data.qpos[:, short.robot_qpos_ids]))
+        truncated.append(np.asarray(s.truncated).tolist())
+    assert truncated == [[t in (2, 5)] * c.batch for t in range(7)], truncated
+    np.testing.assert_array_equal(np.asarray(s.time_limit), 3)
+    np.testing.assert_array_equal(np.asarray(s.step_count), 1)
+    assert c.traces == {"reset": 1, "step": 1}, f"a horizon retraced: {c.traces}"
+
+
 def test_unknown_task_raises_listing_valid_names():
     with pytest.raises(ValueError) as err:
         make("nope")
