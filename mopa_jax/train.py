@@ -50,6 +50,7 @@ from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import envs
 from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
+from mopa_jax import status as status_lib
 from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import sac as sac_lib
 from mopa_jax.agents import td3 as td3_lib
@@ -106,7 +107,8 @@ class Counters:
 # build the same device programs (`device_steps`).
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner_workers", "planner_algorithm", "invalid_target",
                     "planner_simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
-                    "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every")
+                    "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every",
+                    "status_interval_s")
 
 
 @dataclass(frozen=True)
@@ -265,6 +267,7 @@ class Trainer:
         self._init_rollout, self._init_replay, self._update = steps.init_rollout, steps.init_replay, steps.update
         self.pool = None
         self.timing: Counter = Counter()  # host seconds per loop phase since the last eval (see _lap)
+        self._phase_s: Counter = Counter()  # the same since the run started (the status line's windows)
         self._window_decisions = 0
         self._serial = 0
         self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
@@ -425,6 +428,16 @@ class Trainer:
         t_rate, s_rate = time.time(), counters.env_steps
         deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else math.inf
         out_of_time = False
+        episodes = {"done": 0, "succeeded": 0}  # training episodes finished since this run() started
+
+        def snapshot() -> status_lib.Snapshot:
+            return status_lib.Snapshot(
+                clock=time.perf_counter(), env_steps=counters.env_steps, updates=counters.updates,
+                decisions=counters.transitions - counters.reused_transitions,
+                planner_decisions=counters.planner_transitions, plans=sum(counters.plan_status.values()),
+                episodes=episodes["done"], successes=episodes["succeeded"], phase_s=dict(self._phase_s))
+
+        status_prev, status_last = snapshot(), None
         try:
             while counters.env_steps < total and not interrupted["flag"]:
                 if time.time() >= deadline:
@@ -449,7 +462,10 @@ class Trainer:
                 counters.transitions += int(stored)
                 counters.planner_transitions += int(stored_planner)
                 counters.reused_transitions += int(stored_reused)
-                train_success.extend(np.asarray(ep_succ)[np.asarray(ep_mask)].tolist())
+                finished = np.asarray(ep_succ)[np.asarray(ep_mask)].tolist()
+                train_success.extend(finished)
+                episodes["done"] += len(finished)
+                episodes["succeeded"] += int(sum(finished))
                 bar.update(_bar_steps(bar, int(steps), total))
                 # One update per stored transition after the warm-up, in fixed-size scan chunks.
                 if counters.transitions >= cfg.start_steps and cfg.updates_per_transition > 0:
@@ -481,6 +497,12 @@ class Trainer:
                 if counters.env_steps >= counters.next_ckpt:
                     self._save(ckpt_dir, sac_state, replay, key, counters)
                     counters.next_ckpt += cfg.ckpt_interval
+                if status_lib.due(time.perf_counter(), status_last, cfg.status_interval_s):
+                    now = snapshot()
+                    _print_status(bar, cfg.progress, status_lib.status_line(
+                        status_prev, now, elapsed_s=time.time() - start_wall, total_steps=total,
+                        planner=cfg.algorithm.planner))
+                    status_prev, status_last = now, now.clock
         finally:
             signal.signal(signal.SIGINT, old_handler)
             bar.close()
@@ -500,11 +522,12 @@ class Trainer:
         is counted where the host next waits for it, unless `profile` blocks after each phase."""
         now = time.perf_counter()
         self.timing[phase] += now - tick
+        self._phase_s[phase] += now - tick
         return now
 
     def _eval_row(self, key, sac_state, replay, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
         now = time.time()
-        sps = (counters.env_steps - s_rate) / max(now - t_rate, 1e-9)
+        sps = status_lib.rate(counters.env_steps - s_rate, now - t_rate)
         recorder = self._video_recorder(counters)
         ev, replay = self.evaluate(sac_state, replay, key, on_step=recorder)
         if recorder is not None:
@@ -521,11 +544,10 @@ class Trainer:
         row["plan_too_long"] = counters.plans_too_long
         row["contact_overflow_steps"] = counters.contact_overflow_steps
         # Time split of the window since the last row (the previous eval is not part of it).
-        busy = sum(self.timing.values()) or 1.0
-        for phase in ("decide", "planner_wait", "env_step", "update"):
-            row[f"time_{phase}"] = round(self.timing[phase] / busy, 4)
-        row["decisions_per_s"] = round((counters.transitions - counters.reused_transitions - self._window_decisions)
-                                       / max(now - t_rate, 1e-9), 1)
+        for phase, share in status_lib.phase_shares(self.timing, sum(self.timing.values())).items():
+            row[f"time_{phase}"] = round(share, 4)
+        row["decisions_per_s"] = round(status_lib.rate(
+            counters.transitions - counters.reused_transitions - self._window_decisions, now - t_rate), 1)
         self._window_decisions = counters.transitions - counters.reused_transitions
         self.timing.clear()
         for name in ("critic_loss", "actor_loss", "alpha", "entropy"):
@@ -636,6 +658,16 @@ def _progress(total: int, initial: int, enabled: bool):
 
     return tqdm(total=total, initial=initial, unit="step", disable=not enabled, dynamic_ncols=True,
                 mininterval=2.0, file=sys.stderr)
+
+
+def _print_status(bar, progress: bool, line: str) -> None:
+    """Print a status line to stdout: through tqdm (above the progress bar, which it redraws) when the bar is
+    shown, else plainly; flushed either way, so a piped or redirected log shows it at once."""
+    if progress:
+        bar.write(line, file=sys.stdout)
+    else:
+        print(line)
+    sys.stdout.flush()
 
 
 def _write_config(log_dir: Path, config: TrainConfig) -> None:

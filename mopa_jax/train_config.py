@@ -114,6 +114,9 @@ class TrainConfig:
       resume: continue the run in `log_dir` from its config.json and checkpoint (`resume_config`: flags given
         beside it override only what they name; `FIXED_ON_RESUME` fields cannot change).
       progress: show a progress bar.
+      status_interval_s: print a one-line status (env steps, steps/s, training success, planner use, updates,
+        the loop's time split) to stdout after the first loop iteration and then every this many seconds of wall
+        clock (`mopa_jax.status`); 0 = off.
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
       video_every: write an MP4 of one eval episode every this many evals to `log_dir/videos/` (0 = off;
         needs a headless GL backend, EGL or OSMesa; rendering costs CPU time).
@@ -152,6 +155,7 @@ class TrainConfig:
     max_minutes: float = 0.0
     resume: bool = False
     progress: bool = True
+    status_interval_s: float = 60.0
     profile: bool = False
     video_every: int = 0
     preset: TaskPreset | None = None
@@ -205,8 +209,9 @@ class TrainConfig:
         if self.replay_capacity < max(self.sac.batch_size, self.start_steps):
             raise ValueError(f"replay_capacity = {self.replay_capacity} must be >= batch_size = {self.sac.batch_size} "
                              f"and >= start_steps = {self.start_steps} (the replay holds one batch and the warm-up)")
-        if not self.max_minutes >= 0:
-            raise ValueError(f"max_minutes must be >= 0, got {self.max_minutes}")
+        for name in ("max_minutes", "status_interval_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.updates_per_transition >= 0:
             raise ValueError(f"updates_per_transition must be >= 0, got {self.updates_per_transition}")
 
@@ -235,6 +240,10 @@ _PRESET_FIELDS = [f for f in dataclasses.fields(TaskPreset) if f.name != "total_
 # discrete_actions is set by the trainer from the algo (mopa_sac_discrete), not a flag.
 _SAC_FIELDS = [f for f in dataclasses.fields(SACConfig) if f.name not in ("reward_scale", "discrete_actions")]
 _TRAIN_FIELDS = [f for f in dataclasses.fields(TrainConfig) if f.name not in ("preset", "sac")]
+# --help text of a run setting, before its default (the other fields' docs are in TrainConfig's docstring).
+_HELP = {"status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
+                              "success, planner use, updates, time split); the first comes after the first loop "
+                              "iteration; 0 = off"}
 
 
 def _flag(name: str) -> str:
@@ -272,7 +281,7 @@ def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
     train_defaults = TrainConfig()
     for f in _TRAIN_FIELDS:
         value = getattr(train_defaults, f.name)
-        _add_field(parser, f, default(value), f"(default: {value})")
+        _add_field(parser, f, default(value), " ".join(filter(None, (_HELP.get(f.name), f"(default: {value})"))))
     preset_group = parser.add_argument_group("task preset overrides (default: the paper's per-task value)")
     for f in _PRESET_FIELDS:
         _add_field(preset_group, f, default(None), "")

@@ -7,6 +7,7 @@ import io
 import json
 import multiprocessing as mp
 import os
+import re
 import signal
 import threading
 from pathlib import Path
@@ -288,11 +289,13 @@ def mopa_run(tmp_path_factory, trainer):
     and nothing else finishes it from the checkpoint. 800 steps: two eval rows. The warm-up is 100 transitions:
     by step 400 a run has stored about 230 (seed 0: 234 on 2026-12-16), but the count follows the plans'
     lengths, which follow the planner's timing, and TINY's 200 left a CI run without any update before the
-    interrupt. Returns what the tests below check.
+    interrupt. A status line is due every loop iteration (`--status-interval-s 0.001`, host-only: the same
+    compiled steps); both parts' stdout is kept. Returns what the tests below check.
     """
     log_dir = tmp_path_factory.mktemp("mopa") / "run"
     config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
-                                                          "--start-steps", "100", "--log-dir", str(log_dir)]))
+                                                          "--start-steps", "100", "--status-interval-s", "0.001",
+                                                          "--log-dir", str(log_dir)]))
     before = _children()  # the module's `trainer` fixture's worker
     part1 = train.Trainer(config)
     seen, stop, events = set(part1.pool.worker_pids), threading.Event(), []
@@ -317,9 +320,9 @@ def mopa_run(tmp_path_factory, trainer):
 
     watcher = threading.Thread(target=kill_a_worker_then_interrupt, daemon=True)
     watcher.start()
-    err = io.StringIO()
+    err, out = io.StringIO(), io.StringIO()
     try:
-        with contextlib.redirect_stderr(err):
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
             part1.run()
     finally:
         stop.set()
@@ -328,13 +331,14 @@ def mopa_run(tmp_path_factory, trainer):
     sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
     interrupted = {"events": events, "stderr": err.getvalue(), "left_behind": _children() - before,
                    "alive": {pid for pid in seen if _alive(pid)}, "metrics": (log_dir / "metrics.csv").read_text(),
-                   "meta": meta, "replay_size": int(replay.size), "agent_step": int(sac.step)}
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err):
+                   "meta": meta, "replay_size": int(replay.size), "agent_step": int(sac.step),
+                   "stdout": out.getvalue()}
+    err, out = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         rc = train.main(["--log-dir", str(log_dir), "--resume"])
     sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
     resumed = {"rc": rc, "stderr": err.getvalue(), "left_behind": _children() - before, "meta": meta,
-               "replay_size": int(replay.size), "agent_step": int(sac.step)}
+               "replay_size": int(replay.size), "agent_step": int(sac.step), "stdout": out.getvalue()}
     return log_dir, interrupted, resumed
 
 
@@ -359,6 +363,31 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     # Only the module fixture's own pool may still be alive: the run's pool is gone.
     left = {p.pid for p in mp.active_children()} - set(trainer.pool.worker_pids)
     assert not left, f"planner workers left behind: {left}"
+
+
+def _status_steps(stdout: str, total: int) -> list[int]:
+    """The env step counts of the status lines in `stdout` (`mopa_jax.status.format_status`)."""
+    pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  success (-|[01]\.\d\d)  "
+                         rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  time: decide \d+% "
+                         rf"planner_wait \d+% env_step \d+% update \d+% other \d+%$")
+    matches = [pattern.match(line) for line in stdout.splitlines() if line.startswith("[")]  # not "done: ..."
+    assert matches and all(matches), stdout[-2000:]
+    return [int(m.group(1).replace(",", "")) for m in matches]
+
+
+def test_status_lines_report_the_run_from_the_first_iteration_on(mopa_run):
+    """With --no-progress the status lines go to stdout, one per loop iteration here, the first before the
+    first eval (right after the compiles), their env step counts growing; the resume goes on printing them
+    from its checkpoint's step (the interval is part of the saved config)."""
+    _, interrupted, resumed = mopa_run
+    first = _status_steps(interrupted["stdout"], 800)
+    assert len(first) >= 20 and 0 < first[0] <= 4 and first[-1] >= 400  # 4 envs: at most 4 steps an iteration
+    assert all(a <= b for a, b in zip(first, first[1:])) and first[-1] > first[0]
+    assert "planner " in interrupted["stdout"]  # MoPA-SAC: the planner's share and plans/s
+    steps = interrupted["meta"]["counters"]["env_steps"]
+    second = _status_steps(resumed["stdout"], 800)
+    assert steps < second[0] <= steps + 4 and second[-1] >= 800
+    assert all(a <= b for a, b in zip(second, second[1:]))
 
 
 def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
@@ -393,10 +422,14 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
     assert config["total_steps"] == 800 and config["resume"] is False and config["num_envs"] == 4
 
 
-def test_sac_baseline_never_plans(tmp_path):
+def test_sac_baseline_never_plans(tmp_path, capsys):
     log_dir = tmp_path / "sac"
     rc = train.main(TINY + ["--algo", "sac", "--total-steps", "400", "--log-dir", str(log_dir)])
     assert rc == 0
+    # The default 60 s interval still prints the first status line (after the compiles), without a planner.
+    out = capsys.readouterr().out
+    assert _status_steps(out, 400)[0] == 4  # the first iteration steps every env
+    assert all("plans/s" not in line for line in out.splitlines() if line.startswith("["))
     last = _rows(log_dir)[-1]
     assert int(last["plans"]) == 0 and int(last["planner_transitions"]) == 0
     assert float(last["mp_fraction"]) == 0.0
@@ -410,6 +443,7 @@ def test_sac_baseline_never_plans(tmp_path):
     (["--dq-mp", "0.05"], "dq_mp must be > dq_step"),
     (["--num-envs", "0"], "num_envs must be >= 1"),
     (["--max-minutes", "-1"], "max_minutes must be >= 0"),
+    (["--status-interval-s", "-1"], "status_interval_s must be >= 0"),
     (["--replay-capacity", "10", "--start-steps", "100"],
      "replay_capacity = 10 must be >= batch_size = 256 and >= start_steps = 100"),
     (["--replay-capacity", "5000"], "replay_capacity = 5000 must be >= batch_size = 256 and >= start_steps = 10000"),
@@ -463,8 +497,9 @@ def test_resume_takes_the_saved_config_and_only_the_flags_given(tmp_path):
     alone = resolve_config(["--log-dir", str(log_dir), "--resume"])
     assert alone == dataclasses.replace(saved, resume=True)
     more = resolve_config(["--log-dir", str(log_dir), "--resume", "--total-steps", "2000", "--critic-lr", "1e-3",
-                           "--omega", "0.5", "--progress", "--num-envs", "4"])  # --num-envs as saved: accepted
-    assert more == dataclasses.replace(saved, resume=True, total_steps=2000, progress=True,
+                           "--omega", "0.5", "--progress", "--num-envs", "4",  # --num-envs as saved: accepted
+                           "--status-interval-s", "5"])
+    assert more == dataclasses.replace(saved, resume=True, total_steps=2000, progress=True, status_interval_s=5.0,
                                        sac=dataclasses.replace(saved.sac, critic_lr=1e-3),
                                        preset=saved.preset.replace(omega=0.5))
     # The full first command plus --resume (the old way) gives the same config.
