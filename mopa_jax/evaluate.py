@@ -16,7 +16,6 @@ import argparse
 import dataclasses
 import json
 import sys
-import zipfile
 from pathlib import Path
 
 import mopa_jax
@@ -44,8 +43,8 @@ def find_run(path: str | Path) -> tuple[Path, Path]:
         raise CheckpointError(f"{path} has no config.json: not a training run dir (python -m mopa_jax.train "
                               f"--log-dir DIR writes one)")
     ckpt = path / "checkpoint"
-    if not (ckpt / "meta.json").exists() or not (ckpt / "arrays.npz").exists():
-        raise CheckpointError(f"{path} has no checkpoint ({ckpt}/meta.json and arrays.npz); the run saves one "
+    if not (ckpt / "meta.json").exists():
+        raise CheckpointError(f"{path} has no checkpoint ({ckpt}/meta.json); the run saves one "
                               f"every --ckpt-interval env steps, at the end and on Ctrl-C")
     return path, ckpt
 
@@ -73,8 +72,8 @@ def load_agent(trainer, ckpt_dir: Path):
                 "replay": jax.eval_shape(lambda: replay_lib.init(trainer.buffer)), "key": key}
     try:
         restored = ckpt_lib.load(ckpt_dir, template)
-    except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as err:
-        # shape mismatch (another config), missing arrays, an unreadable, truncated or corrupt file
+    except (ValueError, KeyError, OSError) as err:
+        # checkpoint.CheckpointError (a ValueError): another config's shapes, missing, old-format or corrupt arrays
         raise CheckpointError(f"cannot load the checkpoint in {ckpt_dir}: {type(err).__name__}: {err}") from err
     return restored["tree"]["sac"], restored["tree"]["replay"], restored["meta"]
 
