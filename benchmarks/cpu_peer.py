@@ -2,8 +2,8 @@
 
 `python -m benchmarks.cpu_peer [--tasks ...] [--physics lean full] [--procs N] [--seconds S]` starts N
 processes (default: every core), each stepping one env of the task on CPU MuJoCo (`mujoco.MjData`) with the
-task's own controller and substeps (`sawyer.cpu_step` / `push2d.cpu_step`: the same control step as the MJX
-`batch_step`) under random direct actions q + dq_step u, resetting at the horizon, and prints the summed env
+task's own controller and substeps (`Env.twin_step`: `sawyer.cpu_step` / `push2d.cpu_step`, the same control
+step as the MJX `batch_step`) under random direct actions q + dq_step u, resetting at the horizon, and prints the summed env
 steps/s. `--physics` picks the model(s) simulated ("lean": what `make(name)` simulates; "full": the
 planner's full model, the original design's choice; or `LeanPhysics` overrides as in env_throughput).
 `run()` returns the figures with each model's MJX contact budget for `benchmarks.run`.
@@ -29,19 +29,11 @@ def _worker(args: tuple) -> tuple[float, int]:
     from mopa_jax.envs import make
 
     env = make(name, physics=physics)
-    if name == "push2d":
-        from mopa_jax.envs.push2d import cpu_step as push2d_step
+    ctrl_state = np.zeros(env.dof)
 
-        integral = np.zeros(env.dof)
-
-        def step(d, target):
-            nonlocal integral
-            integral = push2d_step(env, d, target, integral)
-    else:
-        from mopa_jax.envs.sawyer import cpu_step
-
-        def step(d, target):
-            cpu_step(env, d, target)
+    def step(d, target):  # the task's own CPU control step (`Env.twin_step`)
+        nonlocal ctrl_state
+        ctrl_state = env.twin_step(d, target, ctrl_state)
 
     rng = np.random.default_rng(seed)
     d = mujoco.MjData(env.mj_model)

@@ -34,20 +34,8 @@ import numpy as np
 
 
 def _base_qpos(env, rng: np.random.Generator) -> np.ndarray:
-    qpos = np.array(env.mj_model.qpos0, np.float64)
-    init = getattr(env, "init_arm_qpos", None)
-    if init is not None:
-        qpos[np.asarray(env.robot_qpos_ids)] = np.asarray(init)
-    if env.name == "push2d":
-        from mopa_jax.envs import push2d
-
-        while True:
-            goal, box = rng.uniform(push2d.REGION_LOW, push2d.REGION_HIGH, (2, 2))
-            if np.sqrt(np.sum((box - goal) ** 2) + 0.015 ** 2) > 0.1 and goal[0] <= box[0]:
-                break
-        qpos[list(env.target_qpos)] = goal
-        qpos[list(env.box_qpos)] = box
-    return qpos
+    """The task's start layout drawn with `rng` (`Env.cpu_reset_qpos`), before the arm noise."""
+    return env.cpu_reset_qpos(rng)
 
 
 def make_queries(env, spec, num: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

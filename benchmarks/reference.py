@@ -29,19 +29,14 @@ from mopa_jax.agents import sac as sac_lib
 
 
 def cpu_controller(env):
-    """A function `(d, target) -> None` running one env step of `env`'s controller on CPU MjData `d`."""
-    if env.name == "push2d":
-        from mopa_jax.envs import push2d
+    """A function `(d, target) -> None` running one env step of `env`'s controller on CPU MjData `d` (`Env.twin_step`;
+    `target` (dof,): the gripper entries are 0)."""
+    ctrl_state = np.zeros(env.dof)
 
-        integral = np.zeros(env.dof)
-
-        def step(d, target):
-            nonlocal integral
-            integral = push2d.cpu_step(env, d, target, integral)
-        return step
-    from mopa_jax.envs.sawyer import cpu_step
-
-    return lambda d, target: cpu_step(env, d, np.concatenate([target, np.zeros(env.gripper_dim)]))
+    def step(d, target):
+        nonlocal ctrl_state
+        ctrl_state = env.twin_step(d, np.concatenate([target, np.zeros(env.gripper_dim)]), ctrl_state)
+    return step
 
 
 def run(task: str = "push2d", seconds: float = 30.0, seed: int = 0) -> dict:

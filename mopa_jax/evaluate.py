@@ -13,7 +13,6 @@ headless GL backend the video is skipped with a message and the metrics are stil
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -50,14 +49,14 @@ def find_run(path: str | Path) -> tuple[Path, Path]:
 
 
 def load_config(run_dir: Path, **overrides):
-    """The run's `TrainConfig` from config.json, with `overrides` applied."""
-    from mopa_jax.train_config import config_from_json
+    """The run's `TrainConfig` from config.json, with `overrides` (flag field names, e.g. planner_workers) applied."""
+    from mopa_jax.train_config import config_from_json, with_flags
 
     try:
         config = config_from_json(run_dir / "config.json")
     except (json.JSONDecodeError, TypeError, KeyError, ValueError) as err:
         raise CheckpointError(f"{run_dir / 'config.json'} is not a valid training config: {err}") from err
-    return dataclasses.replace(config, **overrides)
+    return with_flags(config, **overrides)
 
 
 def load_agent(trainer, ckpt_dir: Path):
@@ -68,14 +67,16 @@ def load_agent(trainer, ckpt_dir: Path):
     from mopa_jax import replay as replay_lib
 
     key = jax.random.PRNGKey(0)
-    template = {"sac": jax.eval_shape(trainer._init_agent, key),
+    from mopa_jax.train import AGENT_KEY
+
+    template = {AGENT_KEY: jax.eval_shape(trainer._init_agent, key),
                 "replay": jax.eval_shape(lambda: replay_lib.init(trainer.buffer)), "key": key}
     try:
         restored = ckpt_lib.load(ckpt_dir, template)
     except (ValueError, KeyError, OSError) as err:
         # checkpoint.CheckpointError (a ValueError): another config's shapes, missing, old-format or corrupt arrays
         raise CheckpointError(f"cannot load the checkpoint in {ckpt_dir}: {type(err).__name__}: {err}") from err
-    return restored["tree"]["sac"], restored["tree"]["replay"], restored["meta"]
+    return restored["tree"][AGENT_KEY], restored["tree"]["replay"], restored["meta"]
 
 
 def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | Path | None = None, seed: int = 0,

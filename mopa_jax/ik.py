@@ -101,12 +101,11 @@ class IKResult:
 
 
 def ik_site(env: Env) -> int:
-    """The IK target site: `fingertip` on 2D Push, `grip_site` on Sawyer (TASKS.md section 6)."""
-    for name in ("fingertip_site", "grip_site"):
-        site = getattr(env, name, -1)
-        if site is not None and site >= 0:
-            return int(site)
-    raise ValueError(f"task {env.name!r} has no IK site (fingertip_site or grip_site)")
+    """The IK target site, `Env.ik_site_id`: `fingertip` on 2D Push, `grip_site` on Sawyer (TASKS.md section 6)."""
+    site = env.ik_site_id
+    if site is None or site < 0:
+        raise ValueError(f"task {env.name!r} has no IK site (Env.ik_site_id)")
+    return int(site)
 
 
 # The original scripts' Cartesian action ranges (TASKS.md section 7): (task, with planner) -> metres per unit u.
@@ -118,13 +117,15 @@ IK_ACTION_RANGES = {
 
 
 def make_ik_space(env: Env, action_range: float, rot_weight: float) -> IKSpace:
-    """The task's end-effector action space (2D: x, y in [-0.41, 0.41]^2; Sawyer: xyz in the world box + rotation)."""
+    """The task's end-effector action space: the IK site's position in the task's box `Env.IK_BOX` (2D: x, y in
+    [-0.41, 0.41]^2; Sawyer: xyz in the world box) plus `Env.IK_ROT_DIMS` rotation entries (Sawyer: 3)."""
+    if env.IK_BOX is None:
+        raise ValueError(f"task {env.name!r} has no end-effector action space (Env.IK_BOX)")
     # The original's 0.01 tolerance exceeds the SAC IK steps (0.001-0.01 m): from the current joints the IK
     # would stop at once and the arm never move. A tenth of the step keeps the target meaningful.
     config = IKConfig(rot_weight=rot_weight, tolerance=min(0.01, 0.1 * action_range))
-    if env.name == "push2d":
-        return IKSpace(2, 0, env.gripper_dim, action_range, (-0.41, -0.41), (0.41, 0.41), config)
-    return IKSpace(3, 3, env.gripper_dim, action_range, (-1.2, -1.2, 0.0), (1.2, 1.2, 2.0), config)
+    lo, hi = env.IK_BOX
+    return IKSpace(len(lo), env.IK_ROT_DIMS, env.gripper_dim, action_range, tuple(lo), tuple(hi), config)
 
 
 def site_pose(env: Env, data: mjx.Data, site: int) -> tuple[jax.Array, jax.Array]:

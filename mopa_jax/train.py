@@ -52,8 +52,7 @@ from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax import status as status_lib
 from mopa_jax.action_space import ActionSpace
-from mopa_jax.agents import sac as sac_lib
-from mopa_jax.agents import td3 as td3_lib
+from mopa_jax.agents import AGENTS
 from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
 from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, compile_step_envs, finish_step, init_rollout,
                               receive_plans, route_decisions, sample_actions, step_targets)
@@ -67,6 +66,7 @@ METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "r
 
 
 EVAL_ID_OFFSET = 1_000_000
+AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
 
 
 class TrainingError(RuntimeError):
@@ -103,10 +103,10 @@ class Counters:
         return cls(**d)
 
 
-# TrainConfig fields that only the host loop and the planner pool read: two configs that differ in these alone
-# build the same device programs (`device_steps`).
-HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner_workers", "planner_algorithm", "invalid_target",
-                    "planner_simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
+# TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
+# two configs that differ in these alone build the same device programs (`device_steps`).
+HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner.workers", "planner.algorithm", "planner.invalid_target",
+                    "planner.simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
                     "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every",
                     "status_interval_s")
 
@@ -122,8 +122,8 @@ class DeviceSteps:
 
     env: envs.Env
     spec: RolloutSpec
-    networks: Any  # sac_lib.SACNetworks or td3_lib's networks
-    agent_config: sac_lib.SACConfig | td3_lib.TD3Config
+    networks: Any  # the agent's (`agents.Agent.make_networks`)
+    agent_config: Any  # the agent's config (`agents.Agent.make_config`): SACConfig or TD3Config
     buffer: replay_lib.ReplayBuffer
     mesh: jax.sharding.Mesh
     replicated: jax.sharding.Sharding
@@ -150,14 +150,25 @@ def device_steps(config: TrainConfig) -> DeviceSteps:
     `HOST_ONLY_FIELDS`: each jitted step is traced (and compiled, or read from the persistent cache) once
     per process, not once per Trainer (tracing an MJX step alone takes 10-40 s on a 2-core CPU). The last
     `_DEVICE_STEPS_KEPT` configurations are kept."""
-    key = tuple((f.name, getattr(config, f.name)) for f in dataclasses.fields(TrainConfig)
-                if f.name not in HOST_ONLY_FIELDS)
+    key = device_key(config)
     if key not in _DEVICE_STEPS:
         _DEVICE_STEPS[key] = _build_device_steps(config)
         while len(_DEVICE_STEPS) > _DEVICE_STEPS_KEPT:
             _DEVICE_STEPS.popitem(last=False)
     _DEVICE_STEPS.move_to_end(key)
     return _DEVICE_STEPS[key]
+
+
+def device_key(config: TrainConfig) -> tuple:
+    """(dotted path, value) of every config field outside `HOST_ONLY_FIELDS`, nested groups field by field: the
+    key of `config`'s device steps."""
+    def leaves(obj: Any, prefix: str) -> list[tuple[str, Any]]:
+        if not dataclasses.is_dataclass(obj):
+            return [(prefix, obj)]
+        return [item for f in dataclasses.fields(obj)
+                for item in leaves(getattr(obj, f.name), f"{prefix}.{f.name}" if prefix else f.name)]
+
+    return tuple((path, value) for path, value in leaves(config, "") if path not in HOST_ONLY_FIELDS)
 
 
 def _build_device_steps(config: TrainConfig) -> DeviceSteps:
@@ -179,17 +190,10 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
                        split_large=algo.actions == "large", store_h1=config.sac_large_h1,
                        discrete=algo.discrete, ik=ik_space(config, env))
     action_size = spec.action_size
-    if algo.agent == "td3":
-        agent_config = td3_lib.TD3Config.from_sac(
-            config.sac, target_noise=config.td3_target_noise, noise_clip=config.td3_noise_clip,
-            action_noise=config.td3_action_noise, policy_delay=config.td3_policy_delay)
-        networks = td3_lib.make_networks(agent_config, env.obs_size, action_size)
-        init_agent, update_many = td3_lib.init_td3_state, td3_lib.td3_update_many
-    else:
-        agent_config = (dataclasses.replace(config.sac, discrete_actions=DISCRETE_SIZE) if algo.discrete
-                        else config.sac)
-        networks = sac_lib.make_networks(agent_config, env.obs_size, action_size)
-        init_agent, update_many = sac_lib.init_sac_state, sac_lib.sac_update_many
+    agent = AGENTS[algo.agent]
+    settings = dataclasses.asdict(getattr(config, agent.settings)) if agent.settings else {}
+    agent_config = agent.make_config(config.sac, discrete_actions=DISCRETE_SIZE if algo.discrete else 0, **settings)
+    networks = agent.make_networks(agent_config, env.obs_size, action_size)
     buffer = replay_lib.ReplayBuffer(capacity=config.replay_capacity, obs_size=env.obs_size, action_size=action_size)
     # Data parallelism (`parallel`): a 1-D mesh of `devices` devices (a no-op for one); the env batch and
     # the replay rows are split across it, the agent is replicated, jit partitions the steps.
@@ -205,9 +209,9 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     return DeviceSteps(
         env=env, spec=spec, networks=networks, agent_config=agent_config, buffer=buffer, mesh=mesh,
         replicated=replicated, replay_sharding=replay_sharding,
-        init_agent=functools.partial(init_agent, config=agent_config, obs_size=env.obs_size, action_size=action_size),
+        init_agent=functools.partial(agent.init, config=agent_config, obs_size=env.obs_size, action_size=action_size),
         # MoPA scripts evaluate the stochastic policy, the baselines (and TD3) the deterministic one.
-        eval_deterministic=not use_planner or algo.agent == "td3",
+        eval_deterministic=not use_planner or agent.eval_deterministic,
         # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
         sample_actions=jax.jit(functools.partial(sample_actions, spec, networks),
                                static_argnames=("random_actions", "deterministic"), out_shardings=env_split),
@@ -223,7 +227,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
                                  out_shardings=(rs_sharding, replay_sharding, None)),
         init_rollout=jax.jit(init_rollout_fn, out_shardings=rs_sharding),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
-        update=jax.jit(functools.partial(update_many, config=agent_config, num_updates=config.update_chunk,
+        update=jax.jit(functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                          batch_sharding=env_split), out_shardings=(replicated, None)),
     )
 
@@ -233,7 +237,7 @@ def ik_space(config: TrainConfig, env):
     algo = config.algorithm
     if algo.actions != "ik":
         return None
-    action_range = config.ik_action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
+    action_range = config.ik.action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
     return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
 
 
@@ -274,10 +278,11 @@ class Trainer:
         if config.algorithm.planner and planner_pool:
             from mopa_jax.planner import PlannerPool
 
-            workers = config.planner_workers or os.cpu_count() or 1
-            self.pool = PlannerPool(self.env.planner_spec(), num_workers=workers, algorithm=config.planner_algorithm,
+            planner = config.planner
+            workers = planner.workers or os.cpu_count() or 1
+            self.pool = PlannerPool(self.env.planner_spec(), num_workers=workers, algorithm=planner.algorithm,
                                     time_limit=preset.planner_time_limit, seed=config.seed,
-                                    invalid_target=config.invalid_target, simplify=config.planner_simplify)
+                                    invalid_target=planner.invalid_target, simplify=planner.simplify)
 
     # ---- device steps -----------------------------------------------------------------------------
     def _decide(self, rs, policy_params, key, random_actions: bool = False, deterministic: bool = False):
@@ -344,7 +349,7 @@ class Trainer:
         return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
 
     # ---- evaluation -------------------------------------------------------------------------------
-    def evaluate(self, sac_state, replay, key, on_step=None):
+    def evaluate(self, agent_state, replay, key, on_step=None):
         """`eval_episodes` episodes on fresh envs (the first episode of each env, in rounds of `num_envs`).
 
         MoPA scripts evaluate the stochastic policy, the SAC baselines (and TD3) the deterministic one (TASKS.md 6).
@@ -362,7 +367,7 @@ class Trainer:
             waiting: set = set()
             while not done.all():
                 key, k1, k2 = jax.random.split(key, 3)
-                rs, requests = self._decide(rs, sac_state.policy_params, k1, deterministic=self._eval_deterministic)
+                rs, requests = self._decide(rs, agent_state.policy_params, k1, deterministic=self._eval_deterministic)
                 if self.pool is not None:
                     self._submit(jax.device_get(requests), waiting, EVAL_ID_OFFSET)
                     rs = self._deliver(rs, waiting, None, block=len(waiting) == n, id_offset=EVAL_ID_OFFSET)
@@ -392,21 +397,21 @@ class Trainer:
         log_dir = Path(cfg.log_dir)
         ckpt_dir = log_dir / "checkpoint"
         key = jax.random.PRNGKey(cfg.seed)
-        key, sac_key, roll_key = jax.random.split(key, 3)
-        sac_state = jax.device_put(self._init_agent(sac_key), self._replicated)
+        key, agent_key, roll_key = jax.random.split(key, 3)
+        agent_state = jax.device_put(self._init_agent(agent_key), self._replicated)
         replay = self._init_replay()
         counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
         if cfg.resume:
             try:
-                restored = ckpt_lib.load(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key})
+                restored = ckpt_lib.load(ckpt_dir, {AGENT_KEY: agent_state, "replay": replay, "key": key})
                 counters = Counters.from_dict(restored["meta"]["counters"])
             except ckpt_lib.CheckpointError as err:
                 raise TrainingError(f"--resume: {err}") from err
             except (KeyError, TypeError) as err:  # counters of another version
                 raise TrainingError(f"--resume: the counters in {ckpt_dir / 'meta.json'} do not fit this version "
                                     f"({err!r})") from err
-            sac_state, replay, key = restored["tree"]["sac"], restored["tree"]["replay"], restored["tree"]["key"]
-            sac_state = jax.device_put(sac_state, self._replicated)
+            agent_state, replay, key = restored["tree"][AGENT_KEY], restored["tree"]["replay"], restored["tree"]["key"]
+            agent_state = jax.device_put(agent_state, self._replicated)
             replay = jax.device_put(replay, self._replay_sharding)
         rs = self._init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         metrics_path = log_dir / "metrics.csv"
@@ -446,7 +451,7 @@ class Trainer:
                 key, k_act, k_adv = jax.random.split(key, 3)
                 warmup = counters.transitions < cfg.start_steps
                 tick = time.perf_counter()
-                rs, requests = self._decide(rs, sac_state.policy_params, k_act, random_actions=warmup)
+                rs, requests = self._decide(rs, agent_state.policy_params, k_act, random_actions=warmup)
                 if self.pool is not None:
                     self._submit(jax.device_get(requests), waiting, 0)
                     tick = self._lap("decide", tick)
@@ -472,21 +477,21 @@ class Trainer:
                     counters.update_debt += cfg.updates_per_transition * int(stored)
                     while counters.update_debt >= cfg.update_chunk:
                         key, k = jax.random.split(key)
-                        sac_state, last_metrics = self._update(sac_state, replay, k)
+                        agent_state, last_metrics = self._update(agent_state, replay, k)
                         counters.update_debt -= cfg.update_chunk
                         counters.updates += cfg.update_chunk
                     if cfg.profile and last_metrics is not None:
                         jax.block_until_ready(last_metrics)
                     tick = self._lap("update", tick)
                     if last_metrics is not None and not bool(last_metrics.finite):
-                        self._save(ckpt_dir, sac_state, replay, key, counters)
+                        self._save(ckpt_dir, agent_state, replay, key, counters)
                         raise TrainingError(
                             f"non-finite SAC loss at env step {counters.env_steps} (update {counters.updates}); "
                             f"checkpoint saved in {ckpt_dir}")
                 if (counters.env_steps >= counters.next_eval or counters.env_steps >= total
                         or time.time() >= deadline):
                     key, k = jax.random.split(key)
-                    row, replay = self._eval_row(k, sac_state, replay, counters, last_metrics, start_wall,
+                    row, replay = self._eval_row(k, agent_state, replay, counters, last_metrics, start_wall,
                                                  t_rate, s_rate, train_success)
                     t_rate, s_rate, train_success = time.time(), counters.env_steps, []
                     tick = time.perf_counter()
@@ -495,7 +500,7 @@ class Trainer:
                     bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
                     counters.next_eval += cfg.eval_interval
                 if counters.env_steps >= counters.next_ckpt:
-                    self._save(ckpt_dir, sac_state, replay, key, counters)
+                    self._save(ckpt_dir, agent_state, replay, key, counters)
                     counters.next_ckpt += cfg.ckpt_interval
                 if status_lib.due(time.perf_counter(), status_last, cfg.status_interval_s):
                     now = snapshot()
@@ -507,7 +512,7 @@ class Trainer:
             signal.signal(signal.SIGINT, old_handler)
             bar.close()
             writer.close()
-        self._save(ckpt_dir, sac_state, replay, key, counters)
+        self._save(ckpt_dir, agent_state, replay, key, counters)
         if out_of_time:
             print(f"--max-minutes {cfg.max_minutes} reached at env step {counters.env_steps}; checkpoint saved in "
                   f"{ckpt_dir}; continue with --resume", file=sys.stderr)
@@ -525,11 +530,11 @@ class Trainer:
         self._phase_s[phase] += now - tick
         return now
 
-    def _eval_row(self, key, sac_state, replay, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
+    def _eval_row(self, key, agent_state, replay, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
         now = time.time()
         sps = status_lib.rate(counters.env_steps - s_rate, now - t_rate)
         recorder = self._video_recorder(counters)
-        ev, replay = self.evaluate(sac_state, replay, key, on_step=recorder)
+        ev, replay = self.evaluate(agent_state, replay, key, on_step=recorder)
         if recorder is not None:
             self._write_video(recorder, counters.env_steps)
         status = counters.plan_status
@@ -577,9 +582,9 @@ class Trainer:
             self._video_off = True
             print(f"--video-every: eval videos skipped, {err}", file=sys.stderr)
 
-    def _save(self, ckpt_dir, sac_state, replay, key, counters):
+    def _save(self, ckpt_dir, agent_state, replay, key, counters):
         counters.wall_s = time.time() - self._start_wall
-        ckpt_lib.save(ckpt_dir, {"sac": sac_state, "replay": replay, "key": key},
+        ckpt_lib.save(ckpt_dir, {AGENT_KEY: agent_state, "replay": replay, "key": key},
                       meta={"counters": counters.to_dict(), "config": json.loads(self.config.to_json())})
 
     def close(self) -> None:

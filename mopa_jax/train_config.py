@@ -1,6 +1,11 @@
 """`TrainConfig`: every setting of a training run, resolved from the task preset and CLI overrides.
 
-Flags map one-to-one onto fields (`--num-envs` -> `num_envs`). Task-preset fields (`--omega`,
+Flags map one-to-one onto fields (`--num-envs` -> `num_envs`). One concern, one group: the SAC hyperparameters
+(`sac: SACConfig`, `--batch-size` -> `sac.batch_size`), the TD3 settings (`td3: TD3Settings`, `--td3-target-noise`
+-> `td3.target_noise`), the IK setting (`ik: IKSettings`, `--ik-action-range` -> `ik.action_range`) and the
+planner pool's settings (`planner: PlannerSettings`, `--planner-workers` -> `planner.workers`, `--invalid-target`
+-> `planner.invalid_target`); `FLAG_PATHS` maps every flag's field name to its dotted path. config.json holds
+the groups nested. Task-preset fields (`--omega`,
 `--dq-mp`, `--reuse-m`, `--reward-scale`, ...) default to the paper's per-task values (see
 `mopa_jax.config`) and are applied with `TaskPreset.replace`.
 
@@ -20,7 +25,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.config import TASK_PRESETS, TaskPreset
@@ -57,13 +62,106 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 ALGOS = tuple(ALGORITHMS)
 INVALID_TARGETS = ("backoff", "naive")
+PLANNER_ALGORITHMS = ("rrt_connect", "rrt_star")
+
+
+def _flag_of(group: Any, name: str) -> str:
+    """The flag's field name (`--td3-policy-delay` -> "td3_policy_delay") of field `name` of settings `group`:
+    `FLAG_PREFIX + name` unless the field's metadata names it ("flag")."""
+    f = next(f for f in dataclasses.fields(group) if f.name == name)
+    return f.metadata.get("flag", group.FLAG_PREFIX + name)
+
+
+def _check(group: Any, name: str, ok: bool, requirement: str) -> None:
+    """Raise a ValueError naming the flag of `group.name` unless `ok`."""
+    if not ok:
+        flat = _flag_of(group, name)
+        raise ValueError(f"{flat} must be {requirement} ({_flag(flat)}), got {getattr(group, name)}")
+
+
+def _check_choice(group: Any, name: str, choices: tuple[str, ...]) -> None:
+    value = getattr(group, name)
+    if value not in choices:
+        flat = _flag_of(group, name)
+        raise ValueError(f"unknown {flat} {value!r} ({_flag(flat)}); valid: {', '.join(choices)}")
+
+
+@dataclass(frozen=True)
+class TD3Settings:
+    """mopa_td3's own settings (the shared ones are `sac`'s); flags `--td3-<name>`.
+
+    Attributes:
+      target_noise / noise_clip: the target policy smoothing noise (std) and its clip.
+      action_noise: the exploration noise (std, in policy-output units).
+      policy_delay: critic updates per actor (and target) update.
+    """
+
+    FLAG_PREFIX: ClassVar[str] = "td3_"
+
+    target_noise: float = 0.2
+    noise_clip: float = 0.5
+    action_noise: float = 0.1
+    policy_delay: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("target_noise", "noise_clip", "action_noise"):
+            _check(self, name, getattr(self, name) >= 0, ">= 0")
+        _check(self, "policy_delay", self.policy_delay >= 1, ">= 1")
+
+
+@dataclass(frozen=True)
+class IKSettings:
+    """sac_ik / mopa_sac_ik's settings; flags `--ik-<name>`.
+
+    Attributes:
+      action_range: end-effector step per unit action (m, and rad for the Sawyer rotation); 0 = the original
+        script's value (`ik.IK_ACTION_RANGES`).
+    """
+
+    FLAG_PREFIX: ClassVar[str] = "ik_"
+
+    action_range: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check(self, "action_range", self.action_range >= 0, ">= 0")
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """The motion-planner pool's settings (host only: no device program depends on them); flags
+    `--planner-<name>`, and `--invalid-target`.
+
+    Attributes:
+      workers: planner processes (0 = one per CPU core).
+      algorithm: "rrt_connect" or "rrt_star" (the paper's planner ablation).
+      simplify: shortcut RRT paths (the paper, default); `--no-planner-simplify` uses the raw RRT-Connect paths
+        as the original code did (TASKS.md section 4).
+      invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (an invalid goal fails and the
+        robot stays in place, the paper's ablation).
+    """
+
+    FLAG_PREFIX: ClassVar[str] = "planner_"
+
+    workers: int = 0
+    algorithm: str = "rrt_connect"
+    simplify: bool = True
+    invalid_target: str = field(default="backoff", metadata={"flag": "invalid_target"})
+
+    def __post_init__(self) -> None:
+        _check(self, "workers", self.workers >= 0, ">= 0")
+        _check_choice(self, "algorithm", PLANNER_ALGORITHMS)
+        _check_choice(self, "invalid_target", INVALID_TARGETS)
+
+
+# The settings groups of TrainConfig besides `preset` and `sac`: {attribute: class}.
+SETTINGS_GROUPS: dict[str, type] = {"td3": TD3Settings, "ik": IKSettings, "planner": PlannerSettings}
 # Tasks whose builder takes `obstacles=False` (the paper's uncluttered variants, appendix C).
 UNCLUTTERED_TASKS = ("sawyer_lift", "sawyer_assembly")
-# What a resumed run keeps (config field names, the task preset's and SAC's included): the task and the
-# algorithm, and every field that sets an array's shape (the checkpoint's agent and replay, the rollout's
-# buffers, the sampled batch). `--resume` refuses a flag that would change one of them.
-FIXED_ON_RESUME = ("env", "algo", "obstacles", "num_envs", "replay_capacity", "max_path_len", "reuse_m",
-                   "batch_size", "hidden", "policy_hidden")
+# What a resumed run keeps (dotted paths of config fields, `FLAG_PATHS`): the task and the algorithm, and every
+# field that sets an array's shape (the checkpoint's agent and replay, the rollout's buffers, the sampled batch).
+# `--resume` refuses a flag that would change one of them.
+FIXED_ON_RESUME = ("env", "algo", "obstacles", "num_envs", "replay_capacity", "max_path_len", "preset.reuse_m",
+                   "sac.batch_size", "sac.hidden", "sac.policy_hidden")
 
 
 @dataclass(frozen=True)
@@ -81,23 +179,12 @@ class TrainConfig:
         divide num_envs, batch_size and replay_capacity.
       seed: PRNG seed (JAX and planners).
       log_dir: where metrics.csv, TensorBoard events, config.json and checkpoints go.
-      planner_workers: planner processes (0 = one per CPU core).
-      planner_algorithm: "rrt_connect" or "rrt_star" (the paper's planner ablation).
       direct: MoPA executes small actions directly; `--no-direct` sends every action to the planner (goal
         q + f(u), f as configured; the paper's "w/o direct action execution" ablation).
-      invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (an invalid goal fails and
-        the robot stays in place, the paper's ablation).
-      planner_simplify: shortcut RRT paths (the paper, default); `--no-planner-simplify` uses the raw
-        RRT-Connect paths as the original code did (TASKS.md section 4).
       obstacles: `--no-obstacles` builds the uncluttered task (Lift without the bin walls, Assembly without
         the other legs; sawyer_lift and sawyer_assembly only).
       sac_large_h1: sac_large stores H = 1 for a split action, as the original did (TASKS.md section 6
         quirk); by default it stores the true number of sub-steps H (discount gamma^H).
-      td3_target_noise / td3_noise_clip / td3_action_noise / td3_policy_delay: mopa_td3's target policy
-        smoothing noise, its clip, the exploration noise (std, in policy-output units) and the number of
-        critic updates per actor (and target) update.
-      ik_action_range: sac_ik / mopa_sac_ik end-effector step per unit action (m, and rad for the Sawyer
-        rotation); 0 = the original script's value (`ik.IK_ACTION_RANGES`).
       eval_interval: env steps between evaluations.
       eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
@@ -121,7 +208,10 @@ class TrainConfig:
       video_every: write an MP4 of one eval episode every this many evals to `log_dir/videos/` (0 = off;
         needs a headless GL backend, EGL or OSMesa; rendering costs CPU time).
       preset: the task preset after overrides (filled in by `resolve_config`).
-      sac: SAC hyperparameters (reward scale comes from the preset for mopa_sac, 10 for sac).
+      sac: SAC hyperparameters (reward scale comes from the preset for mopa_sac, 10 for sac); TD3 shares them.
+      td3: mopa_td3's own settings (`TD3Settings`).
+      ik: the end-effector systems' settings (`IKSettings`).
+      planner: the planner pool's settings (`PlannerSettings`).
     """
 
     env: str = "push2d"
@@ -131,18 +221,9 @@ class TrainConfig:
     devices: int = 0
     seed: int = 0
     log_dir: str = "runs/default"
-    planner_workers: int = 0
-    planner_algorithm: str = "rrt_connect"
     direct: bool = True
-    invalid_target: str = "backoff"
-    planner_simplify: bool = True
     obstacles: bool = True
     sac_large_h1: bool = False
-    td3_target_noise: float = 0.2
-    td3_noise_clip: float = 0.5
-    td3_action_noise: float = 0.1
-    td3_policy_delay: int = 2
-    ik_action_range: float = 0.0
     eval_interval: int = 10_000
     eval_episodes: int = 8
     ckpt_interval: int = 50_000
@@ -160,34 +241,29 @@ class TrainConfig:
     video_every: int = 0
     preset: TaskPreset | None = None
     sac: SACConfig = field(default_factory=SACConfig)
+    td3: TD3Settings = field(default_factory=TD3Settings)
+    ik: IKSettings = field(default_factory=IKSettings)
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
 
     def __post_init__(self) -> None:
         if self.env not in TASK_PRESETS:
             raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(TASK_PRESETS)}")
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; valid: {', '.join(ALGOS)}")
-        if self.planner_algorithm not in ("rrt_connect", "rrt_star"):
-            raise ValueError(f"unknown planner_algorithm {self.planner_algorithm!r}; valid: rrt_connect, rrt_star")
-        if self.invalid_target not in INVALID_TARGETS:
-            raise ValueError(f"unknown invalid_target {self.invalid_target!r}; valid: {', '.join(INVALID_TARGETS)}")
+        for name, cls in SETTINGS_GROUPS.items():
+            if not isinstance(getattr(self, name), cls):
+                raise TypeError(f"TrainConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
         algo = ALGORITHMS[self.algo]
         if not self.direct and (not algo.planner or algo.discrete):
             raise ValueError(f"--no-direct needs a MoPA algo with threshold routing (mopa_sac, mopa_td3, "
                              f"mopa_sac_ik), not {self.algo}")
-        if self.invalid_target != "backoff" and not algo.planner:
-            raise ValueError(f"--invalid-target {self.invalid_target} needs a MoPA algo, not {self.algo}")
+        if self.planner.invalid_target != "backoff" and not algo.planner:
+            raise ValueError(f"--invalid-target {self.planner.invalid_target} needs a MoPA algo, not {self.algo}")
         if not self.obstacles and self.env not in UNCLUTTERED_TASKS:
             raise ValueError(f"--no-obstacles: {self.env} has no uncluttered variant; valid: "
                              f"{', '.join(UNCLUTTERED_TASKS)}")
         if self.sac_large_h1 and algo.actions != "large":
             raise ValueError(f"--sac-large-h1 applies to sac_large only, not {self.algo}")
-        for name in ("td3_target_noise", "td3_noise_clip", "td3_action_noise"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not self.ik_action_range >= 0:
-            raise ValueError(f"ik_action_range must be >= 0, got {self.ik_action_range}")
-        if self.td3_policy_delay < 1:
-            raise ValueError(f"td3_policy_delay must be >= 1, got {self.td3_policy_delay}")
         if algo.actions == "large" and self.preset is not None:
             sub_steps = math.ceil(self.preset.dq_mp / self.preset.dq_step - 1e-9)
             if sub_steps > self.path_buffer_len:
@@ -199,7 +275,7 @@ class TrainConfig:
                             ("replay_capacity", self.replay_capacity)):
             if self.devices and value >= 1 and value % self.devices:
                 raise ValueError(f"devices = {self.devices} must divide {name} = {value}")
-        for name in ("total_steps", "planner_workers", "start_steps", "video_every", "max_path_len"):
+        for name in ("total_steps", "start_steps", "video_every", "max_path_len"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "update_chunk",
@@ -239,35 +315,60 @@ class TrainConfig:
 _PRESET_FIELDS = [f for f in dataclasses.fields(TaskPreset) if f.name != "total_steps"]
 # discrete_actions is set by the trainer from the algo (mopa_sac_discrete), not a flag.
 _SAC_FIELDS = [f for f in dataclasses.fields(SACConfig) if f.name not in ("reward_scale", "discrete_actions")]
-_TRAIN_FIELDS = [f for f in dataclasses.fields(TrainConfig) if f.name not in ("preset", "sac")]
+_SECTIONS = ("preset", "sac", *SETTINGS_GROUPS)
+_TRAIN_FIELDS = [f for f in dataclasses.fields(TrainConfig) if f.name not in _SECTIONS]
+
+
+def _flag_paths() -> dict[str, str]:
+    paths = {f.name: f.name for f in _TRAIN_FIELDS}
+    paths.update({f.name: f"preset.{f.name}" for f in _PRESET_FIELDS})
+    paths.update({f.name: f"sac.{f.name}" for f in _SAC_FIELDS})
+    for group, cls in SETTINGS_GROUPS.items():
+        paths.update({_flag_of(cls, f.name): f"{group}.{f.name}" for f in dataclasses.fields(cls)})
+    assert len(paths) == len(_TRAIN_FIELDS) + len(_PRESET_FIELDS) + len(_SAC_FIELDS) + sum(
+        len(dataclasses.fields(c)) for c in SETTINGS_GROUPS.values()), "two config fields share a flag"
+    return paths
+
+
+# {flag field name (the flag without "--", "-" as "_"): the field's dotted path in TrainConfig / config.json},
+# e.g. "batch_size": "sac.batch_size", "td3_target_noise": "td3.target_noise", "invalid_target":
+# "planner.invalid_target", "num_envs": "num_envs". The one map between the flat CLI and the nested config.
+FLAG_PATHS: dict[str, str] = _flag_paths()
+_PATH_FLAGS = {path: flat for flat, path in FLAG_PATHS.items()}
 # --help text of a run setting, before its default (the other fields' docs are in TrainConfig's docstring).
 _HELP = {"status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
                               "success, planner use, updates, time split); the first comes after the first loop "
                               "iteration; 0 = off"}
+_GROUP_TITLES = {"td3": "TD3 settings (mopa_td3)", "ik": "end-effector settings (sac_ik, mopa_sac_ik)",
+                 "planner": "motion planner settings (MoPA algos)"}
 
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
-def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: Any, help_text: str) -> None:
+def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: Any, help_text: str,
+               name: str | None = None) -> None:
+    """Add the flag of field `f` (named `--<name>`, default `--<f.name>`) to `parser`."""
+    flag = _flag(name or f.name)
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
     if kind == "bool":
-        parser.add_argument(_flag(f.name), action=argparse.BooleanOptionalAction, default=default, help=help_text)
+        parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
     elif kind == "int":
-        parser.add_argument(_flag(f.name), type=int, default=default, help=help_text)
+        parser.add_argument(flag, type=int, default=default, help=help_text)
     elif kind == "float":
-        parser.add_argument(_flag(f.name), type=float, default=default, help=help_text)
+        parser.add_argument(flag, type=float, default=default, help=help_text)
     elif kind.startswith("float"):  # "float | None"
-        parser.add_argument(_flag(f.name), type=float, default=default, help=help_text)
+        parser.add_argument(flag, type=float, default=default, help=help_text)
     elif kind.startswith("tuple"):  # layer widths, "tuple[int, ...] | None"
-        parser.add_argument(_flag(f.name), type=int, nargs="+", default=default, help=help_text)
+        parser.add_argument(flag, type=int, nargs="+", default=default, help=help_text)
     else:
-        parser.add_argument(_flag(f.name), type=str, default=default, help=help_text)
+        parser.add_argument(flag, type=str, default=default, help=help_text)
 
 
 def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
-    """The `python -m mopa_jax.train` argument parser (one flag per config field).
+    """The `python -m mopa_jax.train` argument parser (one flag per config field; the namespace holds the flags'
+    field names, `FLAG_PATHS`'s keys).
 
     With `defaults=False` a flag that is not on the command line is left out of the parsed namespace
     (`given_flags`), so `--resume` can tell the flags given from the defaults.
@@ -290,11 +391,16 @@ def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
     for f in _SAC_FIELDS:
         value = getattr(sac_defaults, f.name)
         _add_field(sac_group, f, default(value), f"(default: {value})")
+    for group, cls in SETTINGS_GROUPS.items():
+        arg_group, group_defaults = parser.add_argument_group(_GROUP_TITLES[group]), cls()
+        for f in dataclasses.fields(cls):
+            value = getattr(group_defaults, f.name)
+            _add_field(arg_group, f, default(value), f"(default: {value})", name=_flag_of(cls, f.name))
     return parser
 
 
 def given_flags(argv: list[str] | None) -> dict[str, Any]:
-    """{field name: value} of the flags on the command line `argv` only (lists become tuples)."""
+    """{flag field name: value} of the flags on the command line `argv` only (lists become tuples)."""
     args = vars(build_parser(defaults=False).parse_args(argv or []))
     return {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}
 
@@ -323,28 +429,69 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     reward_scale = preset.reward_scale if is_mopa or "reward_scale" in preset_over else 10.0
     sac = SACConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in sac_over.items()},
                     reward_scale=reward_scale)
+    groups = {group: cls(**{f.name: args.pop(_flag_of(cls, f.name)) for f in dataclasses.fields(cls)
+                            if _flag_of(cls, f.name) in args})
+              for group, cls in SETTINGS_GROUPS.items()}
     train_args = {f.name: args[f.name] for f in _TRAIN_FIELDS if f.name in args}
-    return TrainConfig(**train_args, preset=preset, sac=sac)
+    return TrainConfig(**train_args, preset=preset, sac=sac, **groups)
+
+
+def _legacy_fields(raw: dict) -> list[str]:
+    """The flat fields of a config dict written before the td3 / ik / planner groups (empty for this layout)."""
+    return sorted(k for k in raw if k in FLAG_PATHS and FLAG_PATHS[k].partition(".")[0] in SETTINGS_GROUPS)
+
+
+def _legacy_message(path: Path, legacy: list[str]) -> str:
+    return (f"{path} is the flat config of an older version ({', '.join(legacy)}; this version nests them under "
+            f"{' / '.join(SETTINGS_GROUPS)} and names the checkpoint's agent 'agent'), so its run cannot be "
+            f"continued or evaluated here")
 
 
 def _config_from_dict(raw: dict) -> TrainConfig:
+    """The TrainConfig of a dict laid out as `TrainConfig.to_json` writes it (TypeError if a section is missing
+    or a field unknown)."""
     raw = dict(raw)
+    missing = [s for s in _SECTIONS if not isinstance(raw.get(s), dict)]
+    if missing:
+        raise TypeError(f"no {', '.join(missing)} section(s)")
     raw["preset"] = TaskPreset(**raw["preset"])
     sac = dict(raw["sac"])
     for k in ("hidden", "policy_hidden"):
         if sac.get(k) is not None:
             sac[k] = tuple(sac[k])
     raw["sac"] = SACConfig(**sac)
+    for group, cls in SETTINGS_GROUPS.items():
+        raw[group] = cls(**raw[group])
     return TrainConfig(**raw)
 
 
 def config_from_json(path: Path) -> TrainConfig:
-    """Load a config saved by `TrainConfig.to_json`."""
-    return _config_from_dict(json.loads(Path(path).read_text()))
+    """Load a config saved by `TrainConfig.to_json` (a one-line ValueError for an older version's flat layout)."""
+    raw = json.loads(Path(path).read_text())
+    legacy = _legacy_fields(raw) if isinstance(raw, dict) else []
+    if legacy:
+        raise ValueError(_legacy_message(Path(path), legacy))
+    return _config_from_dict(raw)
+
+
+def with_flags(config: TrainConfig, **flags: Any) -> TrainConfig:
+    """`config` with the settings named by their flag field names (`FLAG_PATHS`'s keys, e.g.
+    `planner_workers=2`, `batch_size=64`) replaced; validated again."""
+    top: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {}
+    for flat, value in flags.items():
+        if flat not in FLAG_PATHS:
+            raise ValueError(f"unknown setting {flat!r} (no flag {_flag(flat)})")
+        section, _, name = FLAG_PATHS[flat].rpartition(".")
+        (nested.setdefault(section, {}) if section else top)[name] = value
+    for section, changes in nested.items():
+        top[section] = dataclasses.replace(getattr(config, section), **changes)
+    return dataclasses.replace(config, **top)
 
 
 def _read_config_dict(path: Path) -> dict:
-    """The raw dict of a saved config.json (one-line ValueError if it is missing or not a config)."""
+    """The raw dict of a saved config.json (one-line ValueError if it is missing, not a config, or an older
+    version's flat layout)."""
     try:
         raw = json.loads(path.read_text())
     except FileNotFoundError:
@@ -353,26 +500,27 @@ def _read_config_dict(path: Path) -> dict:
         raise ValueError(f"--resume: cannot read {path}: {err}") from err
     if not (isinstance(raw, dict) and isinstance(raw.get("preset"), dict) and isinstance(raw.get("sac"), dict)):
         raise ValueError(f"--resume: {path} is not a training config (no preset / sac sections)")
+    legacy = _legacy_fields(raw)
+    if legacy:
+        raise ValueError(f"--resume: {_legacy_message(path, legacy)}; start a new run in another --log-dir")
     return raw
 
 
-_TRAIN_NAMES = frozenset(f.name for f in _TRAIN_FIELDS)
-_PRESET_NAMES = frozenset(f.name for f in _PRESET_FIELDS)
-
-
-def _section(name: str) -> str | None:
-    """Where field `name` lives in a saved config dict: None (top level), "preset" or "sac"."""
-    return None if name in _TRAIN_NAMES else "preset" if name in _PRESET_NAMES else "sac"
+def _lookup(raw: dict, path: str) -> Any:
+    """The value at dotted `path` of a config dict (None where it lacks it)."""
+    *sections, name = path.split(".")
+    for section in sections:
+        raw = raw.get(section) or {}
+    return raw.get(name)
 
 
 def fixed_on_resume(raw: dict) -> dict[str, Any]:
-    """{name: value} of the `FIXED_ON_RESUME` fields of a config dict laid out as `TrainConfig.to_json` writes
-    it (lists as tuples; None for a field it lacks)."""
+    """{dotted path: value} of the `FIXED_ON_RESUME` fields of a config dict laid out as `TrainConfig.to_json`
+    writes it (lists as tuples; None for a field it lacks)."""
     out = {}
-    for name in FIXED_ON_RESUME:
-        section = _section(name)
-        value = (raw if section is None else raw.get(section) or {}).get(name)
-        out[name] = tuple(value) if isinstance(value, list) else value
+    for path in FIXED_ON_RESUME:
+        value = _lookup(raw, path)
+        out[path] = tuple(value) if isinstance(value, list) else value
     return out
 
 
@@ -380,35 +528,33 @@ def resume_config(given: dict[str, Any]) -> TrainConfig:
     """The config of the run in `given["log_dir"]` (its config.json) with the other `given` flags applied.
 
     Args:
-      given: {field name: value} of the flags on the command line (`given_flags`); lists as tuples.
+      given: {flag field name: value} of the flags on the command line (`given_flags`); lists as tuples.
     Raises:
-      ValueError (one line) if there is no saved config, or a flag of `FIXED_ON_RESUME` changes its value.
+      ValueError (one line) if there is no saved config, it is an older version's flat one, or a flag of
+      `FIXED_ON_RESUME` changes its value.
     """
     log_dir = Path(given.get("log_dir", TrainConfig.log_dir))
     path = log_dir / "config.json"
     raw = _read_config_dict(path)
     over = {k: v for k, v in given.items() if k not in ("log_dir", "resume")}
     saved = fixed_on_resume(raw)
-    fixed = [name for name in FIXED_ON_RESUME if name in over and over[name] != saved[name]]
+    fixed = [p for p in FIXED_ON_RESUME if _PATH_FLAGS[p] in over and over[_PATH_FLAGS[p]] != saved[p]]
     if fixed:
-        changes = ", ".join(f"{_as_flag(n, over[n])} (it has {_as_flag(n, saved[n])})" for n in fixed)
+        changes = ", ".join(f"{_as_flag(_PATH_FLAGS[p], over[_PATH_FLAGS[p]])} (it has "
+                            f"{_as_flag(_PATH_FLAGS[p], saved[p])})" for p in fixed)
         raise ValueError(f"--resume cannot change {changes} of the run in {log_dir}: a run keeps its task, algorithm "
                          f"and array shapes; start a new run in another --log-dir to change them")
-    raw = {**raw, "preset": dict(raw["preset"]), "sac": dict(raw["sac"])}
-    for name, value in over.items():
-        section = _section(name)
-        (raw if section is None else raw[section])[name] = value
-    if "reward_scale" in over:  # as in resolve_config: an explicit reward scale is also the SAC one
-        raw["sac"]["reward_scale"] = over["reward_scale"]
-    raw.update(log_dir=str(log_dir), resume=True)
     try:
-        return _config_from_dict(raw)
+        config = _config_from_dict({**raw, "log_dir": str(log_dir), "resume": True})
     except TypeError as err:  # a field this version does not know (or lacks)
         raise ValueError(f"--resume: {path} does not fit this version's TrainConfig: {err}") from err
+    if "reward_scale" in over:  # as in resolve_config: an explicit reward scale is also the SAC one
+        config = dataclasses.replace(config, sac=dataclasses.replace(config.sac, reward_scale=over["reward_scale"]))
+    return with_flags(config, **over)
 
 
 def _as_flag(name: str, value: Any) -> str:
-    """Field `name` = `value` as it is typed on the command line (`--num-envs 4`, `--no-obstacles`)."""
+    """Flag field `name` = `value` as it is typed on the command line (`--num-envs 4`, `--no-obstacles`)."""
     if isinstance(value, bool):
         return _flag(name) if value else "--no-" + _flag(name)[2:]
     if isinstance(value, (tuple, list)):

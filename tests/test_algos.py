@@ -42,7 +42,7 @@ def _stored_in(log_dir: Path, argv: list[str]) -> replay_lib.Transition:
     """The transitions in the final checkpoint of the run in `log_dir` (rows [0, size) of the replay)."""
     trainer = train.Trainer(resolve_config(argv + ["--log-dir", "unused"]), planner_pool=False)
     try:
-        template = {"sac": trainer._init_agent(jax.random.PRNGKey(0)), "replay": replay_lib.init(trainer.buffer),
+        template = {"agent": trainer._init_agent(jax.random.PRNGKey(0)), "replay": replay_lib.init(trainer.buffer),
                     "key": jax.random.PRNGKey(0)}
     finally:
         trainer.close()
@@ -129,7 +129,7 @@ def test_planner_flags_reach_the_pool_workers():
         assert t.pool._planner_kwargs["simplify"] is False  # raw RRT-Connect paths, as the original code
     finally:
         t.close()
-    assert resolve_config(TINY).planner_simplify, "shortcutting is on by default (the paper)"
+    assert resolve_config(TINY).planner.simplify, "shortcutting is on by default (the paper)"
 
 
 @pytest.mark.parametrize("argv, message", [

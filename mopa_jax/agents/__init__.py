@@ -1,4 +1,7 @@
-"""SAC agent for MoPA-RL: networks (tanh-Gaussian policy, twin Q) and the SMDP update."""
+"""The RL agents of MoPA-RL: SAC (tanh-Gaussian policy, twin Q, the SMDP update) and TD3, behind one `Agent`
+protocol; `AGENTS` maps the algorithm table's agent names (`train_config.Algorithm.agent`) to them."""
+
+from mopa_jax.agents.agent import Agent
 
 from mopa_jax.agents.networks import SACNetworks, make_sac_networks
 from mopa_jax.agents.sac import (
@@ -14,8 +17,16 @@ from mopa_jax.agents.sac import (
     smdp_discount,
     smdp_target,
 )
+from mopa_jax.agents.sac import SAC
+from mopa_jax.agents.td3 import TD3
+
+AGENTS: dict[str, Agent] = {"sac": SAC, "td3": TD3}
 
 __all__ = [
+    "AGENTS",
+    "Agent",
+    "SAC",
+    "TD3",
     "SACConfig",
     "SACMetrics",
     "SACNetworks",

@@ -25,6 +25,7 @@ tests pin it: tests/agents/test_sac.py re-computes one update in numpy).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, Callable
@@ -35,6 +36,7 @@ import optax
 from flax import struct
 
 from mopa_jax import replay as replay_lib
+from mopa_jax.agents.agent import Agent
 from mopa_jax.agents.networks import Params, SACNetworks, make_sac_networks
 from mopa_jax.replay import Transition
 
@@ -324,3 +326,11 @@ def scan_updates(update: Callable, state: Any, replay_state: replay_lib.ReplaySt
     state, metrics = jax.lax.scan(one_update, state, jax.random.split(key, num_updates))
     finite = jnp.all(metrics.finite)
     return state, jax.tree.map(partial(jnp.mean, axis=0), metrics).replace(finite=finite)
+
+
+def sac_config(sac: SACConfig, discrete_actions: int = 0) -> SACConfig:
+    """The trainer's SAC config: `sac`, with a discrete head of `discrete_actions` classes if > 0."""
+    return dataclasses.replace(sac, discrete_actions=discrete_actions) if discrete_actions else sac
+
+
+SAC = Agent(make_config=sac_config, make_networks=make_networks, init=init_sac_state, update_many=sac_update_many)

@@ -27,6 +27,7 @@ import optax
 from flax import struct
 
 from mopa_jax import replay as replay_lib
+from mopa_jax.agents.agent import Agent
 from mopa_jax.agents.networks import Params, PolicyModule, SACNetworks, TwinQModule
 from mopa_jax.agents.sac import SACConfig, scan_updates, smdp_discount
 from mopa_jax.replay import Transition
@@ -203,3 +204,14 @@ def td3_update_many(state: TD3State, replay_state: replay_lib.ReplayState, key: 
     ``batch_sharding`` places each sampled batch (data-parallel losses, as `sac.sac_update_many`)."""
     return scan_updates(partial(td3_update, config=config), state, replay_state, key, config.batch_size,
                         num_updates, batch_sharding)
+
+
+def td3_config(sac: SACConfig, discrete_actions: int = 0, **settings) -> TD3Config:
+    """The trainer's TD3 config: the shared hyperparameters of `sac` plus the TD3 `settings` (`TD3Config` fields)."""
+    if discrete_actions:
+        raise ValueError("TD3 has no discrete action head")
+    return TD3Config.from_sac(sac, **settings)
+
+
+TD3 = Agent(make_config=td3_config, make_networks=make_networks, init=init_td3_state, update_many=td3_update_many,
+            settings="td3", eval_deterministic=True)

@@ -114,6 +114,12 @@ class Env:
     # Whether the plan-following increment w_k - q is clipped to +-dq_step (the original's Sawyer envs);
     # 2D Push sets False (its original passes the increment unclipped). A class constant, not a field.
     PLAN_INCREMENT_CLIP = True
+    # Task facts of the subclasses (class constants, not fields): the default render camera; the end-effector
+    # action's Cartesian box (lo, hi) of the IK site (`ik.make_ik_space`; its length is the position dims, None:
+    # no IK) and its rotation dims (0 or 3).
+    RENDER_CAMERA = "frontview"
+    IK_BOX = None  # ((lo, ...), (hi, ...)) in subclasses
+    IK_ROT_DIMS = 0
 
     name: str
     mj_model: mujoco.MjModel
@@ -221,6 +227,26 @@ class Env:
     def planner_spec(self) -> PlannerSpec:
         """Plain data for the motion planner workers."""
         raise NotImplementedError
+
+    @property
+    def ik_site_id(self) -> int:
+        """The site the end-effector actions move (`mopa_jax.ik`); -1: none."""
+        return -1
+
+    def twin_step(self, d: mujoco.MjData, target: np.ndarray, ctrl_state: np.ndarray,
+                  q_ref: np.ndarray | None = None) -> np.ndarray:
+        """One env step of the CPU twin `d` towards `target` ((action_size,)) with the task's controller (reference
+        `q_ref`, see `step`); returns the new controller memory (`EnvState.ctrl_state`)."""
+        raise NotImplementedError
+
+    def initial_qpos(self) -> np.ndarray:
+        """(nq,) float64 noise-free initial state of the task (for pictures)."""
+        return np.array(self.mj_model.qpos0, np.float64)
+
+    def cpu_reset_qpos(self, rng: np.random.Generator) -> np.ndarray:
+        """(nq,) float64 start layout drawn with numpy `rng` (planner benchmarks): the initial pose, with the
+        objects the task places at random drawn where it does so on CPU (default: none, `initial_qpos`)."""
+        return np.array(self.mj_model.qpos0, np.float64)
 
     # ---- pure API ------------------------------------------------------------------------------
     def reset(self, key: jax.Array, time_limit: jax.Array | int | None = None) -> EnvState:

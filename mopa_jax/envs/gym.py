@@ -106,20 +106,6 @@ def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
     return total
 
 
-def _cpu_step(env: Env, d: mujoco.MjData, target: np.ndarray, ctrl_state: np.ndarray,
-              q_ref: np.ndarray | None = None) -> np.ndarray:
-    """One env step of the CPU twin with the task's controller (reference `q_ref`, see `Env.step`); returns the
-    new controller memory."""
-    if env.name == "push2d":
-        from mopa_jax.envs.push2d import cpu_step
-
-        return cpu_step(env, d, target, ctrl_state, q_ref=q_ref)
-    from mopa_jax.envs.sawyer import cpu_step
-
-    cpu_step(env, d, target)
-    return ctrl_state
-
-
 def _plan_increment(task: Env, increment: np.ndarray) -> np.ndarray:
     """`w_k - q` clipped to +-dq_step where the task clips it (`Env.PLAN_INCREMENT_CLIP`), as `plan_follow_target`."""
     return np.clip(increment, -task.dq_step, task.dq_step) if task.PLAN_INCREMENT_CLIP else increment
@@ -206,7 +192,7 @@ class MopaEnv(gymnasium.Env):
         `q_ref` (dof,) the controller's reference (default: the measured joints; see `Env.step`)."""
         env, d = self.task, self.data
         warnings_before = d.warning[_BADQACC].number
-        self._ctrl_state = _cpu_step(env, d, np.asarray(target, np.float64), self._ctrl_state, q_ref)
+        self._ctrl_state = env.twin_step(d, np.asarray(target, np.float64), self._ctrl_state, q_ref)
         force = cpu_contact_force(env, d)
         self._steps += 1
         unstable = (d.warning[_BADQACC].number > warnings_before

@@ -76,6 +76,9 @@ class Push2D(Env):
     """The 2D Push task; build it with `make_push2d` or `mopa_jax.envs.make("push2d")`."""
 
     PLAN_INCREMENT_CLIP = False  # the original's 2D env adds w_k - q to the previous desired state unclipped
+    RENDER_CAMERA = "top"
+    IK_BOX = ((-0.41, -0.41), (0.41, 0.41))  # x, y of the fingertip; no orientation
+    IK_ROT_DIMS = 0
 
     box_body: int = -1
     target_body: int = -1
@@ -143,6 +146,27 @@ class Push2D(Env):
             ith_step_size=self.preset.ith_step_size, ith_trials=self.preset.ith_trials,
             joint_margin=self.preset.joint_margin,
         )
+
+    @property
+    def ik_site_id(self) -> int:
+        return self.fingertip_site
+
+    def twin_step(self, d, target, ctrl_state, q_ref=None):
+        return cpu_step(self, d, target, ctrl_state, q_ref=q_ref)
+
+    def initial_qpos(self) -> np.ndarray:
+        return np.asarray(self.reset(jax.random.PRNGKey(0)).mjx_data.qpos, np.float64)
+
+    def cpu_reset_qpos(self, rng: np.random.Generator) -> np.ndarray:
+        """qpos0 with the box and target drawn in their reset region (as `_init_qpos_qvel`, by rejection)."""
+        qpos = np.array(self.mj_model.qpos0, np.float64)
+        while True:
+            goal, box = rng.uniform(REGION_LOW, REGION_HIGH, (2, 2))
+            if np.sqrt(np.sum((box - goal) ** 2) + 0.015 ** 2) > 0.1 and goal[0] <= box[0]:
+                break
+        qpos[list(self.target_qpos)] = goal
+        qpos[list(self.box_qpos)] = box
+        return qpos
 
 
 LEAN_PHYSICS = LeanPhysics(timestep=0.02, iterations=8, ls_iterations=6, tolerance=1e-6, max_contact_points=8)

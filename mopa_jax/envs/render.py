@@ -19,7 +19,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-DEFAULT_CAMERA = {"push2d": "top"}  # Sawyer scenes: "frontview"
 _BACKENDS = ("egl", "osmesa")
 
 
@@ -72,7 +71,7 @@ class FrameRenderer:
     def __init__(self, env, width: int = 640, height: int = 480, camera: str | None = None):
         m = env.mj_model
         self.env, self.width, self.height = env, width, height
-        camera = camera or DEFAULT_CAMERA.get(env.name, "frontview")
+        camera = camera or env.RENDER_CAMERA
         self.cam = mujoco.MjvCamera()
         self.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self.cam.fixedcamid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
@@ -137,14 +136,8 @@ class FrameRenderer:
 
 
 def initial_qpos(env) -> np.ndarray:
-    """The noise-free initial state of a task (for pictures)."""
-    import jax
-
-    if env.name == "push2d":
-        return np.asarray(env.reset(jax.random.PRNGKey(0)).mjx_data.qpos, np.float64)
-    qpos = env.mj_model.qpos0.copy()
-    qpos[env.robot_qpos_ids] = env.init_arm_qpos
-    return qpos
+    """The noise-free initial state of a task (for pictures): `Env.initial_qpos`."""
+    return env.initial_qpos()
 
 
 def main(argv: list[str] | None = None) -> None:

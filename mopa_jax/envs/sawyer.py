@@ -88,6 +88,9 @@ class SawyerEnv(Env):
     ee_body: int = -1
     n_ctrl: int = 7
 
+    IK_BOX = ((-1.2, -1.2, 0.0), (1.2, 1.2, 2.0))  # xyz of grip_site in the world box, plus its rotation
+    IK_ROT_DIMS = 3
+
     # ---- hooks -------------------------------------------------------------------------------------
     def _init_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         k_arm, k_task = jax.random.split(key)
@@ -125,6 +128,22 @@ class SawyerEnv(Env):
             attached=attached, time_limit=p.planner_time_limit, planner_range=p.planner_range,
             ith_step_size=p.ith_step_size, ith_trials=p.ith_trials, joint_margin=p.joint_margin,
         )
+
+    @property
+    def ik_site_id(self) -> int:
+        return self.grip_site
+
+    def twin_step(self, d, target, ctrl_state, q_ref=None):
+        cpu_step(self, d, target)
+        return ctrl_state
+
+    def initial_qpos(self) -> np.ndarray:
+        qpos = np.array(self.mj_model.qpos0, np.float64)
+        qpos[self.robot_qpos_ids] = self.init_arm_qpos
+        return qpos
+
+    def cpu_reset_qpos(self, rng: np.random.Generator) -> np.ndarray:
+        return self.initial_qpos()
 
     def cpu_ctrl(self, d: mujoco.MjData, target: np.ndarray) -> np.ndarray:
         """The per-substep control target of the CPU twin (mirrors `_step_target`)."""

@@ -1,0 +1,117 @@
+"""The config groups of TrainConfig (sac / td3 / ik / planner): flags, validation, config.json, --resume, the
+device-step cache key and the agent registry. Nothing here compiles a device step."""
+
+import dataclasses
+import json
+
+import pytest
+
+from mopa_jax import evaluate, train
+from mopa_jax.agents import AGENTS, TD3
+from mopa_jax.agents.td3 import TD3Config
+from mopa_jax.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, PlannerSettings, TD3Settings,
+                                   config_from_json, resolve_config, with_flags)
+
+from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less modules)
+
+GROUP_FLAGS = ["--td3-target-noise", "0.3", "--td3-noise-clip", "0.4", "--td3-action-noise", "0.2",
+               "--td3-policy-delay", "3", "--ik-action-range", "0.05", "--planner-workers", "2",
+               "--planner-algorithm", "rrt_star", "--no-planner-simplify", "--invalid-target", "naive"]
+
+
+def test_the_old_flags_reach_the_nested_groups():
+    cfg = resolve_config(GROUP_FLAGS)
+    assert cfg.td3 == TD3Settings(target_noise=0.3, noise_clip=0.4, action_noise=0.2, policy_delay=3)
+    assert cfg.ik == IKSettings(action_range=0.05)
+    assert cfg.planner == PlannerSettings(workers=2, algorithm="rrt_star", simplify=False, invalid_target="naive")
+    default = resolve_config([])
+    assert (default.td3, default.ik, default.planner) == (TD3Settings(), IKSettings(), PlannerSettings())
+    assert (default.td3.target_noise, default.td3.noise_clip, default.td3.action_noise, default.td3.policy_delay,
+            default.ik.action_range) == (0.2, 0.5, 0.1, 2, 0.0)
+    assert FLAG_PATHS["batch_size"] == "sac.batch_size" and FLAG_PATHS["invalid_target"] == "planner.invalid_target"
+    assert with_flags(default, planner_workers=3, batch_size=64, num_envs=4) == dataclasses.replace(
+        default, num_envs=4, planner=PlannerSettings(workers=3), sac=dataclasses.replace(default.sac, batch_size=64))
+
+
+@pytest.mark.parametrize("make, flag", [
+    (lambda: TD3Settings(policy_delay=0), "td3_policy_delay must be >= 1 (--td3-policy-delay), got 0"),
+    (lambda: TD3Settings(noise_clip=-1.0), "td3_noise_clip must be >= 0 (--td3-noise-clip)"),
+    (lambda: TD3Settings(action_noise=float("nan")), "td3_action_noise must be >= 0 (--td3-action-noise)"),
+    (lambda: IKSettings(action_range=-0.1), "ik_action_range must be >= 0 (--ik-action-range)"),
+    (lambda: PlannerSettings(workers=-1), "planner_workers must be >= 0 (--planner-workers)"),
+    (lambda: PlannerSettings(algorithm="prm"), "unknown planner_algorithm 'prm' (--planner-algorithm); valid: "
+                                               "rrt_connect, rrt_star"),
+    (lambda: PlannerSettings(invalid_target="skip"), "unknown invalid_target 'skip' (--invalid-target)"),
+])
+def test_group_validation_names_the_flag(make, flag):
+    with pytest.raises(ValueError, match=flag.replace("(", r"\(").replace(")", r"\)")):
+        make()
+
+
+def test_cli_reports_a_bad_group_value_in_one_line(tmp_path, capsys):
+    assert train.main(["--planner-workers", "-2", "--log-dir", str(tmp_path / "x")]) == 2
+    assert capsys.readouterr().err == "error: planner_workers must be >= 0 (--planner-workers), got -2\n"
+
+
+def test_nested_config_json_round_trips_through_resume(tmp_path):
+    log_dir = tmp_path / "run"
+    saved = train.prepare_log_dir(resolve_config(TINY + GROUP_FLAGS[:-2] + ["--log-dir", str(log_dir)]))
+    raw = json.loads((log_dir / "config.json").read_text())
+    assert raw["td3"] == {"target_noise": 0.3, "noise_clip": 0.4, "action_noise": 0.2, "policy_delay": 3}
+    assert raw["ik"] == {"action_range": 0.05}
+    assert raw["planner"] == {"workers": 2, "algorithm": "rrt_star", "simplify": False, "invalid_target": "backoff"}
+    assert not set(raw) & {"td3_target_noise", "planner_workers", "ik_action_range", "invalid_target"}
+    assert config_from_json(log_dir / "config.json") == dataclasses.replace(saved, resume=False)
+    resumed = resolve_config(["--log-dir", str(log_dir), "--resume"])
+    assert resumed == dataclasses.replace(saved, resume=True)
+    more = resolve_config(["--log-dir", str(log_dir), "--resume", "--planner-workers", "3", "--td3-action-noise",
+                           "0.15", "--planner-simplify", "--ik-action-range", "0.1"])
+    assert more == dataclasses.replace(saved, resume=True, td3=dataclasses.replace(saved.td3, action_noise=0.15),
+                                       ik=IKSettings(action_range=0.1),
+                                       planner=dataclasses.replace(saved.planner, workers=3, simplify=True))
+
+
+def test_an_old_flat_config_json_is_a_one_line_error(tmp_path, capsys):
+    log_dir = tmp_path / "run"
+    train.prepare_log_dir(resolve_config(TINY + ["--log-dir", str(log_dir)]))
+    raw = json.loads((log_dir / "config.json").read_text())
+    flat = {k: v for k, v in raw.items() if k not in ("td3", "ik", "planner")}
+    flat.update(td3_target_noise=0.2, td3_noise_clip=0.5, td3_action_noise=0.1, td3_policy_delay=2,
+                ik_action_range=0.0, planner_workers=1, planner_algorithm="rrt_connect", planner_simplify=True,
+                invalid_target="backoff")
+    (log_dir / "config.json").write_text(json.dumps(flat))
+    assert train.main(["--log-dir", str(log_dir), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --resume: {log_dir / 'config.json'} is the flat config of an older version "
+                          f"(ik_action_range, invalid_target, planner_algorithm,") and err.count("\n") == 1, err
+    with pytest.raises(evaluate.CheckpointError, match="flat config of an older version"):
+        evaluate.load_config(log_dir)
+
+
+def test_fixed_and_host_only_paths_name_config_fields():
+    # Every leaf of a TrainConfig: the flags' paths plus the three fields that have no flag.
+    leaves = set(FLAG_PATHS.values()) | {"preset.total_steps", "sac.reward_scale", "sac.discrete_actions"}
+    keyed = {path for path, _ in train.device_key(resolve_config(TINY))}
+    assert set(FIXED_ON_RESUME) <= keyed and set(train.HOST_ONLY_FIELDS) <= leaves
+    assert keyed | set(train.HOST_ONLY_FIELDS) == leaves and not keyed & set(train.HOST_ONLY_FIELDS)
+
+
+def test_device_key_leaves_out_the_host_only_planner_settings():
+    base = resolve_config(TINY)
+    host = resolve_config(TINY + ["--planner-workers", "3", "--planner-algorithm", "rrt_star", "--invalid-target",
+                                  "naive", "--no-planner-simplify", "--seed", "4"])
+    assert train.device_key(host) == train.device_key(base)
+    for flags in (["--td3-policy-delay", "3"], ["--ik-action-range", "0.05"], ["--batch-size", "32"],
+                  ["--max-path-len", "30"]):
+        assert train.device_key(resolve_config(TINY + flags)) != train.device_key(base), flags
+
+
+def test_every_algo_has_a_registered_agent_and_td3_reads_its_group():
+    assert {a.agent for a in ALGORITHMS.values()} <= set(AGENTS)
+    cfg = resolve_config(["--algo", "mopa_td3", "--td3-target-noise", "0.3", "--td3-policy-delay", "4"])
+    agent = AGENTS[cfg.algorithm.agent]
+    assert agent is TD3 and agent.settings == "td3" and agent.eval_deterministic
+    made = agent.make_config(cfg.sac, discrete_actions=0, **dataclasses.asdict(getattr(cfg, agent.settings)))
+    assert made == TD3Config.from_sac(cfg.sac, target_noise=0.3, noise_clip=0.5, action_noise=0.1, policy_delay=4)
+    sac = AGENTS["sac"]
+    assert sac.make_config(cfg.sac) is cfg.sac and sac.make_config(cfg.sac, discrete_actions=2).discrete_actions == 2
