@@ -1,8 +1,8 @@
 """Evaluate a trained agent: `python -m mopa_jax.evaluate --checkpoint runs/x [--episodes N] [--video out.mp4]`.
 
 Loads the run's `config.json` and the agent from its checkpoint (written by `Trainer._save`), rebuilds the
-trainer's env, jitted rollout steps and planner pool from the config, and runs `Trainer.evaluate` (the
-same code as the evaluation rows of metrics.csv: the first episode of each of `num_envs` fresh envs, in
+trainer's env, jitted rollout steps and planner pool from the config, and runs `Trainer.evaluate`
+(`evaluator.Evaluator`: the same code as the evaluation rows of metrics.csv: the first episode of each of `num_envs` fresh envs, in
 rounds; MoPA-SAC samples the stochastic policy and routes large actions to the planner, the baselines act
 deterministically). Prints success rate, return, contact force, episode length and planner use. With
 `--video`, the first episode of env 0 is rendered offscreen (EGL or OSMesa) with the goal of each planned

@@ -25,7 +25,7 @@ direct actions in the original) target their waypoint as given.
 
 Differences from the original, on purpose:
 - A failed plan (the planner found no path; or, with a path buffer shorter than the horizon, a path
-  longer than the buffer, see `train.pack_plans`) executes one env step that holds the current joints and, on Sawyer Lift, the fingers (gripper command
+  longer than the buffer, see `planner_link.pack_plans`) executes one env step that holds the current joints and, on Sawyer Lift, the fingers (gripper command
   0: "hold where they are"), where the original advanced the episode counter without simulating
   anything; the stored transition is the same (s, u, r, s', H = 1), u being the policy's action.
 - Sawyer Lift's gripper command of the decision is applied on every waypoint of a planned path (the
@@ -90,7 +90,7 @@ class RolloutSpec:
       space: the MoPA action space (rescaling and routing).
       gamma: discount inside options.
       max_path_len: longest path (waypoints) an env can hold; the trainer sizes it to the horizon by default,
-        which no env can execute past (`train.pack_plans`).
+        which no env can execute past (`planner_link.pack_plans`).
       reuse_m: reused sub-segments per planner path (M).
       use_planner: False for the plain SAC baseline (every action is direct).
       direct_scale_by_omega: True for MoPA (direct step = f(u) = dq_step u / omega); False for SAC,

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-# The loop phases `Trainer._lap` times (metrics.csv's time_* columns); the rest of a window is "other".
+# The loop phases `metrics.PhaseTimer` times (metrics.csv's time_* columns); the rest of a window is "other".
 PHASES = ("decide", "planner_wait", "env_step", "update")
 
 

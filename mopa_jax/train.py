@@ -15,11 +15,17 @@ every 10,000 *updates* (= stored transitions, which include reused segments); Mo
 stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
 paper's x axis.
 
-Plan delivery (`pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
+Plan delivery (`planner_link.pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
 `receive_plans`, which also holds the gripper). The path buffer (`TrainConfig.path_buffer_len`) is by
 default the horizon, so no plan is cut where it matters: a longer plan runs until the time limit ends the
 episode, as in the original (an env cannot pass waypoint `horizon`). With a smaller `--max-path-len` such a
 plan fails instead of being cut. Either way it is counted as `plan_too_long` in metrics.csv.
+
+The parts: `device_steps` compiles a config's steps (`DeviceSteps`); `collect.collect_step` is one
+decide -> plan -> advance iteration on them; `planner_link.PlannerLink` is the planner round trip (request
+ids, the stash of the other rollout's plans, packing, delivery); `evaluator.Evaluator` plays the evaluation
+episodes; `metrics` holds the counters, the metrics rows, CSV / TensorBoard and the eval videos. `Trainer`
+builds them and runs the loop.
 
 Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3),
 the action space and the collector's static switches (`RolloutSpec`); baselines have no planner pool.
@@ -27,6 +33,7 @@ the action space and the collector's static switches (`RolloutSpec`); baselines 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -36,71 +43,38 @@ import os
 import signal
 import sys
 import time
-from collections import Counter, OrderedDict
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 import mopa_jax
 from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax import collect
 from mopa_jax import envs
 from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax import status as status_lib
 from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import AGENTS
+from mopa_jax.evaluator import Evaluator
 from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
+# METRIC_FIELDS, Counters, EVAL_ID_OFFSET and pack_plans are also this module's names (their old home).
+from mopa_jax.metrics import (METRIC_FIELDS, Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv,
+                              eval_row)
+from mopa_jax.planner_link import EVAL_ID_OFFSET, TRAIN_ID_OFFSET, Lane, PlannerLink, pack_plans, start_pool
 from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, compile_step_envs, finish_step, init_rollout,
                               receive_plans, route_decisions, sample_actions, step_targets)
 from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
-METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
-                 "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s", "critic_loss", "actor_loss", "alpha",
-                 "entropy", "train_success_rate", "plans", "plan_interpolated", "plan_planned",
-                 "plan_goal_adjusted", "plan_failed", "plan_too_long", "contact_overflow_steps", "mean_path_len", "decisions_per_s", "time_decide",
-                 "time_planner_wait", "time_env_step", "time_update")
-
-
-EVAL_ID_OFFSET = 1_000_000
 AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
 
 
 class TrainingError(RuntimeError):
     """A run stopped on purpose (NaN losses, bad log dir)."""
-
-
-@dataclass
-class Counters:
-    """Host-side run counters; saved in checkpoints."""
-
-    env_steps: int = 0
-    transitions: int = 0
-    planner_transitions: int = 0
-    reused_transitions: int = 0
-    updates: int = 0
-    update_debt: float = 0.0
-    next_eval: int = 0
-    next_ckpt: int = 0
-    wall_s: float = 0.0
-    plan_status: Counter = field(default_factory=Counter)
-    plans_too_long: int = 0
-    contact_overflow_steps: int = 0
-    path_len_sum: int = 0
-
-    def to_dict(self) -> dict:
-        d = dict(self.__dict__)
-        d["plan_status"] = dict(self.plan_status)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Counters":
-        d = dict(d)
-        d["plan_status"] = Counter(d.get("plan_status", {}))
-        return cls(**d)
 
 
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
@@ -250,6 +224,27 @@ def finish_and_store(env, spec: RolloutSpec, rs, replay, env_state, stepped, key
     return rs, replay, out
 
 
+@dataclass
+class _Run:
+    """The state of one `Trainer.run` between loop iterations: device state, counters, logging windows."""
+
+    agent: Any  # the agent state (SACState / TD3State)
+    replay: Any
+    key: jax.Array
+    rs: Any  # the training RolloutState
+    counters: Counters
+    lane: Lane  # the training rollout's planner requests
+    start_wall: float  # wall clock of the run's start (continued across --resume)
+    deadline: float = math.inf  # wall clock of --max-minutes
+    window: Window | None = None  # start of the next metrics row's window
+    status_prev: status_lib.Snapshot | None = None
+    status_last: float | None = None  # `perf_counter` of the last status line
+    last_metrics: Any = None  # of the last update chunk
+    train_success: list = field(default_factory=list)  # training episodes' successes since the last row
+    episodes: int = 0  # training episodes finished since this run() started
+    successes: int = 0
+
+
 class Trainer:
     """Builds env, agent, replay, planner pool and the jitted steps from a `TrainConfig`, and runs them."""
 
@@ -258,7 +253,6 @@ class Trainer:
         the same shapes in this process); `planner_pool=False` starts no planner workers (for inspecting
         shapes or restoring a checkpoint; `run` then cannot plan)."""
         self.config = config
-        preset = config.preset
         steps = device_steps(config)
         self.steps = steps
         self.env, self.spec, self.networks, self.buffer = steps.env, steps.spec, steps.networks, steps.buffer
@@ -269,133 +263,86 @@ class Trainer:
         self._step_targets, self._step_envs = steps.step_targets, steps.step_envs
         self._finish_and_store = steps.finish_and_store
         self._init_rollout, self._init_replay, self._update = steps.init_rollout, steps.init_replay, steps.update
+        self.timer = PhaseTimer()  # host seconds per loop phase: since the last eval row, and in all
+        self.videos = EvalVideos(self.env, Path(config.log_dir), config.video_every, config.eval_interval)
         self.pool = None
-        self.timing: Counter = Counter()  # host seconds per loop phase since the last eval (see _lap)
-        self._phase_s: Counter = Counter()  # the same since the run started (the status line's windows)
-        self._window_decisions = 0
-        self._serial = 0
-        self._stash: dict = {}  # finished plans collected for the other rollout (train vs eval)
+        self.link: PlannerLink | None = None
         if config.algorithm.planner and planner_pool:
-            from mopa_jax.planner import PlannerPool
+            self.pool = start_pool(config, self.env)
+            self.link = PlannerLink(self.pool, self._receive, self.spec.max_path_len, self.env.horizon, self.env.dof,
+                                    wait_s=5.0 * config.preset.planner_time_limit + 5.0)
 
-            planner = config.planner
-            workers = planner.workers or os.cpu_count() or 1
-            self.pool = PlannerPool(self.env.planner_spec(), num_workers=workers, algorithm=planner.algorithm,
-                                    time_limit=preset.planner_time_limit, seed=config.seed,
-                                    invalid_target=planner.invalid_target, simplify=planner.simplify)
-
-    # ---- device steps -----------------------------------------------------------------------------
+    # ---- the collector's steps (`collect`), under the names the tests use -----------------------------
     def _decide(self, rs, policy_params, key, random_actions: bool = False, deterministic: bool = False):
         """`rollout.decide` on the device: (rollout state, planner requests)."""
-        u = self._sample_actions(rs.env.obs, policy_params, key, random_actions=random_actions,
-                                 deterministic=deterministic)
-        return self._route(rs, u)
+        return collect.decide(self.steps, rs, policy_params, key, random_actions, deterministic)
 
     def _advance(self, rs, replay, key, store=True):
         """`rollout.advance` on the device, storing its transitions in `replay` unless `store` is False."""
-        target, stepping, q_ref = self._step_targets(rs)
-        env_state, stepped = self._step_envs(rs.env, target, stepping, q_ref)
-        return self._finish_and_store(rs, replay, env_state, stepped, key, store)
+        return collect.advance(self.steps, rs, replay, key, store)
 
-    # ---- planner round trip -----------------------------------------------------------------------
-    def _submit(self, requests, waiting: set, id_offset: int) -> None:
-        """Send the masked requests to the pool.
+    @property
+    def _stash(self) -> dict:
+        """Finished plans collected for the other rollout (train vs eval): `PlannerLink.stash`."""
+        return self.link.stash
 
-        A request id is `(env index + id_offset, serial)`: unique per request (so every request gets its own
-        planner seed), with the env recoverable from it; train envs use offset 0, eval envs EVAL_ID_OFFSET.
-        """
-        rows = np.flatnonzero(np.asarray(requests.mask))
-        if len(rows) == 0:
-            return
-        qpos, goal, attach = np.asarray(requests.qpos), np.asarray(requests.goal), np.asarray(requests.attach)
-        batch = []
-        for i in rows:
-            self._serial += 1
-            rid = (int(i) + id_offset, self._serial)
-            batch.append((rid, qpos[i], goal[i], bool(attach[i])))
-            waiting.add(rid)
-        self.pool.submit(batch)
-
-    def _collect(self, waiting: set, block: bool) -> list:
-        """Finished plans whose request id is in `waiting` (others are kept for their rollout)."""
-        mine = [(i, self._stash.pop(i)) for i in list(self._stash) if i in waiting]
-        if not mine:
-            got = self.pool.collect(timeout=0.0)
-            if not got and block:
-                got = self.pool.collect(timeout=5.0 * self.config.preset.planner_time_limit + 5.0, min_results=1)
-            for i, result in got:
-                if i in waiting:
-                    mine.append((i, result))
-                else:
-                    self._stash[i] = result
-        return mine
-
-    def _deliver(self, rs, waiting: set, counters: Counters | None, block: bool, id_offset: int = 0):
-        """Collect finished plans for this rollout and install them on the device."""
-        if self.pool is None or not waiting:
+    def _deliver(self, rs, waiting: set, counters: Counters | None, block: bool, id_offset: int = TRAIN_ID_OFFSET):
+        """`PlannerLink.deliver` on the lane of `id_offset` whose outstanding request ids are `waiting`."""
+        if self.link is None:
             return rs
-        results = [(rid[0] - id_offset, rid, r) for rid, r in self._collect(waiting, block)]
-        if not results:
-            return rs
-        packed = pack_plans([(env_id, r) for env_id, _, r in results[: rs.mode.shape[0]]], rs.mode.shape[0],
-                            self.spec.max_path_len, self.env.horizon, self.env.dof)
-        ids, paths, lens, statuses, too_long = packed
-        for _, rid, _ in results[: rs.mode.shape[0]]:
-            waiting.discard(rid)
-        if counters is not None:
-            counters.plan_status.update(statuses)
-            counters.plans_too_long += too_long
-            counters.path_len_sum += int(np.sum(np.maximum(lens, 1)[ids < len(ids)]))
-        return self._receive(rs, jnp.asarray(ids), jnp.asarray(paths), jnp.asarray(lens))
+        return self.link.deliver(Lane(id_offset, waiting), rs, counters, block)
 
     # ---- evaluation -------------------------------------------------------------------------------
+    @property
+    def evaluator(self) -> Evaluator:
+        """`eval_episodes` episodes on fresh envs with this trainer's steps and planner link."""
+        return Evaluator(self.steps, self.link, self.config.num_envs, self.config.eval_episodes)
+
     def evaluate(self, agent_state, replay, key, on_step=None):
-        """`eval_episodes` episodes on fresh envs (the first episode of each env, in rounds of `num_envs`).
+        """`Evaluator.run`: (metrics dict, replay) of `eval_episodes` episodes (the first of each env)."""
+        return self.evaluator.run(agent_state, replay, key, on_step=on_step)
 
-        MoPA scripts evaluate the stochastic policy, the SAC baselines (and TD3) the deterministic one (TASKS.md 6).
-        `on_step(rs_before, out, rs_after)`, if given, sees every `advance` (e.g. `video.EpisodeRecorder`).
-        Returns (metrics dict, replay) — the replay passes through the donated step unchanged.
-        """
-        n = self.config.num_envs
-        stats = {k: [] for k in ("success", "ret", "length", "contact_force", "planner_fraction")}
-        rounds = math.ceil(self.config.eval_episodes / n)
-        for _ in range(rounds):
-            key, init_key = jax.random.split(key)
-            rs = self._init_rollout(init_key)
-            done = np.zeros(n, bool)
-            first = {k: np.zeros(n) for k in stats}
-            waiting: set = set()
-            while not done.all():
-                key, k1, k2 = jax.random.split(key, 3)
-                rs, requests = self._decide(rs, agent_state.policy_params, k1, deterministic=self._eval_deterministic)
-                if self.pool is not None:
-                    self._submit(jax.device_get(requests), waiting, EVAL_ID_OFFSET)
-                    rs = self._deliver(rs, waiting, None, block=len(waiting) == n, id_offset=EVAL_ID_OFFSET)
-                rs_before = rs
-                rs, replay, out = self._advance(rs, replay, k2, False)
-                if on_step is not None:
-                    on_step(rs_before, out, rs)
-                ep = jax.device_get(out.episodes)
-                new = np.asarray(ep.mask) & ~done
-                for k in first:
-                    first[k][new] = np.asarray(getattr(ep, k))[new]
-                done |= new
-            while self.pool is not None and waiting:  # drain this round's outstanding plans
-                waiting.difference_update(i for i, _ in self._collect(waiting, block=True))
-            for k in stats:
-                stats[k].extend(first[k].tolist())
-        take = self.config.eval_episodes
-        mean = {k: float(np.mean(v[:take])) for k, v in stats.items()}
-        return {"success_rate": mean["success"], "return": mean["ret"], "contact_force": mean["contact_force"],
-                "episode_length": mean["length"], "mp_fraction": mean["planner_fraction"]}, replay
-
-    # ---- the run ----------------------------------------------------------------------------------
+    # ---- the run (paper Alg. 1) -------------------------------------------------------------------
     def run(self) -> Path:
+        """Train until `total_steps` env steps (or Ctrl-C / `max_minutes`); returns the log dir."""
         cfg = self.config
         if cfg.algorithm.planner and self.pool is None:
             raise RuntimeError(f"{cfg.algo} needs the planner pool: build the Trainer with planner_pool=True")
         log_dir = Path(cfg.log_dir)
         ckpt_dir = log_dir / "checkpoint"
+        run = self._start(ckpt_dir)
+        out_of_time = False
+        with contextlib.closing(TensorBoard(log_dir)) as writer, _sigint_flag() as interrupted, \
+                contextlib.closing(_progress(cfg.steps, run.counters.env_steps, cfg.progress)) as bar:
+            self._open_windows(run)
+            while run.counters.env_steps < cfg.steps and not interrupted["set"]:
+                if time.time() >= run.deadline:
+                    out_of_time = True
+                    break
+                out = self._collect(run)  # decide -> plan -> advance -> store
+                stored = self._count(run, out, bar)
+                self._train(run, stored, ckpt_dir)  # SAC updates
+                if self._eval_due(run):
+                    self._log_eval(run, log_dir / "metrics.csv", writer, bar)
+                if run.counters.env_steps >= run.counters.next_ckpt:
+                    self._save(ckpt_dir, run)
+                    run.counters.next_ckpt += cfg.ckpt_interval
+                if status_lib.due(time.perf_counter(), run.status_last, cfg.status_interval_s):
+                    self._status(run, bar)
+        self._save(ckpt_dir, run)
+        steps = run.counters.env_steps
+        if out_of_time:
+            print(f"--max-minutes {cfg.max_minutes} reached at env step {steps}; checkpoint saved in {ckpt_dir}; "
+                  f"continue with --resume", file=sys.stderr)
+        if interrupted["set"]:
+            print(f"interrupted at env step {steps}; checkpoint saved in {ckpt_dir}; continue with --resume",
+                  file=sys.stderr)
+        self.counters = run.counters
+        return log_dir
+
+    def _start(self, ckpt_dir: Path) -> _Run:
+        """A fresh agent, replay and rollout, or with `resume` the checkpoint's agent, replay, key and counters."""
+        cfg = self.config
         key = jax.random.PRNGKey(cfg.seed)
         key, agent_key, roll_key = jax.random.split(key, 3)
         agent_state = jax.device_put(self._init_agent(agent_key), self._replicated)
@@ -414,248 +361,124 @@ class Trainer:
             agent_state = jax.device_put(agent_state, self._replicated)
             replay = jax.device_put(replay, self._replay_sharding)
         rs = self._init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
-        metrics_path = log_dir / "metrics.csv"
-        self._window_decisions = counters.transitions - counters.reused_transitions
-        writer = _TensorBoard(log_dir)
-        total = cfg.steps
-        start_wall = time.time() - counters.wall_s  # wall-clock continues across --resume
-        self._start_wall = start_wall
-        last_metrics = None
-        interrupted = {"flag": False}
+        # The wall clock continues across --resume.
+        return _Run(agent=agent_state, replay=replay, key=key, rs=rs, counters=counters, lane=Lane(TRAIN_ID_OFFSET),
+                    start_wall=time.time() - counters.wall_s)
 
-        def on_sigint(signum, frame):
-            interrupted["flag"] = True
+    def _open_windows(self, run: _Run) -> None:
+        """Start the metrics row's window, the `max_minutes` clock and the status line's window: now."""
+        run.window = Window.now(run.counters)
+        run.deadline = time.time() + 60 * self.config.max_minutes if self.config.max_minutes else math.inf
+        run.status_prev = self._snapshot(run)
 
-        old_handler = signal.signal(signal.SIGINT, on_sigint)
-        bar = _progress(total, counters.env_steps, cfg.progress)
-        train_success = []
-        waiting: set = set()
-        t_rate, s_rate = time.time(), counters.env_steps
-        deadline = time.time() + 60 * cfg.max_minutes if cfg.max_minutes else math.inf
-        out_of_time = False
-        episodes = {"done": 0, "succeeded": 0}  # training episodes finished since this run() started
+    def _collect(self, run: _Run):
+        """One collector iteration on the training lane (`collect.collect_step`); returns its `StepOutput`.
+        Uniform random actions until `start_steps` transitions are stored."""
+        run.key, k_act, k_adv = jax.random.split(run.key, 3)
+        self.timer.start()
+        run.rs, run.replay, out = collect.collect_step(
+            self.steps, self.link, run.lane, run.rs, run.replay, run.agent.policy_params, k_act, k_adv,
+            random_actions=run.counters.transitions < self.config.start_steps, counters=run.counters,
+            timer=self.timer)
+        return out
 
-        def snapshot() -> status_lib.Snapshot:
-            return status_lib.Snapshot(
-                clock=time.perf_counter(), env_steps=counters.env_steps, updates=counters.updates,
-                decisions=counters.transitions - counters.reused_transitions,
-                planner_decisions=counters.planner_transitions, plans=sum(counters.plan_status.values()),
-                episodes=episodes["done"], successes=episodes["succeeded"], phase_s=dict(self._phase_s))
+    def _count(self, run: _Run, out, bar) -> int:
+        """Read the step's small counters back (the iteration's second device sync) and add them up; returns
+        the number of transitions stored."""
+        small = jax.device_get((out.env_steps, out.stored, out.stored_planner, out.stored_reused,
+                                out.contact_overflow, out.episodes.mask, out.episodes.success))
+        self.timer.lap("env_step")
+        steps, stored, stored_planner, stored_reused, overflow, ep_mask, ep_succ = small
+        run.counters.add_step(steps, stored, stored_planner, stored_reused, overflow)
+        finished = np.asarray(ep_succ)[np.asarray(ep_mask)].tolist()
+        run.train_success.extend(finished)
+        run.episodes += len(finished)
+        run.successes += int(sum(finished))
+        bar.update(_bar_steps(bar, int(steps), self.config.steps))
+        return int(stored)
 
-        status_prev, status_last = snapshot(), None
-        try:
-            while counters.env_steps < total and not interrupted["flag"]:
-                if time.time() >= deadline:
-                    out_of_time = True
-                    break
-                key, k_act, k_adv = jax.random.split(key, 3)
-                warmup = counters.transitions < cfg.start_steps
-                tick = time.perf_counter()
-                rs, requests = self._decide(rs, agent_state.policy_params, k_act, random_actions=warmup)
-                if self.pool is not None:
-                    self._submit(jax.device_get(requests), waiting, 0)
-                    tick = self._lap("decide", tick)
-                    rs = self._deliver(rs, waiting, counters, block=len(waiting) == cfg.num_envs)
-                    tick = self._lap("planner_wait", tick)
-                rs, replay, out = self._advance(rs, replay, k_adv)
-                small = jax.device_get((out.env_steps, out.stored, out.stored_planner, out.stored_reused,
-                                        out.contact_overflow, out.episodes.mask, out.episodes.success))
-                tick = self._lap("env_step", tick)
-                steps, stored, stored_planner, stored_reused, overflow, ep_mask, ep_succ = small
-                counters.contact_overflow_steps += int(overflow)
-                counters.env_steps += int(steps)
-                counters.transitions += int(stored)
-                counters.planner_transitions += int(stored_planner)
-                counters.reused_transitions += int(stored_reused)
-                finished = np.asarray(ep_succ)[np.asarray(ep_mask)].tolist()
-                train_success.extend(finished)
-                episodes["done"] += len(finished)
-                episodes["succeeded"] += int(sum(finished))
-                bar.update(_bar_steps(bar, int(steps), total))
-                # One update per stored transition after the warm-up, in fixed-size scan chunks.
-                if counters.transitions >= cfg.start_steps and cfg.updates_per_transition > 0:
-                    counters.update_debt += cfg.updates_per_transition * int(stored)
-                    while counters.update_debt >= cfg.update_chunk:
-                        key, k = jax.random.split(key)
-                        agent_state, last_metrics = self._update(agent_state, replay, k)
-                        counters.update_debt -= cfg.update_chunk
-                        counters.updates += cfg.update_chunk
-                    if cfg.profile and last_metrics is not None:
-                        jax.block_until_ready(last_metrics)
-                    tick = self._lap("update", tick)
-                    if last_metrics is not None and not bool(last_metrics.finite):
-                        self._save(ckpt_dir, agent_state, replay, key, counters)
-                        raise TrainingError(
-                            f"non-finite SAC loss at env step {counters.env_steps} (update {counters.updates}); "
-                            f"checkpoint saved in {ckpt_dir}")
-                if (counters.env_steps >= counters.next_eval or counters.env_steps >= total
-                        or time.time() >= deadline):
-                    key, k = jax.random.split(key)
-                    row, replay = self._eval_row(k, agent_state, replay, counters, last_metrics, start_wall,
-                                                 t_rate, s_rate, train_success)
-                    t_rate, s_rate, train_success = time.time(), counters.env_steps, []
-                    tick = time.perf_counter()
-                    _append_csv(metrics_path, row)
-                    writer.write(row)
-                    bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
-                    counters.next_eval += cfg.eval_interval
-                if counters.env_steps >= counters.next_ckpt:
-                    self._save(ckpt_dir, agent_state, replay, key, counters)
-                    counters.next_ckpt += cfg.ckpt_interval
-                if status_lib.due(time.perf_counter(), status_last, cfg.status_interval_s):
-                    now = snapshot()
-                    _print_status(bar, cfg.progress, status_lib.status_line(
-                        status_prev, now, elapsed_s=time.time() - start_wall, total_steps=total,
-                        planner=cfg.algorithm.planner))
-                    status_prev, status_last = now, now.clock
-        finally:
-            signal.signal(signal.SIGINT, old_handler)
-            bar.close()
-            writer.close()
-        self._save(ckpt_dir, agent_state, replay, key, counters)
-        if out_of_time:
-            print(f"--max-minutes {cfg.max_minutes} reached at env step {counters.env_steps}; checkpoint saved in "
-                  f"{ckpt_dir}; continue with --resume", file=sys.stderr)
-        if interrupted["flag"]:
-            print(f"interrupted at env step {counters.env_steps}; checkpoint saved in {ckpt_dir}; "
-                  f"continue with --resume", file=sys.stderr)
-        self.counters = counters
-        return log_dir
+    def _train(self, run: _Run, stored: int, ckpt_dir: Path) -> None:
+        """One update per stored transition after the warm-up, in fixed-size scan chunks; a non-finite loss
+        stops the run with a checkpoint."""
+        cfg, counters = self.config, run.counters
+        if counters.transitions < cfg.start_steps or cfg.updates_per_transition <= 0:
+            return
+        counters.update_debt += cfg.updates_per_transition * stored
+        while counters.update_debt >= cfg.update_chunk:
+            run.key, k = jax.random.split(run.key)
+            run.agent, run.last_metrics = self._update(run.agent, run.replay, k)
+            counters.update_debt -= cfg.update_chunk
+            counters.updates += cfg.update_chunk
+        if cfg.profile and run.last_metrics is not None:
+            jax.block_until_ready(run.last_metrics)
+        self.timer.lap("update")
+        if run.last_metrics is not None and not bool(run.last_metrics.finite):
+            self._save(ckpt_dir, run)
+            raise TrainingError(f"non-finite SAC loss at env step {counters.env_steps} (update {counters.updates}); "
+                                f"checkpoint saved in {ckpt_dir}")
 
-    def _lap(self, phase: str, tick: float) -> float:
-        """Add the host time since `tick` to `phase`; returns now. Device work that was only dispatched
-        is counted where the host next waits for it, unless `profile` blocks after each phase."""
-        now = time.perf_counter()
-        self.timing[phase] += now - tick
-        self._phase_s[phase] += now - tick
-        return now
+    def _eval_due(self, run: _Run) -> bool:
+        """An eval row is due every `eval_interval` env steps, at the end and when the time budget is spent."""
+        steps = run.counters.env_steps
+        return steps >= run.counters.next_eval or steps >= self.config.steps or time.time() >= run.deadline
 
-    def _eval_row(self, key, agent_state, replay, counters, last_metrics, start_wall, t_rate, s_rate, train_success):
+    def _log_eval(self, run: _Run, metrics_path: Path, writer: TensorBoard, bar) -> None:
+        """Evaluate (with a video every `video_every`-th time) and write the metrics row of the window."""
+        run.key, k = jax.random.split(run.key)
         now = time.time()
-        sps = status_lib.rate(counters.env_steps - s_rate, now - t_rate)
-        recorder = self._video_recorder(counters)
-        ev, replay = self.evaluate(agent_state, replay, key, on_step=recorder)
+        recorder = self.videos.recorder(run.counters.next_eval)
+        ev, run.replay = self.evaluate(run.agent, run.replay, k, on_step=recorder)
         if recorder is not None:
-            self._write_video(recorder, counters.env_steps)
-        status = counters.plan_status
-        plans = sum(status.values())
-        row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
-               "transitions": counters.transitions, "planner_transitions": counters.planner_transitions,
-               "reused_transitions": counters.reused_transitions, "updates": counters.updates, **ev, "steps_per_s": round(sps, 1),
-               "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
-               "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
-        for s in ("interpolated", "planned", "goal_adjusted", "failed"):
-            row[f"plan_{s}"] = status.get(s, 0)
-        row["plan_too_long"] = counters.plans_too_long
-        row["contact_overflow_steps"] = counters.contact_overflow_steps
-        # Time split of the window since the last row (the previous eval is not part of it).
-        for phase, share in status_lib.phase_shares(self.timing, sum(self.timing.values())).items():
-            row[f"time_{phase}"] = round(share, 4)
-        row["decisions_per_s"] = round(status_lib.rate(
-            counters.transitions - counters.reused_transitions - self._window_decisions, now - t_rate), 1)
-        self._window_decisions = counters.transitions - counters.reused_transitions
-        self.timing.clear()
-        for name in ("critic_loss", "actor_loss", "alpha", "entropy"):
-            # TD3 has no alpha / entropy: those stay nan.
-            row[name] = float(getattr(last_metrics, name, float("nan"))) if last_metrics is not None else float("nan")
-        return row, replay
+            self.videos.write(recorder, run.counters.env_steps)
+        row = eval_row(run.counters, ev, now=now, start_wall=run.start_wall, window=run.window,
+                       timing=self.timer.window, train_success=run.train_success, last_metrics=run.last_metrics)
+        self.timer.window.clear()
+        run.window, run.train_success = Window.now(run.counters), []
+        append_csv(metrics_path, row)
+        writer.write(row)
+        bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
+        run.counters.next_eval += self.config.eval_interval
 
-    _video_off = False  # set when no headless GL backend exists: later eval videos are skipped
+    def _snapshot(self, run: _Run) -> status_lib.Snapshot:
+        c = run.counters
+        return status_lib.Snapshot(clock=time.perf_counter(), env_steps=c.env_steps, updates=c.updates,
+                                   decisions=c.decisions, planner_decisions=c.planner_transitions, plans=c.plans,
+                                   episodes=run.episodes, successes=run.successes, phase_s=dict(self.timer.total))
 
-    def _video_recorder(self, counters):
-        """An `EpisodeRecorder` if this eval is a `video_every`-th one (and rendering works), else None."""
-        every = self.config.video_every
-        if not every or self._video_off or (counters.next_eval // self.config.eval_interval) % every:
-            return None
-        from mopa_jax.video import EpisodeRecorder
+    def _status(self, run: _Run, bar) -> None:
+        """Print the status line of the window since the last one."""
+        now = self._snapshot(run)
+        _print_status(bar, self.config.progress, status_lib.status_line(
+            run.status_prev, now, elapsed_s=time.time() - run.start_wall, total_steps=self.config.steps,
+            planner=self.config.algorithm.planner))
+        run.status_prev, run.status_last = now, now.clock
 
-        return EpisodeRecorder()
-
-    def _write_video(self, recorder, env_steps: int) -> None:
-        """Write the recorded eval episode to `<log_dir>/videos/eval_<env_steps>.mp4`."""
-        from mopa_jax.envs.render import RenderUnavailable
-        from mopa_jax.video import write_video
-
-        try:
-            write_video(self.env, recorder, Path(self.config.log_dir) / "videos" / f"eval_{env_steps:09d}.mp4")
-        except RenderUnavailable as err:
-            self._video_off = True
-            print(f"--video-every: eval videos skipped, {err}", file=sys.stderr)
-
-    def _save(self, ckpt_dir, agent_state, replay, key, counters):
-        counters.wall_s = time.time() - self._start_wall
-        ckpt_lib.save(ckpt_dir, {AGENT_KEY: agent_state, "replay": replay, "key": key},
-                      meta={"counters": counters.to_dict(), "config": json.loads(self.config.to_json())})
+    def _save(self, ckpt_dir: Path, run: _Run) -> None:
+        run.counters.wall_s = time.time() - run.start_wall
+        ckpt_lib.save(ckpt_dir, {AGENT_KEY: run.agent, "replay": run.replay, "key": run.key},
+                      meta={"counters": run.counters.to_dict(), "config": json.loads(self.config.to_json())})
 
     def close(self) -> None:
         if self.pool is not None:
             self.pool.close()
             self.pool = None
+            self.link = None
 
 
-def pack_plans(results: list, num_envs: int, length: int, horizon: int, dof: int):
-    """Planner results `[(env index, PlanResult), ...]` as fixed-shape arrays for `rollout.receive_plans`.
+@contextlib.contextmanager
+def _sigint_flag() -> Iterator[dict]:
+    """Inside the block Ctrl-C (SIGINT) sets the yielded `{"set": bool}` instead of raising: the loop stops
+    after its iteration and saves a checkpoint."""
+    flag = {"set": False}
 
-    Returns `(ids (N,), paths (N, length + 1, dof), lengths (N,), statuses, too_long)`: rows past the results
-    are padding (id N); a failed plan is the hold [start, start] with length 0 (`receive_plans` then holds
-    the gripper too). A plan with more than `length` waypoints is never cut where that would change what
-    runs: if `length >= horizon` it is installed up to waypoint `length`, which the time limit never lets
-    the env pass (the original's behaviour: the episode ends the plan); otherwise it fails. Such plans are
-    counted in `too_long`; `statuses` is a Counter of the results' statuses (a failed long plan: "failed").
-    """
-    ids = np.full((num_envs,), num_envs, np.int32)
-    paths = np.zeros((num_envs, length + 1, dof), np.float32)
-    lens = np.ones((num_envs,), np.int32)
-    statuses, too_long = Counter(), 0
-    for row, (env_id, result) in enumerate(results[:num_envs]):
-        path = np.asarray(result.path, np.float32)
-        status = str(getattr(result.status, "name", result.status)).lower()
-        if len(path) > length + 1:
-            too_long += 1
-            if length < horizon:  # it would be cut inside the episode: fail it instead
-                path, status = path[:1], "failed"
-            else:
-                path = path[: length + 1]
-        failed = len(path) < 2
-        if failed:  # hold the start for one env step
-            path = np.concatenate([path[:1], path[:1]], axis=0)
-        ids[row], lens[row] = env_id, 0 if failed else len(path) - 1
-        paths[row, : len(path)] = path
-        statuses[status] += 1
-    return ids, paths, lens, statuses, too_long
+    def on_sigint(signum, frame):
+        flag["set"] = True
 
-
-def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
-        if new:
-            w.writeheader()
-        w.writerow(row)
-
-
-class _TensorBoard:
-    """TensorBoard scalars via tensorboardX (skipped with a note if it is not installed)."""
-
-    def __init__(self, log_dir: Path):
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:  # pragma: no cover - tensorboardx is a dependency
-            self._w = None
-            return
-        self._w = SummaryWriter(str(log_dir / "tb"))
-
-    def write(self, row: dict) -> None:
-        if self._w is None:
-            return
-        for k, v in row.items():
-            if k != "env_steps" and isinstance(v, (int, float)) and math.isfinite(v):
-                self._w.add_scalar(k, v, row["env_steps"])
-        self._w.flush()
-
-    def close(self) -> None:
-        if self._w is not None:
-            self._w.close()
+    old_handler = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, old_handler)
 
 
 def _progress(total: int, initial: int, enabled: bool):

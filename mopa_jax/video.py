@@ -1,7 +1,7 @@
 """Videos of evaluation episodes: record one env of the trainer's batched eval rollout, render, write an MP4.
 
-`EpisodeRecorder` is the `on_step` hook of `Trainer.evaluate`: it keeps, for env `index`, the joint state
-(nq,) after every env step of its first episode and, while the env executes a motion-planner path, the
+`EpisodeRecorder` is the `on_step` hook of `evaluator.Evaluator.run`: it keeps, for env `index`, the joint
+state (nq,) after every env step of its first episode and, while the env executes a motion-planner path, the
 path's last waypoint (the reached goal, drawn as a translucent ghost of the robot). `write_video` renders
 the frames offscreen on the CPU twin (`mopa_jax.envs.render.FrameRenderer`, EGL or OSMesa) and writes them
 with imageio's ffmpeg writer. The last step of the episode has no frame: the batched env auto-resets in
@@ -37,7 +37,7 @@ class EpisodeRecorder:
         self.success = False
 
     def __call__(self, rs_before, out, rs_after) -> None:
-        """Hook of `Trainer.evaluate`: the rollout state before and after one `advance`, and its `StepOutput`."""
+        """Hook of `Evaluator.run`: the rollout state before and after one `advance`, and its `StepOutput`."""
         if self.done:
             return
         i = self.index

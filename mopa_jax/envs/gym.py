@@ -42,6 +42,7 @@ from gymnasium.vector.utils import batch_space
 from mopa_jax.action_space import ActionSpace, direct_joint_delta, gripper_command, needs_planner, rescale_action
 from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
 from mopa_jax.envs.twin import twin_observe_reward
+from mopa_jax.planner_link import fit_path
 
 # registry name -> Gymnasium id
 GYM_IDS: dict[str, str] = {
@@ -267,13 +268,14 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         attach = base.reward_terms.get("grasped", 0.0) > 0.5
         seed = int(base.np_random.integers(1, 2 ** 31 - 1))
         result = self.planner.plan(d.qpos.copy(), goal, attach=attach, seed=seed)
-        path = np.asarray(result.path)
         status = str(getattr(result.status, "value", result.status))
-        if self.max_path_len is not None and len(path) > self.max_path_len + 1:
-            path, status = path[:1], "too_long"
+        # The trainer's rule (`planner_link.fit_path`), never cutting: a longer plan fails.
+        path, too_long, failed = fit_path(np.asarray(result.path), self.max_path_len, cut=False)
+        if too_long:
+            status = "too_long"
         gripper = u[task.dof:]
-        if len(path) < 2:  # failed: hold the joints and the fingers (gripper command 0) for one step
-            path, gripper = np.concatenate([path[:1], path[:1]], axis=0), np.zeros_like(gripper)
+        if failed:  # hold the joints and the fingers (gripper command 0) for one step
+            gripper = np.zeros_like(gripper)
         base.ghost = path[-1].copy()
         total, discounted = 0.0, 0.0
         q_des = q.copy()

@@ -1,0 +1,87 @@
+"""Evaluation episodes on fresh envs with the training loop's collect step (`collect.collect_step`).
+
+`Evaluator.run` plays `episodes` episodes, the first episode of each env in rounds of `num_envs`, with
+`store=False` (the same compiled steps as training; nothing enters the replay) and the planner requests on
+the link's evaluation lane (`planner_link.EVAL_ID_OFFSET`), and returns the mean success rate, return,
+contact force, episode length and planner fraction.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any, Callable
+
+import jax
+import numpy as np
+
+from mopa_jax.collect import collect_step
+from mopa_jax.planner_link import EVAL_ID_OFFSET, Lane
+
+if TYPE_CHECKING:
+    from mopa_jax.planner_link import PlannerLink
+    from mopa_jax.rollout import EpisodeStats
+    from mopa_jax.train import DeviceSteps
+
+EPISODE_FIELDS = ("success", "ret", "length", "contact_force", "planner_fraction")  # of `rollout.EpisodeStats`
+
+
+def record_first(first: dict[str, np.ndarray], done: np.ndarray, episodes: "EpisodeStats") -> np.ndarray:
+    """Write the envs' first ended episodes of host-side `episodes` into `first` (per field, (N,)); returns
+    the envs whose first episode has ended by now."""
+    new = np.asarray(episodes.mask) & ~done
+    for k in first:
+        first[k][new] = np.asarray(getattr(episodes, k))[new]
+    return done | new
+
+
+def summarize(stats: dict[str, list[float]], take: int) -> dict[str, float]:
+    """The metrics of the first `take` episodes of `stats` (per `EPISODE_FIELDS`, a list over episodes)."""
+    mean = {k: float(np.mean(v[:take])) for k, v in stats.items()}
+    return {"success_rate": mean["success"], "return": mean["ret"], "contact_force": mean["contact_force"],
+            "episode_length": mean["length"], "mp_fraction": mean["planner_fraction"]}
+
+
+class Evaluator:
+    """Evaluation episodes of a config's compiled steps.
+
+    Args:
+      steps: the `train.DeviceSteps` (its `eval_deterministic` picks the policy's sampling mode: MoPA scripts
+        evaluate the stochastic policy, the SAC baselines and TD3 the deterministic one, TASKS.md 6).
+      link: the trainer's `PlannerLink` (None: no planner).
+      num_envs / episodes: the batch and the number of episodes.
+    """
+
+    def __init__(self, steps: "DeviceSteps", link: "PlannerLink | None", num_envs: int, episodes: int):
+        self.steps, self.link, self.num_envs, self.episodes = steps, link, num_envs, episodes
+
+    def run(self, agent_state: Any, replay: Any, key: jax.Array, on_step: Callable[..., None] | None = None
+            ) -> tuple[dict[str, float], Any]:
+        """`episodes` episodes from `key`; `on_step(rs_before, out, rs_after)`, if given, sees every `advance`
+        (e.g. `video.EpisodeRecorder`). Returns (metrics, replay): the replay passes through the donated step
+        unchanged."""
+        stats: dict[str, list[float]] = {k: [] for k in EPISODE_FIELDS}
+        for _ in range(math.ceil(self.episodes / self.num_envs)):
+            first, replay, key = self._round(agent_state, replay, key, on_step)
+            for k in stats:
+                stats[k].extend(first[k].tolist())
+        return summarize(stats, self.episodes), replay
+
+    def _round(self, agent_state: Any, replay: Any, key: jax.Array, on_step: Callable[..., None] | None
+               ) -> tuple[dict[str, np.ndarray], Any, jax.Array]:
+        """One round: every env of a fresh batch until its first episode ends; its outstanding plans are then
+        waited for and dropped. Returns (first episodes per field, replay, key)."""
+        n = self.num_envs
+        key, init_key = jax.random.split(key)
+        rs = self.steps.init_rollout(init_key)
+        done = np.zeros(n, bool)
+        first = {k: np.zeros(n) for k in EPISODE_FIELDS}
+        lane = Lane(EVAL_ID_OFFSET)
+        while not done.all():
+            key, k_decide, k_advance = jax.random.split(key, 3)
+            rs, replay, out = collect_step(self.steps, self.link, lane, rs, replay, agent_state.policy_params,
+                                           k_decide, k_advance, deterministic=self.steps.eval_deterministic,
+                                           store=False, on_step=on_step)
+            done = record_first(first, done, jax.device_get(out.episodes))
+        if self.link is not None:
+            self.link.drain(lane)
+        return first, replay, key

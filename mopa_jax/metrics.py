@@ -1,0 +1,205 @@
+"""The training run's numbers: host counters, phase timing, the metrics.csv / TensorBoard rows, eval videos.
+
+`Counters` are the run's running totals (saved in checkpoints); `PhaseTimer` splits the loop's host time
+into `status.PHASES`; `eval_row` turns the counters, the window since the last row and an evaluation into
+one metrics.csv row (a pure function); `append_csv` / `TensorBoard` write it; `EvalVideos` records every
+`video_every`-th evaluation's first episode of env 0 and writes it as an MP4.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from mopa_jax import status as status_lib
+
+METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
+                 "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s",
+                 "critic_loss", "actor_loss", "alpha", "entropy", "train_success_rate", "plans", "plan_interpolated",
+                 "plan_planned", "plan_goal_adjusted", "plan_failed", "plan_too_long", "contact_overflow_steps",
+                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update")
+PLAN_STATUSES = ("interpolated", "planned", "goal_adjusted", "failed")  # metrics.csv's plan_* columns
+LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy")  # TD3 has no alpha / entropy: those stay nan
+
+
+@dataclass
+class Counters:
+    """Host-side run counters; saved in checkpoints (`to_dict` / `from_dict`)."""
+
+    env_steps: int = 0
+    transitions: int = 0
+    planner_transitions: int = 0
+    reused_transitions: int = 0
+    updates: int = 0
+    update_debt: float = 0.0
+    next_eval: int = 0
+    next_ckpt: int = 0
+    wall_s: float = 0.0
+    plan_status: Counter = field(default_factory=Counter)
+    plans_too_long: int = 0
+    contact_overflow_steps: int = 0
+    path_len_sum: int = 0
+
+    @property
+    def decisions(self) -> int:
+        """Policy decisions finished: stored transitions that are not reused segments."""
+        return self.transitions - self.reused_transitions
+
+    @property
+    def plans(self) -> int:
+        """Planner results received."""
+        return sum(self.plan_status.values())
+
+    def add_step(self, env_steps: int, stored: int, stored_planner: int, stored_reused: int,
+                 contact_overflow: int) -> None:
+        """Count one `advance`'s env steps, stored transitions (of which planner options / reused segments)
+        and contact-budget overflows (`rollout.StepOutput`)."""
+        self.contact_overflow_steps += int(contact_overflow)
+        self.env_steps += int(env_steps)
+        self.transitions += int(stored)
+        self.planner_transitions += int(stored_planner)
+        self.reused_transitions += int(stored_reused)
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["plan_status"] = dict(self.plan_status)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Counters":
+        d = dict(d)
+        d["plan_status"] = Counter(d.get("plan_status", {}))
+        return cls(**d)
+
+
+class PhaseTimer:
+    """Host seconds per loop phase (`status.PHASES`): `window` since the last metrics row, `total` since the
+    timer was made (the status line's windows). Device work that was only dispatched is counted where the
+    host next waits for it."""
+
+    def __init__(self) -> None:
+        self.window: Counter = Counter()
+        self.total: Counter = Counter()
+        self._tick = time.perf_counter()
+
+    def start(self) -> None:
+        """Start timing from now (the top of a loop iteration)."""
+        self._tick = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        """Add the host time since the last `start` / `lap` to `phase`."""
+        now = time.perf_counter()
+        self.window[phase] += now - self._tick
+        self.total[phase] += now - self._tick
+        self._tick = now
+
+
+@dataclass(frozen=True)
+class Window:
+    """Where the window of the next metrics row started: wall clock, env steps and decisions."""
+
+    clock: float
+    env_steps: int
+    decisions: int
+
+    @classmethod
+    def now(cls, counters: Counters) -> "Window":
+        return cls(time.time(), counters.env_steps, counters.decisions)
+
+
+def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float, start_wall: float,
+             window: Window, timing: Mapping[str, float], train_success: Sequence[bool],
+             last_metrics: Any) -> dict:
+    """One metrics.csv row (`METRIC_FIELDS`): `counters` after the window that began at `window` and ends at
+    wall clock `now` (the run started at `start_wall`), the `evaluation` metrics (`Evaluator.run`), the
+    window's host seconds per phase `timing`, its finished training episodes' successes and the last update
+    chunk's metrics (None before the first update: the losses are nan)."""
+    status, plans = counters.plan_status, counters.plans
+    row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
+           "transitions": counters.transitions, "planner_transitions": counters.planner_transitions,
+           "reused_transitions": counters.reused_transitions, "updates": counters.updates, **evaluation,
+           "steps_per_s": round(status_lib.rate(counters.env_steps - window.env_steps, now - window.clock), 1),
+           "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
+           "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
+    for s in PLAN_STATUSES:
+        row[f"plan_{s}"] = status.get(s, 0)
+    row["plan_too_long"] = counters.plans_too_long
+    row["contact_overflow_steps"] = counters.contact_overflow_steps
+    # Time split of the window since the last row (the previous eval is not part of it).
+    for phase, share in status_lib.phase_shares(timing, sum(timing.values())).items():
+        row[f"time_{phase}"] = round(share, 4)
+    row["decisions_per_s"] = round(status_lib.rate(counters.decisions - window.decisions, now - window.clock), 1)
+    for name in LOSS_FIELDS:
+        row[name] = float(getattr(last_metrics, name, float("nan"))) if last_metrics is not None else float("nan")
+    return row
+
+
+def append_csv(path: Path, row: dict) -> None:
+    """Append `row` to the metrics CSV at `path` (`METRIC_FIELDS`; the header first if the file is new)."""
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, extrasaction="ignore")
+        if new:
+            w.writeheader()
+        w.writerow(row)
+
+
+class TensorBoard:
+    """TensorBoard scalars via tensorboardX (skipped with a note if it is not installed)."""
+
+    def __init__(self, log_dir: Path):
+        try:
+            from tensorboardX import SummaryWriter
+        except ImportError:  # pragma: no cover - tensorboardx is a dependency
+            self._w = None
+            return
+        self._w = SummaryWriter(str(log_dir / "tb"))
+
+    def write(self, row: dict) -> None:
+        if self._w is None:
+            return
+        for k, v in row.items():
+            if k != "env_steps" and isinstance(v, (int, float)) and math.isfinite(v):
+                self._w.add_scalar(k, v, row["env_steps"])
+        self._w.flush()
+
+    def close(self) -> None:
+        if self._w is not None:
+            self._w.close()
+
+
+class EvalVideos:
+    """`--video-every K`: an `EpisodeRecorder` for every K-th evaluation, written to
+    `<log_dir>/videos/eval_<env_steps>.mp4`; off for the rest of the run once rendering turns out unavailable."""
+
+    def __init__(self, env, log_dir: Path, every: int, eval_interval: int):
+        self.env, self.log_dir, self.every, self.eval_interval = env, Path(log_dir), every, eval_interval
+        self.off = False  # set when no headless GL backend exists: later eval videos are skipped
+
+    def recorder(self, next_eval: int):
+        """An `EpisodeRecorder` if the eval due at `next_eval` env steps is a K-th one (and rendering works),
+        else None."""
+        if not self.every or self.off or (next_eval // self.eval_interval) % self.every:
+            return None
+        from mopa_jax.video import EpisodeRecorder
+
+        return EpisodeRecorder()
+
+    def write(self, recorder, env_steps: int) -> None:
+        """Write the recorded eval episode of the eval at `env_steps`."""
+        from mopa_jax.envs.render import RenderUnavailable
+        from mopa_jax.video import write_video
+
+        try:
+            write_video(self.env, recorder, self.log_dir / "videos" / f"eval_{env_steps:09d}.mp4")
+        except RenderUnavailable as err:
+            self.off = True
+            print(f"--video-every: eval videos skipped, {err}", file=sys.stderr)

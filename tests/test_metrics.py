@@ -1,0 +1,61 @@
+"""The metrics rows (`mopa_jax.metrics.eval_row`) and the evaluation's episode bookkeeping, with fixed numbers."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from types import SimpleNamespace
+
+import numpy as np
+
+from mopa_jax.evaluator import record_first, summarize
+from mopa_jax.metrics import METRIC_FIELDS, Counters, Window, append_csv, eval_row
+
+EVAL = {"success_rate": 0.5, "return": 1.5, "contact_force": 0.25, "episode_length": 40.0, "mp_fraction": 0.1}
+
+
+def test_eval_row_from_counters_window_and_timing(tmp_path):
+    counters = Counters(env_steps=1000, transitions=300, planner_transitions=40, reused_transitions=100,
+                        updates=64, plan_status=Counter(planned=30, failed=10, direct=2), plans_too_long=3,
+                        contact_overflow_steps=5, path_len_sum=420)
+    assert counters.decisions == 200 and counters.plans == 42
+    window = Window(clock=100.0, env_steps=600, decisions=120)
+    losses = SimpleNamespace(critic_loss=np.float32(2.0), actor_loss=-1.0, alpha=0.5, entropy=-3.0)
+    row = eval_row(counters, EVAL, now=110.0, start_wall=50.0, window=window,
+                   timing={"decide": 1.0, "env_step": 3.0}, train_success=[True, False, False, True],
+                   last_metrics=losses)
+    assert set(row) == set(METRIC_FIELDS)
+    assert row["wall_s"] == 60.0 and row["steps_per_s"] == 40.0 and row["decisions_per_s"] == 8.0
+    assert row["plans"] == 42 and row["mean_path_len"] == 10.0
+    assert (row["plan_planned"], row["plan_failed"], row["plan_interpolated"], row["plan_goal_adjusted"]) == (30, 10, 0, 0)
+    assert row["plan_too_long"] == 3 and row["contact_overflow_steps"] == 5
+    assert row["time_decide"] == 0.25 and row["time_env_step"] == 0.75 and row["time_update"] == 0.0
+    assert row["train_success_rate"] == 0.5 and row["critic_loss"] == 2.0 and row["entropy"] == -3.0
+    assert {k: row[k] for k in EVAL} == EVAL
+    # Before any update and without finished training episodes: nan; no plans: a mean length of 0.
+    empty = eval_row(Counters(), EVAL, now=1.0, start_wall=0.0, window=Window(0.0, 0, 0), timing={},
+                     train_success=[], last_metrics=SimpleNamespace(critic_loss=1.0, actor_loss=1.0))
+    assert math.isnan(empty["train_success_rate"]) and math.isnan(empty["alpha"])  # TD3: no alpha
+    assert empty["mean_path_len"] == 0.0 and empty["time_decide"] == 0.0
+    append_csv(tmp_path / "m.csv", row)
+    append_csv(tmp_path / "m.csv", empty)
+    lines = (tmp_path / "m.csv").read_text().splitlines()
+    assert lines[0] == ",".join(METRIC_FIELDS) and len(lines) == 3
+
+
+def test_evaluation_keeps_each_envs_first_episode():
+    first = {k: np.zeros(3) for k in ("success", "ret", "length", "contact_force", "planner_fraction")}
+    done = np.zeros(3, bool)
+
+    def ended(mask, ret):
+        n = len(mask)
+        return SimpleNamespace(mask=np.array(mask), success=np.array(mask), ret=np.array(ret, float),
+                               length=np.full(n, 5.0), contact_force=np.zeros(n), planner_fraction=np.full(n, 0.5))
+
+    done = record_first(first, done, ended([False, True, False], [0.0, 2.0, 0.0]))
+    done = record_first(first, done, ended([True, True, False], [1.0, 9.0, 0.0]))  # env 1's second: ignored
+    assert done.tolist() == [True, True, False] and first["ret"].tolist() == [1.0, 2.0, 0.0]
+    stats = {k: v.tolist() + [0.0] for k, v in first.items()}
+    metrics = summarize(stats, take=2)
+    assert metrics == {"success_rate": 1.0, "return": 1.5, "contact_force": 0.0, "episode_length": 5.0,
+                       "mp_fraction": 0.5}
