@@ -204,16 +204,6 @@ def solve_ik(env: Env, data: mjx.Data, target_pos: jax.Array, target_quat: jax.A
     return IKResult(q=q, error=norm, iterations=iterations)
 
 
-def ik_joint_target(env: Env, space: IKSpace, data: mjx.Data, u: jax.Array) -> IKResult:
-    """Joint target of the end-effector action `u` (space.action_dim,) from the forward-computed `data` (single env).
-
-    Target position: the site's current position plus `action_range * u[:pos_dims]`, clipped to the box;
-    target orientation: the rotation vector `action_range * u[pos_dims:pos_dims + 3]` applied (in the world
-    frame) to the site's current orientation.
-    """
-    return _joint_target(env, space.pos_dims, space.rot_dims, data, u, IKNumbers.of(space))
-
-
 @struct.dataclass
 class IKNumbers:
     """The numeric settings of an `IKSpace` (and its `IKConfig`) as device data (float32 / int32 scalars and
@@ -240,6 +230,13 @@ class IKNumbers:
 
 
 def _joint_target(env: Env, pos_dims: int, rot_dims: int, data: mjx.Data, u: jax.Array, n: IKNumbers) -> IKResult:
+    """Joint target of the end-effector action `u` (pos_dims + rot_dims + gripper,) from the forward-computed
+    `data` (single env).
+
+    Target position: the site's current position plus `action_range * u[:pos_dims]`, clipped to the box;
+    target orientation: the rotation vector `action_range * u[pos_dims:pos_dims + 3]` applied (in the world
+    frame) to the site's current orientation.
+    """
     site = ik_site(env)
     pos, quat = site_pose(env, data, site)
     p = pos_dims
@@ -252,7 +249,7 @@ def _joint_target(env: Env, pos_dims: int, rot_dims: int, data: mjx.Data, u: jax
 
 def batch_joint_targets(env: Env, space: IKSpace, data: mjx.Data, u: jax.Array) -> jax.Array:
     """(N, dof) IK joint targets of end-effector actions `u` (N, action_dim) from a batch of forward-computed
-    `data` (`ik_joint_target` per env).
+    `data` (`_joint_target` per env).
 
     One jitted function per task physics and action layout, with the numeric settings as data: the
     systems on a task (SAC IK, MoPA-SAC IK, their three sampling modes) trace the MJX IK loop once.
