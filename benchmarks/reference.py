@@ -46,7 +46,7 @@ def run(task: str = "push2d", seconds: float = 30.0, seed: int = 0) -> dict:
     env = envs.make(task)
     spec = env.planner_spec()
     planner = MotionPlanner(spec, seed=seed)
-    space = ActionSpace(env.dof, env.gripper_dim, env.dq_step, env.dq_mp, env.omega)
+    space = ActionSpace(env.dof, env.gripper_dim, env.dq_step, env.preset.dq_mp, env.preset.omega)
     config = sac_lib.SACConfig()
     key = jax.random.PRNGKey(seed)
     sac_state = sac_lib.init_sac_state(key, config, env.obs_size, env.action_size)

@@ -37,26 +37,10 @@ Differences from the original, on purpose:
 - No path is cut: the trainer sizes the path buffer to the episode horizon by default, so a path ends
   by its last waypoint or by the episode's time limit, as in the original.
 
-The other systems are static switches of `RolloutSpec` on the same mechanism:
-- `direct=False` (the "w/o direct action execution" ablation): every decision goes to the planner
-  (goal q + f(u), or the IK target with `ik`); reused segments then need not exceed omega.
-- `split_large` (SAC Large): the goal q + u * dq_mp (joint limits applied) becomes a device path of
-  ceil(max_j |dq_j| / dq_step) equal sub-steps executed directly (no planner, collisions possible), one
-  SMDP transition with its true H (`store_h1` keeps the original's H = 1, TASKS.md section 6 quirk).
-- `discrete` (MoPA-SAC Discrete, TASKS.md 5.5): the action is u ⊕ one_hot(k); k = 1 plans to
-  q + f(u) (the trainer gives it the linear map u * dq_mp, the original's `normal`; its Push script
-  used `piecewise` with omega = 0), k = 0 executes
-  dq_step * u directly. Reused segments get k = 1 and are kept when the displacement exceeds dq_step
-  (the original compared with omega = 1, so no segment ever passed: a quirk).
-- `ik` (SAC IK, MoPA-SAC IK; paper Sec. 4.2, TASKS.md section 6): u is an end-effector displacement
-  (`mopa_jax.ik`); the device IK gives the joint target q_ik. With the planner, an env plans to q_ik iff
-  some |q_ik - q| > dq_step, else it steps to q_ik directly (the scripts' omega equals dq_step; the
-  original passed (q_ik - q) / omega through the env's action scaling, TASKS.md section 6); without the
-  planner it steps to q + clip(q_ik - q, +-dq_step). Reused segments of MoPA-SAC IK paths are labelled
-  with the end-effector action that spans them: the IK site's displacement between the two waypoints'
-  forward kinematics (`ik.ik_segment_action`), kept if some joint moves more than dq_step and the action
-  is within [-1, 1]. (The original's Lift and Assembly IK scripts turn reuse on, its Push script leaves
-  it off by a quirk; here every task's M applies.)
+The systems differ only in their action mode (`mopa_jax.action_modes`, which describes each one): what u
+means, how a decision routes (direct target, planner goal, gripper), the warm-up action, the H stored and the
+labels of reused segments. `RolloutSpec.mode` holds it; the collector calls its methods and has no
+per-algorithm switch.
 """
 
 from __future__ import annotations
@@ -70,16 +54,14 @@ import jax.numpy as jnp
 from flax import struct
 from jax.sharding import Mesh
 
-from mopa_jax.action_space import (ActionSpace, direct_joint_delta, gripper_command, needs_planner,
-                                   rescale_action)
+from mopa_jax.action_modes import ActionMode
+from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents.networks import Params, SACNetworks
 from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
-from mopa_jax.ik import IKSpace, batch_joint_targets, ik_segment_action
 from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
 
 ACT, WAIT, FOLLOW = 0, 1, 2
-DISCRETE_SIZE = 2  # MoPA-SAC Discrete's choice: one_hot index 0 = direct, 1 = planner
 
 
 @dataclass(frozen=True)
@@ -87,40 +69,29 @@ class RolloutSpec:
     """Static settings of the collector.
 
     Attributes:
-      space: the MoPA action space (rescaling and routing).
+      mode: the algorithm's action mode (`action_modes`): routing, warm-up action, stored H, reuse labels.
       gamma: discount inside options.
       max_path_len: longest path (waypoints) an env can hold; the trainer sizes it to the horizon by default,
         which no env can execute past (`planner_link.pack_plans`).
-      reuse_m: reused sub-segments per planner path (M).
-      use_planner: False for the plain SAC baseline (every action is direct).
-      direct_scale_by_omega: True for MoPA (direct step = f(u) = dq_step u / omega); False for SAC,
-        whose direct step is dq_step * u over the whole [-1, 1] range.
+      reuse_m: reused sub-segments per planner path (M); used only by a mode with the planner.
       timeout_terminal: store time-limit ends as terminal (the original's quirk).
-      direct: MoPA executes actions with max |u_j| <= omega directly; False sends every action to the planner.
-      split_large: SAC Large (see the module docstring); needs use_planner=False.
-      store_h1: with split_large, store H = 1 (the original) instead of the number of sub-steps.
-      discrete: MoPA-SAC Discrete (see the module docstring).
-      ik: end-effector actions (SAC IK / MoPA-SAC IK, see the module docstring); None for joint actions.
     """
 
-    space: ActionSpace
+    mode: ActionMode
     gamma: float = 0.99
     max_path_len: int = 64
     reuse_m: int = 15
-    use_planner: bool = True
-    direct_scale_by_omega: bool = True
     timeout_terminal: bool = False
-    direct: bool = True
-    split_large: bool = False
-    store_h1: bool = False
-    discrete: bool = False
-    ik: IKSpace | None = None
+
+    @property
+    def space(self) -> ActionSpace:
+        """The mode's joint action space (dq_step, dq_mp, omega)."""
+        return self.mode.space
 
     @property
     def action_size(self) -> int:
-        """Length of the policy output: the action space's (or `ik`'s) entries, plus the one-hot choice if `discrete`."""
-        base = self.ik.action_dim if self.ik is not None else self.space.action_dim
-        return base + (DISCRETE_SIZE if self.discrete else 0)
+        """Length of the policy output (the mode's)."""
+        return self.mode.action_size
 
 
 @struct.dataclass
@@ -246,52 +217,24 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
 def sample_actions(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, policy_params: Params, key: jax.Array,
                    random_actions: bool = False, deterministic: bool = False) -> jax.Array:
     """Policy outputs u (N, spec.action_size) for observations `obs` (N, obs_size); see `decide`."""
-    if random_actions and spec.discrete:
-        key_u, key_k = jax.random.split(key)
-        return jnp.concatenate([
-            jax.random.uniform(key_u, (obs.shape[0], spec.space.action_dim), minval=-1.0, maxval=1.0),
-            jax.nn.one_hot(jax.random.randint(key_k, (obs.shape[0],), 0, DISCRETE_SIZE), DISCRETE_SIZE)], axis=-1)
     if random_actions:
-        return jax.random.uniform(key, (obs.shape[0], spec.action_size), minval=-1.0, maxval=1.0)
+        return spec.mode.random_action(key, obs.shape[0])
     if deterministic:
         return networks.deterministic_action(policy_params, obs)
     return networks.sample_action(policy_params, obs, key)[0]
 
 
 def route_decisions(env: Env, spec: RolloutSpec, rs: RolloutState, u: jax.Array) -> tuple[RolloutState, PlanRequests]:
-    """Turn the envs in ACT mode's actions `u` into one-waypoint direct paths or planner requests (see `decide`)."""
+    """Turn the envs in ACT mode's actions `u` into direct paths or planner requests (`ActionMode.route`, see
+    `decide`)."""
     obs = rs.env.obs
-    # u_env: the continuous part (joints, gripper) that the action space maps.
-    u_env = u[:, : spec.space.action_dim] if spec.discrete else u
     acting = rs.mode == ACT
-    if spec.ik is not None:
-        q = robot_q(env, rs.env)
-        planner, direct_target, goal, gripper = _ik_routing(env, spec, rs.env.mjx_data, u, acting, q)
-    else:
-        if not spec.use_planner:
-            planner = jnp.zeros_like(acting)
-        elif spec.discrete:
-            planner = acting & (u[:, -1] > 0.5)
-        elif not spec.direct:
-            planner = acting
-        else:
-            planner = acting & needs_planner(u, spec.space)
-        q = robot_q(env, rs.env)
-        lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
-        if spec.direct_scale_by_omega:
-            delta = direct_joint_delta(u_env, spec.space)
-        else:
-            delta = env.dq_step * jnp.clip(u_env[:, : env.dof], -1.0, 1.0)
-        direct_target = jnp.clip(q + delta, lo, hi)
-        goal = jnp.clip(q + rescale_action(u_env, spec.space)[:, : env.dof], lo, hi)
-        gripper = gripper_command(u_env, spec.space)
+    q = robot_q(env, rs.env)
+    planner, direct_target, goal, gripper = spec.mode.route(env, rs.env.mjx_data, u, acting, q)
     direct = acting & ~planner
 
     path = rs.path.at[:, 0].set(jnp.where(acting[:, None], q, rs.path[:, 0]))
-    path = path.at[:, 1].set(jnp.where(direct[:, None], direct_target, path[:, 1]))
-    path_len = jnp.where(acting, 1, rs.path_len)
-    if spec.split_large:
-        path, path_len = _split_large(path, path_len, acting, q, goal, env.dq_step)
+    path, path_len = spec.mode.direct_path(path, jnp.where(acting, 1, rs.path_len), direct, q, direct_target, goal)
     sel = acting[:, None]
     rs = rs.replace(
         mode=jnp.where(direct, FOLLOW, jnp.where(planner, WAIT, rs.mode)),
@@ -310,40 +253,6 @@ def route_decisions(env: Env, spec: RolloutSpec, rs: RolloutState, u: jax.Array)
     # Grasp-aware planning: tasks with a graspable object report a "grasped" term (Sawyer Lift).
     attach = rs.env.reward_terms.get("grasped", jnp.zeros(acting.shape, jnp.float32)) > 0.5
     return rs, PlanRequests(mask=planner, qpos=rs.env.mjx_data.qpos, goal=goal, attach=attach)
-
-
-def _ik_routing(env: Env, spec: RolloutSpec, data, u: jax.Array, acting: jax.Array, q: jax.Array
-                ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """SAC IK / MoPA-SAC IK: end-effector actions `u` (N, A) -> (planner (N,), direct target (N, dof),
-    planner goal (N, dof), gripper (N, gripper_dim)) through the device IK from the current joints `q`."""
-    q_ik = batch_joint_targets(env, spec.ik, data, u)
-    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
-    dq = q_ik - q
-    if not spec.use_planner:
-        planner = jnp.zeros_like(acting)
-    elif not spec.direct:
-        planner = acting
-    else:
-        planner = acting & (jnp.max(jnp.abs(dq), axis=-1) > env.dq_step)
-    direct_target = jnp.clip(q + jnp.clip(dq, -env.dq_step, env.dq_step), lo, hi)
-    return planner, direct_target, jnp.clip(q_ik, lo, hi), u[:, spec.ik.pos_dims + spec.ik.rot_dims:]
-
-
-def _split_large(path: jax.Array, path_len: jax.Array, acting: jax.Array, q: jax.Array, goal: jax.Array,
-                 dq_step: float) -> tuple[jax.Array, jax.Array]:
-    """SAC Large: for acting envs, waypoints q + (k / n)(goal - q), k = 1..n, n = ceil(max_j |goal_j - q_j| / dq_step).
-
-    `path` (N, L + 1, dof), `path_len` (N,), `q` / `goal` (N, dof); n is at least 1 and at most L (checked
-    by the trainer's config). Returns the new (path, path_len).
-    """
-    length = path.shape[1] - 1
-    delta = goal - q
-    n = jnp.maximum(jnp.ceil(jnp.max(jnp.abs(delta), axis=-1) / dq_step - 1e-6), 1.0)
-    n = jnp.minimum(n, length)
-    frac = jnp.minimum(jnp.arange(1, length + 1, dtype=jnp.float32)[None, :] / n[:, None], 1.0)
-    waypoints = q[:, None, :] + frac[..., None] * delta[:, None, :]
-    path = path.at[:, 1:].set(jnp.where(acting[:, None, None], waypoints, path[:, 1:]))
-    return path, jnp.where(acting, n.astype(jnp.int32), path_len)
 
 
 def receive_plans(rs: RolloutState, env_ids: jax.Array, paths: jax.Array, lengths: jax.Array) -> RolloutState:
@@ -469,18 +378,16 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
     pos = pos + stepping.astype(jnp.int32)
     finished = stepping & ((pos >= rs.path_len) | stepped.done)
 
-    steps = jnp.ones_like(pos) if spec.store_h1 else jnp.maximum(pos, 1)
     option = Transition(obs=rs.option_obs, action=rs.option_action, reward=option_return,
                         next_obs=stepped.final_obs, done=terminal.astype(jnp.float32),
-                        steps=steps.astype(jnp.float32))
+                        steps=spec.mode.stored_steps(pos).astype(jnp.float32))
     key, reuse_key = jax.random.split(key)
-    if spec.reuse_m > 0 and spec.use_planner:
+    if spec.reuse_m > 0 and spec.mode.uses_planner:
         def reuse_one(o, r, d, w, k, kk, data, g):
             # g: the gripper command executed on every waypoint, hence the segments' gripper label.
-            action_of = None if spec.ik is None else ik_segment_action(env, spec.ik, data, env.dq_step, g)
             return reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma,
-                                  require_planner=spec.direct or spec.discrete, segment_action=action_of,
-                                  gripper=g)
+                                  require_planner=spec.mode.reuse_requires_planner,
+                                  segment_action=spec.mode.segment_action(env, data, g))
 
         # The IK labels need only the robot's kinematics: any state of the env serves as the template.
         reused, reused_mask = jax.vmap(reuse_one)(seg_obs, seg_reward, seg_done, rs.path, pos,
@@ -488,9 +395,6 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
         reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
         reused = jax.tree.map(lambda x: x.reshape((n * spec.reuse_m,) + x.shape[2:]), reused)
         reused_mask = reused_mask.reshape(-1)
-        if spec.discrete:  # a reused segment is a planner action: k = 1
-            choice = jnp.broadcast_to(jax.nn.one_hot(1, DISCRETE_SIZE), (reused.action.shape[0], DISCRETE_SIZE))
-            reused = reused.replace(action=jnp.concatenate([reused.action, choice], axis=-1))
     else:
         reused = jax.tree.map(lambda x: x[:0], option)
         reused_mask = jnp.zeros((0,), bool)

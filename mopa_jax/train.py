@@ -27,8 +27,8 @@ ids, the stash of the other rollout's plans, packing, delivery); `evaluator.Eval
 episodes; `metrics` holds the counters, the metrics rows, CSV / TensorBoard and the eval videos. `Trainer`
 builds them and runs the loop.
 
-Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3),
-the action space and the collector's static switches (`RolloutSpec`); baselines have no planner pool.
+Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3) and
+the action mode (`action_modes`, held by the collector's `RolloutSpec`); baselines have no planner pool.
 """
 
 from __future__ import annotations
@@ -58,15 +58,13 @@ from mopa_jax import envs
 from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax import status as status_lib
-from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents import AGENTS
 from mopa_jax.evaluator import Evaluator
-from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
 # METRIC_FIELDS, Counters, EVAL_ID_OFFSET and pack_plans are also this module's names (their old home).
 from mopa_jax.metrics import (METRIC_FIELDS, Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv,
                               eval_row)
 from mopa_jax.planner_link import EVAL_ID_OFFSET, TRAIN_ID_OFFSET, Lane, PlannerLink, pack_plans, start_pool
-from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, compile_step_envs, finish_step, init_rollout,
+from mopa_jax.rollout import (RolloutSpec, compile_step_envs, finish_step, init_rollout,
                               receive_plans, route_decisions, sample_actions, step_targets)
 from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
@@ -150,23 +148,15 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     algo = config.algorithm
     task_options = {} if config.obstacles else {"obstacles": False}
     env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__}, **task_options)
-    use_planner = algo.planner
-    # SAC Large and the discrete variant's planner actions use the linear map u * dq_mp: that is f with
-    # omega = dq_step / dq_mp.
-    linear = algo.actions == "large" or algo.discrete
-    space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=preset.dq_step,
-                        dq_mp=preset.dq_mp, omega=preset.dq_step / preset.dq_mp if linear else preset.omega)
-    spec = RolloutSpec(space=space, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
-                       reuse_m=preset.reuse_m if use_planner else 0,
-                       use_planner=use_planner,
-                       direct_scale_by_omega=use_planner and not algo.discrete,
-                       timeout_terminal=config.timeout_terminal, direct=config.direct,
-                       split_large=algo.actions == "large", store_h1=config.sac_large_h1,
-                       discrete=algo.discrete, ik=ik_space(config, env))
+    mode = algo.mode.build(env, config)
+    if mode.uses_planner != algo.planner:
+        raise ValueError(f"{config.algo}: its action mode {type(mode).__name__} disagrees about the planner")
+    spec = RolloutSpec(mode=mode, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
+                       reuse_m=preset.reuse_m if algo.planner else 0, timeout_terminal=config.timeout_terminal)
     action_size = spec.action_size
     agent = AGENTS[algo.agent]
     settings = dataclasses.asdict(getattr(config, agent.settings)) if agent.settings else {}
-    agent_config = agent.make_config(config.sac, discrete_actions=DISCRETE_SIZE if algo.discrete else 0, **settings)
+    agent_config = agent.make_config(config.sac, discrete_actions=mode.discrete_actions, **settings)
     networks = agent.make_networks(agent_config, env.obs_size, action_size)
     buffer = replay_lib.ReplayBuffer(capacity=config.replay_capacity, obs_size=env.obs_size, action_size=action_size)
     # Data parallelism (`parallel`): a 1-D mesh of `devices` devices (a no-op for one); the env batch and
@@ -185,7 +175,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         replicated=replicated, replay_sharding=replay_sharding,
         init_agent=functools.partial(agent.init, config=agent_config, obs_size=env.obs_size, action_size=action_size),
         # MoPA scripts evaluate the stochastic policy, the baselines (and TD3) the deterministic one.
-        eval_deterministic=not use_planner or agent.eval_deterministic,
+        eval_deterministic=not algo.planner or agent.eval_deterministic,
         # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
         sample_actions=jax.jit(functools.partial(sample_actions, spec, networks),
                                static_argnames=("random_actions", "deterministic"), out_shardings=env_split),
@@ -204,15 +194,6 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         update=jax.jit(functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                          batch_sharding=env_split), out_shardings=(replicated, None)),
     )
-
-
-def ik_space(config: TrainConfig, env):
-    """sac_ik / mopa_sac_ik's end-effector action space (rotation weight 2 / 1, TASKS.md section 6); else None."""
-    algo = config.algorithm
-    if algo.actions != "ik":
-        return None
-    action_range = config.ik.action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
-    return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
 
 
 def finish_and_store(env, spec: RolloutSpec, rs, replay, env_state, stepped, key, store):

@@ -13,8 +13,8 @@ the groups nested. Task-preset fields (`--omega`,
 only what they name, and the fields of `FIXED_ON_RESUME` (array shapes, the task, the algorithm) are
 refused there.
 
-`ALGORITHMS` lists the paper's systems (Sec. 4.2, TASKS.md sections 5-7); each is an `Algorithm`
-(planner or not, SAC or TD3, action space), so the trainer has one code path with static switches.
+`ALGORITHMS` lists the paper's systems (Sec. 4.2, TASKS.md sections 5-7); each is an `Algorithm` (agent, action
+mode, planner or not), so the trainer has one code path: the mode (`mopa_jax.action_modes`) carries what differs.
 """
 
 from __future__ import annotations
@@ -22,11 +22,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
+from mopa_jax.action_modes import ActionMode, DirectJoint, DiscreteJoint, EndEffector, LargeJoint, MopaJoint
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.config import TASK_PRESETS, TaskPreset
 
@@ -37,28 +37,25 @@ class Algorithm:
     """What one `--algo` is made of.
 
     Attributes:
-      planner: MoPA (large actions go to the motion planner) or a plain RL baseline.
-      agent: "sac" or "td3".
-      actions: "joint" (joint displacements; MoPA rescaling f(u) or the baseline's dq_step * u),
-        "large" (SAC Large: u * dq_mp split into direct sub-steps of at most dq_step) or "ik"
-        (end-effector displacements turned into joint targets by the device IK, `mopa_jax.ik`).
-      discrete: an extra two-way output chooses planner vs direct (MoPA-SAC Discrete).
+      agent: "sac" or "td3" (`agents.AGENTS`).
+      mode: the action mode's class (`action_modes`); `mode.build(env, config)` makes the mode of a run.
+      planner: MoPA (decisions may go to the motion planner, a planner pool runs) or a plain RL baseline; the
+        built mode's `uses_planner` agrees.
     """
 
+    agent: str
+    mode: type[ActionMode]
     planner: bool
-    agent: str = "sac"
-    actions: str = "joint"
-    discrete: bool = False
 
 
 ALGORITHMS: dict[str, Algorithm] = {
-    "mopa_sac": Algorithm(planner=True),
-    "sac": Algorithm(planner=False),
-    "sac_large": Algorithm(planner=False, actions="large"),
-    "mopa_td3": Algorithm(planner=True, agent="td3"),
-    "mopa_sac_discrete": Algorithm(planner=True, discrete=True),
-    "sac_ik": Algorithm(planner=False, actions="ik"),
-    "mopa_sac_ik": Algorithm(planner=True, actions="ik"),
+    "mopa_sac": Algorithm("sac", MopaJoint, planner=True),
+    "sac": Algorithm("sac", DirectJoint, planner=False),
+    "sac_large": Algorithm("sac", LargeJoint, planner=False),
+    "mopa_td3": Algorithm("td3", MopaJoint, planner=True),
+    "mopa_sac_discrete": Algorithm("sac", DiscreteJoint, planner=True),
+    "sac_ik": Algorithm("sac", EndEffector, planner=False),
+    "mopa_sac_ik": Algorithm("sac", EndEffector, planner=True),
 }
 ALGOS = tuple(ALGORITHMS)
 INVALID_TARGETS = ("backoff", "naive")
@@ -254,20 +251,20 @@ class TrainConfig:
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"TrainConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
         algo = ALGORITHMS[self.algo]
-        if not self.direct and (not algo.planner or algo.discrete):
-            raise ValueError(f"--no-direct needs a MoPA algo with threshold routing (mopa_sac, mopa_td3, "
-                             f"mopa_sac_ik), not {self.algo}")
+        if not self.direct and not (algo.planner and algo.mode.THRESHOLD_ROUTING):
+            routed = ", ".join(n for n, a in ALGORITHMS.items() if a.planner and a.mode.THRESHOLD_ROUTING)
+            raise ValueError(f"--no-direct needs a MoPA algo with threshold routing ({routed}), not {self.algo}")
         if self.planner.invalid_target != "backoff" and not algo.planner:
             raise ValueError(f"--invalid-target {self.planner.invalid_target} needs a MoPA algo, not {self.algo}")
         if not self.obstacles and self.env not in UNCLUTTERED_TASKS:
             raise ValueError(f"--no-obstacles: {self.env} has no uncluttered variant; valid: "
                              f"{', '.join(UNCLUTTERED_TASKS)}")
-        if self.sac_large_h1 and algo.actions != "large":
+        if self.sac_large_h1 and not algo.mode.SPLITS_LARGE:
             raise ValueError(f"--sac-large-h1 applies to sac_large only, not {self.algo}")
-        if algo.actions == "large" and self.preset is not None:
-            sub_steps = math.ceil(self.preset.dq_mp / self.preset.dq_step - 1e-9)
+        if self.preset is not None:
+            sub_steps = algo.mode.max_direct_steps(self.preset.dq_step, self.preset.dq_mp)
             if sub_steps > self.path_buffer_len:
-                raise ValueError(f"sac_large splits an action into up to {sub_steps} sub-steps (dq_mp / dq_step), "
+                raise ValueError(f"{self.algo} splits an action into up to {sub_steps} sub-steps (dq_mp / dq_step), "
                                  f"more than max_path_len = {self.path_buffer_len}")
         if self.devices < 0:
             raise ValueError(f"devices must be >= 0 (0 = all visible devices), got {self.devices}")

@@ -15,7 +15,7 @@ import pytest
 from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import replay as replay_lib
 from mopa_jax import train
-from mopa_jax.rollout import _split_large
+from mopa_jax.action_modes import split_large as _split_large
 from mopa_jax.envs import TASK_NAMES
 from mopa_jax.train_config import ALGORITHMS, resolve_config
 
@@ -187,7 +187,7 @@ def test_sac_large_never_plans_and_stores_multi_step_options(tmp_path):
 
 def test_sac_large_h1_flag_reaches_the_collector():
     t = train.Trainer(resolve_config(TINY + ["--algo", "sac_large", "--sac-large-h1", "--log-dir", "x"]))
-    assert t.spec.store_h1 and t.spec.split_large and not t.spec.use_planner
+    assert t.spec.mode.store_h1 and t.spec.mode.SPLITS_LARGE and not t.spec.mode.uses_planner
     np.testing.assert_allclose(float(t.spec.space.omega), 0.1)  # linear u * dq_mp
 
 

@@ -166,15 +166,9 @@ class Env:
 
     @property
     def dq_step(self) -> float:
+        """The largest joint step per env step (the preset's): plan following clips to it, the planner resamples
+        paths at it. The action spaces (dq_step, dq_mp, omega) are the action modes' (`action_modes.joint_space`)."""
         return self.preset.dq_step
-
-    @property
-    def dq_mp(self) -> float:
-        return self.preset.dq_mp
-
-    @property
-    def omega(self) -> float:
-        return self.preset.omega
 
     @property
     def reuse_m(self) -> int:

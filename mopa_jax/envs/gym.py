@@ -10,14 +10,16 @@ task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
 - `MopaEnv` (a `gymnasium.Env`) runs one episode on the task's CPU `mujoco.MjData` twin with the task's
   own controller (`sawyer.cpu_step`, `push2d.cpu_step`); observation and reward come from the task's own
   `_observe` / `_reward` (jitted once per task), so they equal the MJX env's. The action is the policy
-  output u in [-1, 1]^action_size: joint entries become the direct step `clip(f(u), -dq_step, dq_step)` of
-  Eq. (1) (paper Sec. 3.3; `mopa_jax.action_space`), or `dq_step * u` with `direct_scale_by_omega=False` (the
-  SAC baseline's action space); gripper entries (Sawyer Lift) pass through raw. `terminated` is success,
+  output u in [-1, 1]^action_size, mapped by the trainer's action modes (`mopa_jax.action_modes`): joint entries
+  become MoPA's direct step `clip(f(u), -dq_step, dq_step)` of Eq. (1) (paper Sec. 3.3, `MopaJoint`), or
+  `dq_step * u` with `direct_scale_by_omega=False` (the SAC baseline's, `DirectJoint`); gripper entries (Sawyer
+  Lift) pass through raw. `terminated` is success,
   `truncated` the horizon or a physics instability.
-- `MotionPlannerWrapper` adds MoPA's routing (paper Alg. 1): an action with `max_j |u_j| > omega` asks our
-  `MotionPlanner` for a path to `q + f(u)` and executes it one waypoint per env step inside one wrapper step
-  (reward = the undiscounted sum; `info["option_steps"]` = H, `info["option_return"]` = sum gamma^k r_k, the
-  semi-MDP reward the trainer stores). The path is followed with the original's rule as in the trainer
+- `MotionPlannerWrapper` adds MoPA's routing (paper Alg. 1) with the trainer's `ActionMode.route` (float32, as
+  on the device): an action with `max_j |u_j| > omega` asks our `MotionPlanner` for a path to `q + f(u)` and
+  executes it one waypoint per env step inside one wrapper step (reward = the undiscounted sum;
+  `info["option_steps"]` = H, `info["option_return"]` = sum gamma^k r_k, the semi-MDP reward the trainer
+  stores). The path is followed with the original's rule as in the trainer
   (`mopa_jax.rollout.plan_follow_target`). A failed plan holds the joints (and the fingers) for one step,
   as the trainer does; no path is cut.
 - `MopaVectorEnv` (a `gymnasium.vector.VectorEnv`) steps `num_envs` MJX envs under one `jax.jit`, with the
@@ -39,7 +41,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from mopa_jax.action_space import ActionSpace, direct_joint_delta, gripper_command, needs_planner, rescale_action
+from mopa_jax.action_modes import ActionMode, DirectJoint, MopaJoint, joint_space
 from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
 from mopa_jax.envs.twin import twin_observe_reward
 from mopa_jax.planner_link import fit_path
@@ -67,32 +69,35 @@ def _task_name(name: str) -> str:
     raise ValueError(f"unknown task {name!r}; valid: {', '.join(TASK_NAMES)} or {', '.join(GYM_IDS.values())}")
 
 
-def direct_targets(env: Env, q: jax.Array, u: jax.Array, direct_scale_by_omega: bool = True) -> jax.Array:
+def joint_mode(env: Env, direct_scale_by_omega: bool = True) -> ActionMode:
+    """The action mode of a Gymnasium env: MoPA's (`MopaJoint`) or, with `direct_scale_by_omega=False`, the SAC
+    baseline's (`DirectJoint`), on the task preset's action space."""
+    return (MopaJoint if direct_scale_by_omega else DirectJoint)(joint_space(env))
+
+
+def direct_targets(env: Env, mode: ActionMode, q: jax.Array, u: jax.Array) -> jax.Array:
     """Absolute env-step targets (..., action_size) for policy outputs `u` (..., action_size) at joints `q` (..., dof).
 
-    The joints move by `clip(f(u), -dq_step, dq_step)` (MoPA's direct step) or `dq_step * clip(u)` (the SAC
-    baseline), clipped into the joint limits; gripper entries pass through.
+    The joints move to `mode`'s direct target (MoPA: by `clip(f(u), -dq_step, dq_step)`, SAC: by
+    `dq_step * clip(u)`), clipped into the joint limits; gripper entries pass through (u is clipped to [-1, 1]).
     """
-    space = ActionSpace(joint_dim=env.dof, gripper_dim=env.gripper_dim, dq_step=env.dq_step, dq_mp=env.dq_mp,
-                        omega=env.omega)
     u = jnp.clip(jnp.asarray(u, jnp.float32), -1.0, 1.0)
-    if direct_scale_by_omega:
-        delta = direct_joint_delta(u, space)
-    else:
-        delta = env.dq_step * u[..., : env.dof]
-    lo, hi = env.joint_limits[:, 0], env.joint_limits[:, 1]
-    return jnp.concatenate([jnp.clip(q + delta, lo, hi), gripper_command(u, space)], axis=-1)
+    routing = mode.route(env, None, u, jnp.ones(u.shape[:-1], bool), q)
+    return jnp.concatenate([routing.target, routing.gripper], axis=-1)
 
 
 @functools.cache
-def _cpu_functions(env: Env):
-    """Jitted (init qpos/qvel from a key, direct targets) of `env`."""
+def _cpu_functions(env: Env, mode: ActionMode):
+    """Jitted (init qpos/qvel from a key, direct targets (q, u), routing (q, u) -> `action_modes.Routing`) of `env`
+    and `mode` (one env)."""
 
     def init(key):
         return env._init_qpos_qvel(jax.random.split(key)[1])  # the same split as `Env.reset`
 
-    targets = jax.jit(direct_targets, static_argnums=(0, 3))
-    return jax.jit(init), functools.partial(targets, env)
+    def route(q, u):
+        return mode.route(env, None, jnp.clip(jnp.asarray(u, jnp.float32), -1.0, 1.0), jnp.bool_(True), q)
+
+    return jax.jit(init), jax.jit(functools.partial(direct_targets, env, mode)), jax.jit(route)
 
 
 def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
@@ -124,6 +129,7 @@ class MopaEnv(gymnasium.Env):
 
     Attributes:
       task: the `Env` (models, preset, planner spec).
+      mode: the action mode (`action_modes.MopaJoint` or `DirectJoint`) that maps actions to targets.
       data: the CPU `mujoco.MjData` of the running episode.
       ghost: (dof,) robot joints drawn as a translucent ghost by `render` (set by `MotionPlannerWrapper`), or None.
     """
@@ -139,9 +145,10 @@ class MopaEnv(gymnasium.Env):
         self.direct_scale_by_omega = direct_scale_by_omega
         self._width, self._height, self._camera = width, height, camera
         env = self.task
+        self.mode = joint_mode(env, direct_scale_by_omega)
         self.observation_space = spaces.Box(-np.inf, np.inf, (env.obs_size,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
-        self._init, self._targets = _cpu_functions(env)
+        self._init, self._targets, self._route = _cpu_functions(env, self.mode)
         self.data = mujoco.MjData(env.mj_model)
         self.ghost: np.ndarray | None = None
         self._ctrl_state = np.zeros(env.dof)
@@ -170,7 +177,7 @@ class MopaEnv(gymnasium.Env):
 
     def step(self, action):
         q = self.data.qpos[self.task.robot_qpos_ids]
-        target = np.asarray(self._targets(q, np.asarray(action, np.float32), self.direct_scale_by_omega))
+        target = np.asarray(self._targets(q, np.asarray(action, np.float32)))
         return self.step_target(target)
 
     def render(self):
@@ -250,21 +257,18 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         self.planner = planner
         self.max_path_len = max_path_len
         self.gamma = gamma
-        task = base.task
-        self.space = ActionSpace(joint_dim=task.dof, gripper_dim=task.gripper_dim, dq_step=task.dq_step,
-                                 dq_mp=task.dq_mp, omega=task.omega)
 
     def step(self, action):
         base: MopaEnv = self.env.unwrapped
         u = np.clip(np.asarray(action, np.float32), -1.0, 1.0)
-        if not base.direct_scale_by_omega or not bool(needs_planner(u, self.space)):
+        task, d = base.task, base.data
+        q = d.qpos[task.robot_qpos_ids].copy()
+        routing = jax.device_get(base._route(q, u))  # the trainer's routing (`ActionMode.route`), float32
+        if not bool(routing.planner):
             obs, reward, terminated, truncated, info = self.env.step(u)
             return obs, reward, terminated, truncated, {**info, "planner": False, "option_steps": 1,
                                                         "option_return": reward}
-        task, d = base.task, base.data
-        lo, hi = task.joint_limits[:, 0], task.joint_limits[:, 1]
-        q = d.qpos[task.robot_qpos_ids].copy()
-        goal = np.clip(q + np.asarray(rescale_action(u, self.space))[: task.dof], lo, hi)
+        goal = np.asarray(routing.goal, np.float64)
         attach = base.reward_terms.get("grasped", 0.0) > 0.5
         seed = int(base.np_random.integers(1, 2 ** 31 - 1))
         result = self.planner.plan(d.qpos.copy(), goal, attach=attach, seed=seed)
@@ -273,7 +277,7 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         path, too_long, failed = fit_path(np.asarray(result.path), self.max_path_len, cut=False)
         if too_long:
             status = "too_long"
-        gripper = u[task.dof:]
+        gripper = np.asarray(routing.gripper)
         if failed:  # hold the joints and the fingers (gripper command 0) for one step
             gripper = np.zeros_like(gripper)
         base.ghost = path[-1].copy()
@@ -319,11 +323,12 @@ class MopaVectorEnv(VectorEnv):
         env = self.task
         self.num_envs = num_envs
         self.direct_scale_by_omega = direct_scale_by_omega
+        self.mode = joint_mode(env, direct_scale_by_omega)
         self.single_observation_space = spaces.Box(-np.inf, np.inf, (env.obs_size,), np.float32)
         self.single_action_space = spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self._reset_fn, self._step_fn = _batch_functions(env, num_envs, direct_scale_by_omega)
+        self._reset_fn, self._step_fn = _batch_functions(env, num_envs, self.mode)
         self.state: EnvState | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -349,13 +354,13 @@ class MopaVectorEnv(VectorEnv):
 
 
 @functools.cache
-def _batch_functions(env: Env, num_envs: int, direct_scale_by_omega: bool):
+def _batch_functions(env: Env, num_envs: int, mode: ActionMode):
     """Jitted (reset(key) -> batched EnvState, step(state, u) -> EnvState) for a batch of `num_envs`."""
     from mopa_jax.parallel import make_mesh, split_leading
     from mopa_jax.rollout import compile_reset, compile_step_envs
 
     def targets(state, u):
-        return direct_targets(env, state.mjx_data.qpos[:, env.robot_qpos_ids], u, direct_scale_by_omega)
+        return direct_targets(env, mode, state.mjx_data.qpos[:, env.robot_qpos_ids], u)
 
     # The physics is the trainer's compiled step (one program per task and batch size, see `compile_step_envs`).
     mesh = make_mesh(1)
@@ -407,5 +412,5 @@ def register_envs() -> None:
 
 register_envs()
 
-__all__ = ["GYM_IDS", "MopaEnv", "MopaVectorEnv", "MotionPlannerWrapper", "direct_targets", "make_gym",
-           "make_gym_vec", "register_envs"]
+__all__ = ["GYM_IDS", "MopaEnv", "MopaVectorEnv", "MotionPlannerWrapper", "direct_targets", "joint_mode",
+           "make_gym", "make_gym_vec", "register_envs"]

@@ -89,6 +89,6 @@ def test_unknown_task_raises_listing_valid_names():
 @pytest.mark.parametrize("name", ["sawyer_push", "sawyer_lift", "sawyer_assembly"])
 def test_preset_matches_paper_table(name):
     env = make(name)
-    assert env.horizon == 250 and env.dq_step == 0.05 and env.dq_mp == 0.5
+    assert env.horizon == 250 and env.dq_step == 0.05 and env.preset.dq_mp == 0.5
     assert abs(env.control_dt - 0.15) < 1e-9
     assert env.n_substeps == 15 and make(name, physics="full").n_substeps == 75  # lean 0.01 s, full 0.002 s
