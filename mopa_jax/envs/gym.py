@@ -10,11 +10,10 @@ task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
 - `MopaEnv` (a `gymnasium.Env`) runs one episode on the task's CPU `mujoco.MjData` twin with the task's
   own controller (`sawyer.cpu_step`, `push2d.cpu_step`); observation and reward come from the task's own
   `_observe` / `_reward` (jitted once per task), so they equal the MJX env's. The action is the policy
-  output u in [-1, 1]^action_size, mapped by the trainer's action modes (`mopa_jax.action_modes`): joint entries
-  become MoPA's direct step `clip(f(u), -dq_step, dq_step)` of Eq. (1) (paper Sec. 3.3, `MopaJoint`), or
-  `dq_step * u` with `direct_scale_by_omega=False` (the SAC baseline's, `DirectJoint`); gripper entries (Sawyer
-  Lift) pass through raw. `terminated` is success,
-  `truncated` the horizon or a physics instability.
+  output u in [-1, 1]^action_size, mapped by the trainer's action modes (`mopa_jax.action_modes`): joint
+  entries become MoPA's direct step `clip(f(u), -dq_step, dq_step)` of Eq. (1) (paper Sec. 3.3, `MopaJoint`),
+  or `dq_step * u` with `direct_scale_by_omega=False` (the SAC baseline's, `DirectJoint`); gripper entries
+  (Sawyer Lift) pass through raw. `terminated` is success, `truncated` the horizon or a physics instability.
 - `MotionPlannerWrapper` adds MoPA's routing (paper Alg. 1) with the trainer's `ActionMode.route` (float32, as
   on the device): an action with `max_j |u_j| > omega` asks our `MotionPlanner` for a path to `q + f(u)` and
   executes it one waypoint per env step inside one wrapper step (reward = the undiscounted sum;
