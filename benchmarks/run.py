@@ -28,11 +28,10 @@ def _env_step(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
 
     sizes = [4] if quick else opts.batch_sizes
     physics = [env_throughput.parse_physics(p) for p in opts.physics]
-    # --quick times the trainer tests' physics program (push2d, batch 4, 60-step episodes: tests/test_train.py),
-    # which the test suite compiles anyway.
+    # --quick times the trainer tests' physics program (push2d, batch 4: tests/test_train.py), which the test suite
+    # compiles anyway (every horizon steps the same program: the time limit is data).
     return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else opts.env_steps,
-                              repeats=1 if quick else 3, physics=physics, on_result=opts.save_partial,
-                              overrides={"horizon": 60} if quick else None)
+                              repeats=1 if quick else 3, physics=physics, on_result=opts.save_partial)
 
 
 def _cpu_peer(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
@@ -62,10 +61,11 @@ def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     out = {}
     for task in tasks:
         for algo in opts.algos:
-            if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared; one window
+            if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared; one window, and
+                # a warm-up of 60 transitions so that the 120 env steps reach an update chunk
                 out[f"{task}/{algo}"] = train_throughput.run(
-                    task, algo, steps=240, num_envs=4, planner_workers=1, windows=1,
-                    extra=["--horizon", "60", "--start-steps", "200", "--update-chunk", "32", "--batch-size", "64",
+                    task, algo, steps=120, num_envs=4, planner_workers=1, windows=1,
+                    extra=["--horizon", "60", "--start-steps", "60", "--update-chunk", "32", "--batch-size", "64",
                            "--replay-capacity", "20000", "--eval-episodes", "4"])
             else:
                 out[f"{task}/{algo}"] = train_throughput.run(task, algo, steps=opts.train_steps,
@@ -76,7 +76,7 @@ def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
 def _reference(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     from benchmarks import reference
 
-    return {t: reference.run(task=t, seconds=3.0 if quick else opts.reference_seconds) for t in tasks}
+    return {t: reference.run(task=t, seconds=1.0 if quick else opts.reference_seconds) for t in tasks}
 
 
 BENCHMARKS: dict[str, Callable[[list[str], bool, argparse.Namespace], dict]] = {

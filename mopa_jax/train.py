@@ -243,6 +243,7 @@ class _Run:
     train_success: list = field(default_factory=list)  # training episodes' successes since the last row
     episodes: int = 0  # training episodes finished since this run() started
     successes: int = 0
+    saved_at: int = -1  # env step of the last checkpoint written (nothing changes between iterations)
 
 
 class Trainer:
@@ -329,7 +330,8 @@ class Trainer:
                     run.counters.next_ckpt += cfg.ckpt_interval
                 if status_lib.due(time.perf_counter(), run.status_last, cfg.status_interval_s):
                     self._status(run, bar)
-        self._save(ckpt_dir, run)
+        if run.saved_at != run.counters.env_steps:  # else the loop's last checkpoint holds this very state
+            self._save(ckpt_dir, run)
         steps = run.counters.env_steps
         if out_of_time:
             print(f"--max-minutes {cfg.max_minutes} reached at env step {steps}; checkpoint saved in {ckpt_dir}; "
@@ -455,6 +457,7 @@ class Trainer:
 
     def _save(self, ckpt_dir: Path, run: _Run) -> None:
         run.counters.wall_s = time.time() - run.start_wall
+        run.saved_at = run.counters.env_steps
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: run.agent, "replay": run.replay, "key": run.key},
                       meta={"counters": run.counters.to_dict(), "config": json.loads(self.config.to_json())})
 

@@ -69,7 +69,9 @@ def make(name: str, **overrides: Any) -> Env:
             f"unknown option(s) {unknown} for task {name!r}; valid: preset fields {sorted(preset_fields)}"
             + (f" and task options {sorted(builder_options)}" if builder_options else ""))
     preset = TASK_PRESETS[name]().replace(**{k: v for k, v in overrides.items() if k in preset_fields})
-    options = tuple(sorted((k, v) for k, v in overrides.items() if k in builder_options))
+    defaults = inspect.signature(builder).parameters
+    options = tuple(sorted((k, v) for k, v in overrides.items()
+                           if k in builder_options and not _is_default(defaults[k].default, v)))
     try:
         hash((preset, options))
     except TypeError:  # an unhashable option value: build a private Env
@@ -78,12 +80,23 @@ def make(name: str, **overrides: Any) -> Env:
                          preset.horizon)
 
 
-@functools.lru_cache(maxsize=32)
+def _is_default(default: Any, value: Any) -> bool:
+    """Whether a builder option `value` is its default (then it is left out of the cache key, so that
+    `make(name, physics="lean")` is `make(name)`)."""
+    try:
+        return type(value) is type(default) and bool(value == default)
+    except Exception:  # an option whose == is not a plain bool (arrays): keep it
+        return False
+
+
+# Large enough that a long process (the test suite makes ~50 variants) never rebuilds an Env: a rebuilt Env is
+# a new object, so its jitted steps would be traced again (10-40 s each on a 2-core CPU).
+@functools.lru_cache(maxsize=256)
 def _with_horizon(env: Env, horizon: int) -> Env:
     return env.with_horizon(horizon)
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=256)
 def _build(name: str, preset: TaskPreset, options: tuple) -> Env:
     """The task built once per (name, resolved preset, builder options): see the module docstring."""
     return _builder(name)(preset=preset, **dict(options))

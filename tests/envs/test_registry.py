@@ -54,6 +54,9 @@ def test_make_returns_one_env_per_configuration():
     assert make("push2d", horizon=61) is not env and make("push2d", horizon=61).horizon == 61
     assert make("push2d") is make("push2d") is not env
     assert make("push2d", physics="full") is not make("push2d")
+    # A builder option given at its default is the default configuration (one Env, one compiled physics).
+    assert make("push2d", physics="lean") is make("push2d")
+    assert make("sawyer_lift", obstacles=True) is make("sawyer_lift") is not make("sawyer_lift", obstacles=False)
 
 
 def test_horizons_share_one_compiled_physics_and_the_time_limit_is_data(get_compiled):
