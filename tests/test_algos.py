@@ -52,16 +52,25 @@ def _stored_in(log_dir: Path, argv: list[str]) -> replay_lib.Transition:
 
 # ---- ablations on mopa_sac -------------------------------------------------------------------------
 
-def test_no_direct_sends_every_action_to_the_planner(tmp_path):
-    last = _run(tmp_path, "nodirect", "--algo", "mopa_sac", "--no-direct")
+@pytest.fixture(scope="module")
+def no_direct_naive_run(tmp_path_factory):
+    """One MoPA-SAC run with both ablation switches: every decision to the planner (`--no-direct`), invalid
+    goals planned as given (`--invalid-target naive`). The two are independent (device routing, host planner),
+    so one run serves both tests below."""
+    return _run(tmp_path_factory.mktemp("ablations"), "run", "--algo", "mopa_sac", "--no-direct",
+                "--invalid-target", "naive")
+
+
+def test_no_direct_sends_every_action_to_the_planner(no_direct_naive_run):
+    last = no_direct_naive_run
     decisions = int(last["transitions"]) - int(last["reused_transitions"])
     assert int(last["plans"]) > 0
     assert int(last["planner_transitions"]) == decisions > 0, "a decision was executed directly"
     assert float(last["mp_fraction"]) == 1.0
 
 
-def test_naive_invalid_target_never_backs_off(tmp_path):
-    last = _run(tmp_path, "naive", "--algo", "mopa_sac", "--invalid-target", "naive")
+def test_naive_invalid_target_never_backs_off(no_direct_naive_run):
+    last = no_direct_naive_run
     assert int(last["plans"]) > 0
     # Goals are clipped into the limits on the device, so only a back-off could adjust one.
     assert int(last["plan_goal_adjusted"]) == 0
