@@ -188,10 +188,18 @@ class StepOutput:
 
 
 def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
-    """Reset `num_envs` envs, all waiting for a decision."""
+    """Reset `num_envs` envs, all waiting for a decision (`batch_reset`, then `rollout_of`)."""
     key, reset_key = jax.random.split(key)
-    env_state = batch_reset(env, reset_key, num_envs)
-    n, length = num_envs, spec.max_path_len
+    return rollout_of(env, spec, batch_reset(env, reset_key, num_envs), key)
+
+
+def rollout_of(env: Env, spec: RolloutSpec, env_state: EnvState, key: jax.Array) -> RolloutState:
+    """The rollout state of the freshly reset batch `env_state`: every env waiting for a decision.
+
+    The trainer compiles this apart from the reset (`compile_reset`, one program per task and batch shared by
+    every algorithm), so each configuration compiles only these zeros, not the MJX reset again.
+    """
+    n, length = env_state.step_count.shape[0], spec.max_path_len
     zeros_f = jnp.zeros((n,), jnp.float32)
     zeros_i = jnp.zeros((n,), jnp.int32)
     return RolloutState(

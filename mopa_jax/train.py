@@ -66,8 +66,8 @@ from mopa_jax.ik import IK_ACTION_RANGES, make_ik_space
 from mopa_jax.metrics import (METRIC_FIELDS, Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv,
                               eval_row)
 from mopa_jax.planner_link import EVAL_ID_OFFSET, TRAIN_ID_OFFSET, Lane, PlannerLink, pack_plans, start_pool
-from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, compile_step_envs, finish_step, init_rollout,
-                              receive_plans, route_decisions, sample_actions, step_targets)
+from mopa_jax.rollout import (DISCRETE_SIZE, RolloutSpec, compile_reset, compile_step_envs, finish_step,
+                              init_rollout, receive_plans, rollout_of, route_decisions, sample_actions, step_targets)
 from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
 AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
@@ -199,7 +199,11 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         step_envs=compile_step_envs(env, mesh),
         finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
                                  out_shardings=(rs_sharding, replay_sharding, None)),
-        init_rollout=jax.jit(init_rollout_fn, out_shardings=rs_sharding),
+        # `init_rollout` as the task's compiled reset (`compile_reset`: one program per task and batch, shared by
+        # every algorithm, like the physics) and this configuration's rollout zeros around it.
+        init_rollout=functools.partial(
+            _init_rollout, compile_reset(env, mesh), jax.jit(functools.partial(rollout_of, env, spec),
+                                                             out_shardings=rs_sharding), config.num_envs),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
         update=jax.jit(functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                          batch_sharding=env_split), out_shardings=(replicated, None)),
@@ -213,6 +217,13 @@ def ik_space(config: TrainConfig, env):
         return None
     action_range = config.ik.action_range or IK_ACTION_RANGES[(config.env, algo.planner)]
     return make_ik_space(env, action_range, rot_weight=1.0 if algo.planner else 2.0)
+
+
+def _init_rollout(reset: Callable[[jax.Array], Any], rollout_of_batch: Callable[..., Any], num_envs: int,
+                  key: jax.Array):
+    """`rollout.init_rollout` (the same keys and values) from a compiled batch reset and `rollout_of`."""
+    key, reset_key = jax.random.split(key)
+    return rollout_of_batch(reset(jax.random.split(reset_key, num_envs)), key)
 
 
 def finish_and_store(env, spec: RolloutSpec, rs, replay, env_state, stepped, key, store):

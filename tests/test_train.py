@@ -50,6 +50,27 @@ def test_trainers_of_the_same_shapes_share_their_compiled_steps(trainer):
                           planner_pool=False)
     assert wider.steps is not trainer.steps and wider._update is not trainer._update
     assert wider.env is trainer.env and wider._step_envs is trainer._step_envs
+    # ... and the same compiled reset (`rollout.compile_reset`) under its rollout zeros.
+    assert wider.steps.init_rollout.args[0] is trainer.steps.init_rollout.args[0]
+
+
+def test_init_rollout_is_the_compiled_reset_and_the_rollout_zeros(trainer):
+    """`DeviceSteps.init_rollout` splits the key as `rollout.init_rollout` does: the same fresh envs and key."""
+    import jax
+
+    from mopa_jax.rollout import init_rollout
+
+    key = jax.random.PRNGKey(5)
+    rs = trainer._init_rollout(key)
+    rs_key, reset_key = jax.random.split(key)
+    reset = trainer.steps.init_rollout.args[0]
+    np.testing.assert_array_equal(rs.key, rs_key)
+    np.testing.assert_array_equal(rs.env.obs, reset(jax.random.split(reset_key, 4)).obs)
+    assert not np.allclose(rs.env.obs, trainer._init_rollout(jax.random.PRNGKey(6)).env.obs)
+    ref = jax.eval_shape(lambda k: init_rollout(trainer.env, trainer.spec, k, 4), key)
+    assert jax.tree.structure(rs) == jax.tree.structure(ref)
+    assert [(a.shape, a.dtype) for a in jax.tree.leaves(rs)] == [(a.shape, a.dtype) for a in jax.tree.leaves(ref)]
+    assert (np.asarray(rs.mode) == 0).all() and (np.asarray(rs.path_len) == 1).all()
 
 
 def _env0(tree):
