@@ -64,8 +64,8 @@ from mopa_jax.evaluator import Evaluator
 from mopa_jax.metrics import (METRIC_FIELDS, Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv,
                               eval_row)
 from mopa_jax.planner_link import EVAL_ID_OFFSET, TRAIN_ID_OFFSET, Lane, PlannerLink, pack_plans, start_pool
-from mopa_jax.rollout import (RolloutSpec, compile_step_envs, finish_step, init_rollout,
-                              receive_plans, route_decisions, sample_actions, step_targets)
+from mopa_jax.rollout import (RolloutSpec, compile_reset, compile_step_envs, finish_step, init_rollout,
+                              receive_plans, rollout_of, route_decisions, sample_actions, step_targets)
 from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
 AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
@@ -189,11 +189,22 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         step_envs=compile_step_envs(env, mesh),
         finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
                                  out_shardings=(rs_sharding, replay_sharding, None)),
-        init_rollout=jax.jit(init_rollout_fn, out_shardings=rs_sharding),
+        # `init_rollout` as the task's compiled reset (`compile_reset`: one program per task and batch, shared by
+        # every algorithm, like the physics) and this configuration's rollout zeros around it.
+        init_rollout=functools.partial(
+            _init_rollout, compile_reset(env, mesh), jax.jit(functools.partial(rollout_of, env, spec),
+                                                             out_shardings=rs_sharding), config.num_envs),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
         update=jax.jit(functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                          batch_sharding=env_split), out_shardings=(replicated, None)),
     )
+
+
+def _init_rollout(reset: Callable[[jax.Array], Any], rollout_of_batch: Callable[..., Any], num_envs: int,
+                  key: jax.Array):
+    """`rollout.init_rollout` (the same keys and values) from a compiled batch reset and `rollout_of`."""
+    key, reset_key = jax.random.split(key)
+    return rollout_of_batch(reset(jax.random.split(reset_key, num_envs)), key)
 
 
 def finish_and_store(env, spec: RolloutSpec, rs, replay, env_state, stepped, key, store):
@@ -224,6 +235,7 @@ class _Run:
     train_success: list = field(default_factory=list)  # training episodes' successes since the last row
     episodes: int = 0  # training episodes finished since this run() started
     successes: int = 0
+    saved_at: int = -1  # env step of the last checkpoint written (nothing changes between iterations)
 
 
 class Trainer:
@@ -310,7 +322,8 @@ class Trainer:
                     run.counters.next_ckpt += cfg.ckpt_interval
                 if status_lib.due(time.perf_counter(), run.status_last, cfg.status_interval_s):
                     self._status(run, bar)
-        self._save(ckpt_dir, run)
+        if run.saved_at != run.counters.env_steps:  # else the loop's last checkpoint holds this very state
+            self._save(ckpt_dir, run)
         steps = run.counters.env_steps
         if out_of_time:
             print(f"--max-minutes {cfg.max_minutes} reached at env step {steps}; checkpoint saved in {ckpt_dir}; "
@@ -436,6 +449,7 @@ class Trainer:
 
     def _save(self, ckpt_dir: Path, run: _Run) -> None:
         run.counters.wall_s = time.time() - run.start_wall
+        run.saved_at = run.counters.env_steps
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: run.agent, "replay": run.replay, "key": run.key},
                       meta={"counters": run.counters.to_dict(), "config": json.loads(self.config.to_json())})
 
