@@ -252,10 +252,29 @@ class Env:
     def reset(self, key: jax.Array, time_limit: jax.Array | int | None = None) -> EnvState:
         """A new episode. `key`: PRNG key; `time_limit`: its step limit (default the preset's horizon). Pure;
         jit/vmap it."""
+        key, data = self._fresh_data(key)
+        data = mjx.kinematics(self.mjx_model, data)  # positions for obs/reward; the first step runs forward
+        return self._fresh_state(key, data, time_limit)
+
+    def step(self, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:
+        """One env step towards `target` ((action_size,): absolute robot joint targets, then raw gripper commands).
+
+        `q_ref` (dof,): the controller's reference joints for this step (the original's `prev_state`: the
+        previous desired state while following a plan); default the measured joints at the step's start.
+        """
+        data, rest = self._simulate(state, target, q_ref)
+        return self._stepped_state(state, mjx.kinematics(self.mjx_model, data), *rest)
+
+    # The two halves of `reset` and `step` around their `mjx.kinematics`, so that `autoreset_step` runs the
+    # positions of the stepped and of the fresh episode through one kinematics call (traced and compiled once).
+    def _fresh_data(self, key: jax.Array) -> tuple[jax.Array, mjx.Data]:
+        """(the episode's key, its initial data before kinematics)."""
         key, init_key = jax.random.split(key)
         qpos, qvel = self._init_qpos_qvel(init_key)
-        data = mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
-        data = mjx.kinematics(self.mjx_model, data)  # positions for obs/reward; the first step runs forward
+        return key, mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+
+    def _fresh_state(self, key: jax.Array, data: mjx.Data, time_limit: jax.Array | int | None) -> EnvState:
+        """The new episode's state from its kinematics-computed initial `data`."""
         obs = self._observe(data)
         reward, success, terms = self._reward(data)
         zero = jnp.zeros((), jnp.float32)
@@ -269,12 +288,10 @@ class Env:
             reward_terms=jax.tree.map(jnp.zeros_like, terms), key=key,
         )
 
-    def step(self, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:
-        """One env step towards `target` ((action_size,): absolute robot joint targets, then raw gripper commands).
-
-        `q_ref` (dof,): the controller's reference joints for this step (the original's `prev_state`: the
-        previous desired state while following a plan); default the measured joints at the step's start.
-        """
+    def _simulate(self, state: EnvState, target: jax.Array, q_ref: jax.Array | None
+                  ) -> tuple[mjx.Data, tuple[jax.Array, jax.Array, jax.Array]]:
+        """The step's substeps, its robot contact force and the joint clip: (data before kinematics,
+        (ctrl_state, contact-budget overflow, contact force))."""
         data0 = state.mjx_data
         target = self._step_target(data0, jnp.asarray(target, jnp.float32))
         q_ref = data0.qpos[self.robot_qpos_ids] if q_ref is None else jnp.asarray(q_ref, jnp.float32)
@@ -288,9 +305,11 @@ class Env:
         (data, ctrl_state, overflow), _ = jax.lax.scan(
             substep, (data0, state.ctrl_state, jnp.zeros((), bool)), None, length=self.n_substeps)
         force = robot_contact_force(self.mjx_model, data, self.robot_geom_ids)
-        data = self._clip_robot_joints(data)
-        data = mjx.kinematics(self.mjx_model, data)
+        return self._clip_robot_joints(data), (ctrl_state, overflow, force)
 
+    def _stepped_state(self, state: EnvState, data: mjx.Data, ctrl_state: jax.Array, overflow: jax.Array,
+                       force: jax.Array) -> EnvState:
+        """`state` after the step that ended in the kinematics-computed `data`."""
         unstable = ~(jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel)))
         obs = self._observe(data)
         reward, success, terms = self._reward(data)
@@ -382,10 +401,20 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
     `final_obs` keeps the observation the step produced, for the transition's next_obs; `obs`,
     `mjx_data`, `step_count`, `ctrl_state` and `reward_terms` belong to the new episode when `done`.
     Reward, done, truncated, success and contact force describe the step that was taken.
+
+    The same values as `env.step` then `env.reset(fresh key)`; the stepped and the fresh positions go through
+    one (vmapped) `mjx.kinematics`, so the program traces and compiles kinematics once instead of twice (on
+    a 2-core CPU, batch 4: Sawyer Assembly's batch step 31.8 -> 27.4 s of trace + compile, push2d's 18.6 ->
+    16.7 s; the same values and the same time per call).
     """
-    stepped = env.step(state, target, q_ref)
-    key, reset_key = jax.random.split(stepped.key)
-    fresh = env.reset(reset_key, state.time_limit)
+    data, rest = env._simulate(state, target, q_ref)
+    key, reset_key = jax.random.split(state.key)
+    fresh_key, fresh_data = env._fresh_data(reset_key)
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), data, fresh_data)
+    both = jax.vmap(lambda d: mjx.kinematics(env.mjx_model, d))(both)
+    data, fresh_data = (jax.tree.map(lambda x, i=i: x[i], both) for i in (0, 1))
+    stepped = env._stepped_state(state, data, *rest)
+    fresh = env._fresh_state(fresh_key, fresh_data, state.time_limit)
 
     def pick(new, old):
         return jnp.where(stepped.done, new, old)

@@ -57,6 +57,32 @@ def test_determinism(get_compiled):
     np.testing.assert_array_equal(np.asarray(c.step(a, t).mjx_data.qpos), np.asarray(c.step(b, t).mjx_data.qpos))
 
 
+
+def test_autoreset_is_the_step_then_a_reset_with_the_split_key(get_compiled):
+    """`autoreset_step` (one kinematics for the stepped and the fresh data) == `step`, then `reset(split key)`."""
+    c = get_compiled(NAME)
+    s = c.reset_seed(5)
+    t = s.mjx_data.qpos[:, c.env.robot_qpos_ids] + 0.03
+    going = c.step(s, t)
+    ending = c.step(s.replace(step_count=s.time_limit - 1), t)  # the same step, now at the time limit
+    assert not np.asarray(going.done).any() and np.asarray(ending.done).all()
+    # The step that was taken: its reward and observation do not depend on the reset.
+    np.testing.assert_array_equal(np.asarray(ending.reward), np.asarray(going.reward))
+    np.testing.assert_array_equal(np.asarray(ending.final_obs), np.asarray(going.final_obs))
+    np.testing.assert_array_equal(np.asarray(going.obs), np.asarray(going.final_obs))
+    # The new episode: the reset of the second half of the split key; the state keeps the first half.
+    keys = jax.vmap(jax.random.split)(s.key)
+    fresh = c.reset(keys[:, 1])
+    np.testing.assert_allclose(np.asarray(ending.obs), np.asarray(fresh.obs), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ending.mjx_data.qpos), np.asarray(fresh.mjx_data.qpos), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ending.mjx_data.site_xpos), np.asarray(fresh.mjx_data.site_xpos),
+                               atol=1e-6)
+    assert not np.allclose(np.asarray(ending.obs), np.asarray(going.obs))
+    np.testing.assert_array_equal(np.asarray(ending.step_count), 0)
+    np.testing.assert_array_equal(np.asarray(going.step_count), 1)
+    np.testing.assert_array_equal(np.asarray(ending.key), np.asarray(keys[:, 0]))
+    np.testing.assert_array_equal(np.asarray(going.key), np.asarray(keys[:, 0]))
+
 def _reward_at(env, box_xy, target_xy, arm_q=(0.0, 0.0, 0.0, 0.0)):
     m = env.mj_model
     d = mujoco.MjData(m)
