@@ -34,11 +34,18 @@ def _random_joints(env, key, num, spread=None):
     return np.asarray(jax.random.uniform(key, (num, env.dof), minval=lo, maxval=hi))
 
 
-def _states(env, key, num):
-    from mopa_jax.parallel import make_mesh
-    from mopa_jax.rollout import compile_reset
+@functools.lru_cache(maxsize=None)
+def _reset(env):
+    """This file's own jitted batch reset of `env` (compiled once per task and batch; eager: ~20 s). Not the
+    env tests' shared `compile_reset` program: these batch sizes would add signatures to it, and the env tests
+    check that their shared functions hold one program each."""
+    from mopa_jax.rollout import reset_envs
 
-    return compile_reset(env, make_mesh(1))(jax.random.split(key, num))  # compiled once per task (eager: ~20 s)
+    return jax.jit(functools.partial(reset_envs, env))
+
+
+def _states(env, key, num):
+    return _reset(env.physics_env)(jax.random.split(key, num), jnp.int32(env.horizon))
 
 
 def _check(env, states, q_goal, result, pos_dims, tol, with_rotation=False):

@@ -71,8 +71,8 @@ def test_autoreset_is_the_step_then_a_reset_with_the_split_key(get_compiled):
     np.testing.assert_array_equal(np.asarray(ending.final_obs), np.asarray(going.final_obs))
     np.testing.assert_array_equal(np.asarray(going.obs), np.asarray(going.final_obs))
     # The new episode: the reset of the second half of the split key; the state keeps the first half.
-    keys = jax.vmap(jax.random.split)(s.key)
-    fresh = c.reset(keys[:, 1])
+    keys = np.asarray(jax.vmap(jax.random.split)(s.key))  # on the host: reset's one call signature (no retrace)
+    fresh = c.reset(jnp.asarray(keys[:, 1]))
     np.testing.assert_allclose(np.asarray(ending.obs), np.asarray(fresh.obs), atol=1e-6)
     np.testing.assert_allclose(np.asarray(ending.mjx_data.qpos), np.asarray(fresh.mjx_data.qpos), atol=1e-6)
     np.testing.assert_allclose(np.asarray(ending.mjx_data.site_xpos), np.asarray(fresh.mjx_data.site_xpos),
@@ -82,6 +82,7 @@ def test_autoreset_is_the_step_then_a_reset_with_the_split_key(get_compiled):
     np.testing.assert_array_equal(np.asarray(going.step_count), 1)
     np.testing.assert_array_equal(np.asarray(ending.key), np.asarray(keys[:, 0]))
     np.testing.assert_array_equal(np.asarray(going.key), np.asarray(keys[:, 0]))
+    assert c.traces == {"reset": 1, "step": 1}, c.traces
 
 def _reward_at(env, box_xy, target_xy, arm_q=(0.0, 0.0, 0.0, 0.0)):
     m = env.mj_model
