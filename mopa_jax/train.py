@@ -64,7 +64,7 @@ from mopa_jax.evaluator import Evaluator
 from mopa_jax.metrics import (METRIC_FIELDS, Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv,
                               eval_row)
 from mopa_jax.planner_link import EVAL_ID_OFFSET, TRAIN_ID_OFFSET, Lane, PlannerLink, pack_plans, start_pool
-from mopa_jax.rollout import (RolloutSpec, compile_reset, compile_step_envs, finish_step, init_rollout,
+from mopa_jax.rollout import (RolloutSpec, compile_reset, compile_step_envs, finish_step,
                               receive_plans, rollout_of, route_decisions, sample_actions, step_targets)
 from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume, resolve_config
 
@@ -164,9 +164,14 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     parallel.check_single_host()
     mesh = parallel.make_mesh(parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
                                                        config.replay_capacity))
-    init_rollout_fn = functools.partial(init_rollout, env, spec, num_envs=config.num_envs)
     init_replay_fn = functools.partial(replay_lib.init, buffer)
-    rs_sharding = parallel.rollout_shardings(mesh, jax.eval_shape(init_rollout_fn, jax.random.PRNGKey(0)))
+    # The rollout layout from the compiled reset's own abstract trace (jit keeps it for the first real call),
+    # so the MJX reset is traced once per task and batch, not once more per configuration.
+    reset = compile_reset(env, mesh)
+    key = jax.random.PRNGKey(0)
+    env_shape = jax.eval_shape(reset, jax.eval_shape(functools.partial(jax.random.split, num=config.num_envs), key))
+    rs_sharding = parallel.rollout_shardings(mesh, jax.eval_shape(functools.partial(rollout_of, env, spec),
+                                                                  env_shape, key))
     replay_sharding = parallel.replay_shardings(mesh, jax.eval_shape(init_replay_fn))
     replicated = parallel.replicated(mesh)
     env_split = parallel.split_leading(mesh)
@@ -192,7 +197,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         # `init_rollout` as the task's compiled reset (`compile_reset`: one program per task and batch, shared by
         # every algorithm, like the physics) and this configuration's rollout zeros around it.
         init_rollout=functools.partial(
-            _init_rollout, compile_reset(env, mesh), jax.jit(functools.partial(rollout_of, env, spec),
+            _init_rollout, reset, jax.jit(functools.partial(rollout_of, env, spec),
                                                              out_shardings=rs_sharding), config.num_envs),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
         update=jax.jit(functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
