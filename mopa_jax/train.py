@@ -197,8 +197,8 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         # `init_rollout` as the task's compiled reset (`compile_reset`: one program per task and batch, shared by
         # every algorithm, like the physics) and this configuration's rollout zeros around it.
         init_rollout=functools.partial(
-            _init_rollout, reset, jax.jit(functools.partial(rollout_of, env, spec),
-                                                             out_shardings=rs_sharding), config.num_envs),
+            _init_rollout, reset, jax.jit(functools.partial(rollout_of, env, spec), out_shardings=rs_sharding),
+            config.num_envs),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
         update=jax.jit(functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                          batch_sharding=env_split), out_shardings=(replicated, None)),
