@@ -260,7 +260,8 @@ SAWYER_TINY = ["--env", "sawyer_lift", "--num-envs", "4", "--horizon", "20", "--
 SAWYER_SYSTEMS = {
     "mopa_sac": ([], True, 8),
     "sac": ([], False, 8),
-    "sac_large": (["--start-steps", "2"], False, 8),  # options of up to 10 steps: few transitions
+    # Options of up to 10 steps: few transitions, so a longer run (60 env steps stored ~5, no update chunk).
+    "sac_large": (["--start-steps", "2", "--total-steps", "120"], False, 8),
     "sac_ik": ([], False, 7),
     "mopa_sac_ik": (["--ik-action-range", "0.05"], True, 7),
     "mopa_sac_discrete": ([], True, 8 + 2),
