@@ -87,8 +87,8 @@ def direct_targets(env: Env, mode: ActionMode, q: jax.Array, u: jax.Array) -> ja
 
 @functools.cache
 def _cpu_functions(env: Env, mode: ActionMode):
-    """Jitted (init qpos/qvel from a key, direct targets (q, u), routing (q, u) -> `action_modes.Routing`) of `env`
-    and `mode` (one env)."""
+    """Jitted (init qpos/qvel from a key, routing (q, u) -> `action_modes.Routing`) of `env` and `mode` (one env;
+    its direct step target is the routing's target and gripper, as in `direct_targets`)."""
 
     def init(key):
         return env._init_qpos_qvel(jax.random.split(key)[1])  # the same split as `Env.reset`
@@ -96,7 +96,7 @@ def _cpu_functions(env: Env, mode: ActionMode):
     def route(q, u):
         return mode.route(env, None, jnp.clip(jnp.asarray(u, jnp.float32), -1.0, 1.0), jnp.bool_(True), q)
 
-    return jax.jit(init), jax.jit(functools.partial(direct_targets, env, mode)), jax.jit(route)
+    return jax.jit(init), jax.jit(route)
 
 
 def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
@@ -147,7 +147,7 @@ class MopaEnv(gymnasium.Env):
         self.mode = joint_mode(env, direct_scale_by_omega)
         self.observation_space = spaces.Box(-np.inf, np.inf, (env.obs_size,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (env.action_size,), np.float32)
-        self._init, self._targets, self._route = _cpu_functions(env, self.mode)
+        self._init, self._route = _cpu_functions(env, self.mode)
         self.data = mujoco.MjData(env.mj_model)
         self.ghost: np.ndarray | None = None
         self._ctrl_state = np.zeros(env.dof)
@@ -176,8 +176,8 @@ class MopaEnv(gymnasium.Env):
 
     def step(self, action):
         q = self.data.qpos[self.task.robot_qpos_ids]
-        target = np.asarray(self._targets(q, np.asarray(action, np.float32)))
-        return self.step_target(target)
+        routing = jax.device_get(self._route(q, np.asarray(action, np.float32)))
+        return self.step_target(np.concatenate([routing.target, routing.gripper]))
 
     def render(self):
         if self.render_mode != "rgb_array":
