@@ -5,14 +5,16 @@ same MJCF; the planner uses the CPU one). `reset(key)` and `step(state, target)`
 of one environment; batch them with `jax.vmap` (see `batch_reset` / `batch_step`). `step` takes an
 absolute joint target for the robot joints (plus raw gripper commands for tasks with a gripper),
 runs the task's controller for `n_substeps` physics steps with `lax.scan`, hard-clips limited robot
-joints into their range as the original does after every env step (TASKS.md section 1), and
+joints into their range as the original does after every env step (clvrai/mopa-rl,
+`env/base.py`, `_do_simulation`), and
 computes reward, success and termination.
 
 Task modules subclass `Env` and implement the hooks `_init_qpos_qvel`, `_control`, `_observe` and
 `_reward` (plus `planner_spec`), each written for a single environment.
 
-Plan following: `step` takes the joint target as given. The original's plan-following rule (TASKS.md
-section 5.1: the desired state carries over within a plan, `q_des,k = q_des,k-1 + clip(w_k - q, +-s)`)
+Plan following: `step` takes the joint target as given. The original's plan-following rule (the desired
+state carries over within a plan, `q_des,k = q_des,k-1 + clip(w_k - q, +-s)`; clvrai/mopa-rl,
+`rl/mopa_rollouts.py`)
 is applied by the collector (`mopa_jax.rollout.plan_follow_target`); `PLAN_INCREMENT_CLIP` says whether
 the task clips that increment (Sawyer: yes, 2D Push: no), and `q_ref` passes the previous desired state
 to controllers that use it (the 2D Push integral term).
@@ -247,7 +249,7 @@ class Env:
         """A new episode. `key`: PRNG key; `time_limit`: its step limit (default the preset's horizon). Pure;
         jit/vmap it."""
         key, data = self._fresh_data(key)
-        data = mjx.kinematics(self.mjx_model, data)  # positions for obs/reward; the first step runs forward
+        data = self._at_reset(mjx.kinematics(self.mjx_model, data))
         return self._fresh_state(key, data, time_limit)
 
     def step(self, state: EnvState, target: jax.Array, q_ref: jax.Array | None = None) -> EnvState:
@@ -266,6 +268,15 @@ class Env:
         key, init_key = jax.random.split(key)
         qpos, qvel = self._init_qpos_qvel(init_key)
         return key, mjx.make_data(self.mjx_model).replace(qpos=qpos, qvel=qvel)
+
+    def _at_reset(self, data: mjx.Data) -> mjx.Data:
+        """The forward quantities of a kinematics-computed fresh state that the first substep's controller reads:
+        the bias force (gravity, Coriolis), which the Sawyer controller feeds back (`qfrc_applied = qfrc_bias`).
+        The original calls `sim.forward()` at reset; `mjx.step` recomputes everything else before it is read, so
+        this gives the first substep the same inputs as a full `mjx.forward` (without compiling a second collision
+        and solver pass). Without it `qfrc_bias` is 0 on the first substep of every episode and the arm sags
+        about 6 mrad in the first env step (tests/envs/test_lean.py)."""
+        return mjx.rne(self.mjx_model, mjx.com_vel(self.mjx_model, mjx.com_pos(self.mjx_model, data)))
 
     def _fresh_state(self, key: jax.Array, data: mjx.Data, time_limit: jax.Array | int | None) -> EnvState:
         """The new episode's state from its kinematics-computed initial `data`."""
@@ -407,6 +418,7 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), data, fresh_data)
     both = jax.vmap(lambda d: mjx.kinematics(env.mjx_model, d))(both)
     data, fresh_data = (jax.tree.map(lambda x, i=i: x[i], both) for i in (0, 1))
+    fresh_data = env._at_reset(fresh_data)
     stepped = env._stepped_state(state, data, *rest)
     fresh = env._fresh_state(fresh_key, fresh_data, state.time_limit)
 

@@ -183,13 +183,15 @@ def name_id(m: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
 
 
 def cpu_reset(env: SawyerEnv, qpos: np.ndarray | None = None) -> mujoco.MjData:
-    """A CPU twin MjData at `qpos` (default: the noise-free initial state), zero velocity, kinematics run."""
+    """A CPU twin MjData at `qpos` (default: the noise-free initial state), zero velocity, after the full forward
+    pass (as the original's `sim.forward()` at reset: the first substep's bias compensation is the reset state's,
+    `Env.reset`)."""
     d = mujoco.MjData(env.mj_model)
     if qpos is None:
         qpos = env.mj_model.qpos0.copy()
         qpos[env.robot_qpos_ids] = env.init_arm_qpos
     d.qpos[:] = qpos
-    mujoco.mj_kinematics(env.mj_model, d)
+    mujoco.mj_forward(env.mj_model, d)
     return d
 
 
