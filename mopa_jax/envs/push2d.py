@@ -169,7 +169,7 @@ class Push2D(Env):
         return qpos
 
 
-LEAN_PHYSICS = LeanPhysics(timestep=0.02, iterations=8, ls_iterations=6, tolerance=1e-6, max_contact_points=8)
+LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=8, ls_iterations=6, tolerance=1e-6, max_contact_points=8)
 # Largest distance from the base axis each robot geom can reach (m): link i ends 0.1 (i + 1) out, the pusher's
 # prongs sqrt(0.41^2 + 0.03^2) + 0.03 out, plus the 0.01 capsule radius.
 _REACH = {"link0": 0.11, "link1": 0.21, "link2": 0.31, "link3": 0.41}
