@@ -165,18 +165,27 @@ LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=8, ls_iterations=8, max_con
 _PLATE_GEOMS = frozenset(n for n, *_ in _PLATE)
 
 
+# Lean stand-ins of the plate and rims (furniture-part frame): one box against the table, and two boxes against
+# everything else that leave the socket corner (x, y > 0.185 / < -0.185 around the hole axis at (0.225, -0.225))
+# open as the plate and rims do, so that the peg can pass the hole bottom as in the full model.
+_TABLETOP_TABLE = ("tabletop_lean", (0.0, 0.0), (0.256, 0.256))
+_TABLETOP_OPEN = (("tabletop_lean_a", (-0.0355, 0.0), (0.2205, 0.256)),
+                  ("tabletop_lean_b", (0.2205, 0.0355), (0.0355, 0.2205)))
+
+
 def _substitute(a, b) -> list[tuple[str, str]]:
-    """Lean stand-ins: the plate and rims are one box for every pair, the socket one box for all but the
-    thin peg end (the only part that enters the hole)."""
+    """Lean stand-ins: the plate and rims are one box against the table and two boxes with the socket corner
+    open against every other geom; the socket one box for all but the thin peg end (the only part that enters
+    the hole)."""
 
-    def lean(g, other):
+    def lean(g, other) -> list[str]:
         if g.name in _PLATE_GEOMS:
-            return "tabletop_lean"
+            return [_TABLETOP_TABLE[0]] if other.kind == "static" else [n for n, *_ in _TABLETOP_OPEN]
         if g.name.startswith("socket") and other.name != "peg_thin":
-            return "socket_lean"
-        return g.name
+            return ["socket_lean"]
+        return [g.name]
 
-    return [(lean(a, b), lean(b, a))]
+    return [(x, y) for x in lean(a, b) for y in lean(b, a)]
 
 
 def _lean_edit(spec: mujoco.MjSpec) -> None:
@@ -184,8 +193,9 @@ def _lean_edit(spec: mujoco.MjSpec) -> None:
     body = spec.body("4_part4")
     box = mujoco.mjtGeom.mjGEOM_BOX
     # Plate + rims (their union's footprint: the rims reach 0.256 m), and the socket's bounding box.
-    body.add_geom(name="tabletop_lean", type=box, size=[0.256, 0.256, 0.01], pos=[0, 0, 0.032],
-                  solref=[0.001, 1], rgba=[0, 0, 0, 0], group=3)
+    for name, (x, y), (hx, hy) in (_TABLETOP_TABLE,) + _TABLETOP_OPEN:
+        body.add_geom(name=name, type=box, size=[hx, hy, 0.01], pos=[x, y, 0.032], solref=[0.001, 1],
+                      rgba=[0, 0, 0, 0], group=3)
     body.add_geom(name="socket_lean", type=box, size=[0.0605, 0.0589, 0.03], pos=[0.2225, -0.2241, -0.00268],
                   solref=[0.001, 1], rgba=[0, 0, 0, 0], group=3)
 
