@@ -157,11 +157,14 @@ def lift_xml(obstacles: bool = True, prune: bool = True) -> str:
 
 
 LEAN_PHYSICS = LeanPhysics(timestep=0.01, iterations=8, ls_iterations=8, max_contact_points=12)
-_FINGER_LEAN = {g: "l_finger_lean" for g in LEFT_FINGER_GEOMS} | {g: "r_finger_lean" for g in RIGHT_FINGER_GEOMS}
+# Finger stand-ins against everything but the can: one capsule over the long box and the fingertip pad, one over
+# the knuckle box (`_lean_edit`).
+_FINGER_LEAN = ({"l_finger_g0": "l_finger_lean", "l_fingertip_g0": "l_finger_lean", "l_finger_g1": "l_knuckle_lean"}
+                | {"r_finger_g0": "r_finger_lean", "r_fingertip_g0": "r_finger_lean", "r_finger_g1": "r_knuckle_lean"})
 
 
 def _substitute(a, b) -> list[tuple[str, str]]:
-    """Lean stand-ins: each finger is one capsule for everything but the can (which keeps the boxes)."""
+    """Lean stand-ins: each finger is two capsules for everything but the can (which keeps the boxes)."""
 
     def lean(g, other):
         return g.name if other.name == "cube" else _FINGER_LEAN.get(g.name, g.name)
@@ -170,11 +173,17 @@ def _substitute(a, b) -> list[tuple[str, str]]:
 
 
 def _lean_edit(spec: mujoco.MjSpec) -> None:
-    # One capsule per finger over its long box and its fingertip pad (finger frame: z 0.0025-0.0785 m).
-    for body, y in (("rightclaw", 0.0165), ("leftclaw", -0.0165)):
-        name = "l_finger_lean" if body == "rightclaw" else "r_finger_lean"
-        spec.body(body).add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0075, 0.0305, 0],
-                                 pos=[0, y, 0.0405], rgba=[0, 0, 0, 0], group=3)
+    # Per finger (claw body frame): a capsule along z over the long box and the fingertip pad (z 0.0025-0.0785 m,
+    # y 0.009-0.024 from the claw axis; radius 7.5 mm, 2.5 mm thicker than the 5-mm boxes across the closing
+    # direction), and a capsule along y over the knuckle box (radius 8.5 mm = the box's half height, so 3.5 mm
+    # thicker across; its flat ends reach the box's y ends).
+    for body, sign, finger, knuckle in (("rightclaw", 1, "l_finger_lean", "l_knuckle_lean"),
+                                        ("leftclaw", -1, "r_finger_lean", "r_knuckle_lean")):
+        spec.body(body).add_geom(name=finger, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0075, 0.0305, 0],
+                                 pos=[0, sign * 0.0165, 0.0405], rgba=[0, 0, 0, 0], group=3)
+        spec.body(body).add_geom(name=knuckle, type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.0085, 0.0165, 0],
+                                 pos=[-sign * 0.005, -sign * 0.003, 0.0083], quat=[0.7071068, 0.7071068, 0, 0],
+                                 rgba=[0, 0, 0, 0], group=3)
 
 
 def lean_lift_xml(physics: LeanPhysics = LEAN_PHYSICS, obstacles: bool = True) -> str:
