@@ -81,7 +81,7 @@ def load_agent(trainer, ckpt_dir: Path):
 
 def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | Path | None = None, seed: int = 0,
              planner_workers: int | None = None, width: int = 480, height: int = 360, fps: int = 10,
-             log=print) -> dict:
+             log=print, physics: str | None = None) -> dict:
     """Evaluate the agent of run `checkpoint`; returns the metrics (plus "video": path or None, "video_skipped").
 
     Args:
@@ -92,6 +92,7 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
       planner_workers: planner processes (default: the run's setting).
       width / height / fps: video settings.
       log: where progress lines go.
+      physics: "lean" or "full": the simulation model to evaluate in (default: the run's `--physics`).
     Raises:
       CheckpointError: no run / config / checkpoint, or the checkpoint does not fit the config.
     """
@@ -102,6 +103,8 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
         overrides["eval_episodes"] = episodes
     if planner_workers is not None:
         overrides["planner_workers"] = planner_workers
+    if physics is not None:
+        overrides["physics"] = physics
     try:
         config = load_config(run_dir, **overrides)
     except ValueError as err:
@@ -142,6 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--video", default=None, help="write the first episode of env 0 to this MP4")
     parser.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
     parser.add_argument("--planner-workers", type=int, default=None, help="planner processes (default: the run's)")
+    parser.add_argument("--physics", choices=("lean", "full"), default=None,
+                        help="simulation model: lean or full (default: the run's)")
     parser.add_argument("--width", type=int, default=480, help="video width (even; default 480)")
     parser.add_argument("--height", type=int, default=360, help="video height (even; default 360)")
     parser.add_argument("--fps", type=int, default=10, help="video frames per second (default 10)")
@@ -163,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         metrics = evaluate(args.checkpoint, args.episodes, args.video, args.seed, args.planner_workers,
-                           args.width, args.height, args.fps, log=log)
+                           args.width, args.height, args.fps, log=log, physics=args.physics)
     except CheckpointError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

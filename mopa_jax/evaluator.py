@@ -3,7 +3,9 @@
 `Evaluator.run` plays `episodes` episodes, the first episode of each env in rounds of `num_envs`, with
 `store=False` (the same compiled steps as training; nothing enters the replay) and the planner requests on
 the link's evaluation lane (`planner_link.EVAL_ID_OFFSET`), and returns the mean success rate, return,
-contact force, episode length and planner fraction.
+contact force, episode length and planner fraction, and the env steps of the evaluation whose lean contact
+budget may have dropped a contact (`eval_contact_overflow_steps`; the training steps' count is the metrics
+column `contact_overflow_steps`).
 """
 
 from __future__ import annotations
@@ -60,28 +62,34 @@ class Evaluator:
         (e.g. `video.EpisodeRecorder`). Returns (metrics, replay): the replay passes through the donated step
         unchanged."""
         stats: dict[str, list[float]] = {k: [] for k in EPISODE_FIELDS}
+        overflow = 0
         for _ in range(math.ceil(self.episodes / self.num_envs)):
-            first, replay, key = self._round(agent_state, replay, key, on_step)
+            first, replay, key, round_overflow = self._round(agent_state, replay, key, on_step)
+            overflow += round_overflow
             for k in stats:
                 stats[k].extend(first[k].tolist())
-        return summarize(stats, self.episodes), replay
+        return {**summarize(stats, self.episodes), "eval_contact_overflow_steps": overflow}, replay
 
     def _round(self, agent_state: Any, replay: Any, key: jax.Array, on_step: Callable[..., None] | None
-               ) -> tuple[dict[str, np.ndarray], Any, jax.Array]:
+               ) -> tuple[dict[str, np.ndarray], Any, jax.Array, int]:
         """One round: every env of a fresh batch until its first episode ends; its outstanding plans are then
-        waited for and dropped. Returns (first episodes per field, replay, key)."""
+        waited for and dropped. Returns (first episodes per field, replay, key, env steps of the round whose
+        contact budget may have dropped a contact: `rollout.StepOutput.contact_overflow`)."""
         n = self.num_envs
         key, init_key = jax.random.split(key)
         rs = self.steps.init_rollout(init_key)
         done = np.zeros(n, bool)
         first = {k: np.zeros(n) for k in EPISODE_FIELDS}
         lane = Lane(EVAL_ID_OFFSET)
+        overflow = 0
         while not done.all():
             key, k_decide, k_advance = jax.random.split(key, 3)
             rs, replay, out = collect_step(self.steps, self.link, lane, rs, replay, agent_state.policy_params,
                                            k_decide, k_advance, deterministic=self.steps.eval_deterministic,
                                            store=False, on_step=on_step)
-            done = record_first(first, done, jax.device_get(out.episodes))
+            episodes, step_overflow = jax.device_get((out.episodes, out.contact_overflow))
+            done = record_first(first, done, episodes)
+            overflow += int(step_overflow)
         if self.link is not None:
             self.link.drain(lane)
-        return first, replay, key
+        return first, replay, key, overflow

@@ -146,7 +146,7 @@ def device_key(config: TrainConfig) -> tuple:
 def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     preset = config.preset
     algo = config.algorithm
-    task_options = {} if config.obstacles else {"obstacles": False}
+    task_options = ({} if config.obstacles else {"obstacles": False}) | {"physics": config.physics}
     env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__}, **task_options)
     mode = algo.mode.build(env, config)
     if mode.uses_planner != algo.planner:

@@ -154,10 +154,12 @@ class PlannerSettings:
 SETTINGS_GROUPS: dict[str, type] = {"td3": TD3Settings, "ik": IKSettings, "planner": PlannerSettings}
 # Tasks whose builder takes `obstacles=False` (the paper's uncluttered variants, appendix C).
 UNCLUTTERED_TASKS = ("sawyer_lift", "sawyer_assembly")
+# The simulation models of `--physics` (`mopa_jax.envs.make(name, physics=...)`).
+PHYSICS = ("lean", "full")
 # What a resumed run keeps (dotted paths of config fields, `FLAG_PATHS`): the task and the algorithm, and every
 # field that sets an array's shape (the checkpoint's agent and replay, the rollout's buffers, the sampled batch).
 # `--resume` refuses a flag that would change one of them.
-FIXED_ON_RESUME = ("env", "algo", "obstacles", "num_envs", "replay_capacity", "max_path_len", "preset.reuse_m",
+FIXED_ON_RESUME = ("env", "algo", "obstacles", "physics", "num_envs", "replay_capacity", "max_path_len", "preset.reuse_m",
                    "sac.batch_size", "sac.hidden", "sac.policy_hidden")
 
 
@@ -180,6 +182,8 @@ class TrainConfig:
         q + f(u), f as configured; the paper's "w/o direct action execution" ablation).
       obstacles: `--no-obstacles` builds the uncluttered task (Lift without the bin walls, Assembly without
         the other legs; sawyer_lift and sawyer_assembly only).
+      physics: "lean" (default: the task's lean simulation model, `mopa_jax.envs.lean`) or "full" (simulate the
+        planner's full collision model at the original's timestep; README, Tasks, says what each costs).
       sac_large_h1: sac_large stores H = 1 for a split action, as the original did (TASKS.md section 6
         quirk); by default it stores the true number of sub-steps H (discount gamma^H).
       eval_interval: env steps between evaluations.
@@ -220,6 +224,7 @@ class TrainConfig:
     log_dir: str = "runs/default"
     direct: bool = True
     obstacles: bool = True
+    physics: str = "lean"
     sac_large_h1: bool = False
     eval_interval: int = 10_000
     eval_episodes: int = 8
@@ -259,6 +264,8 @@ class TrainConfig:
         if not self.obstacles and self.env not in UNCLUTTERED_TASKS:
             raise ValueError(f"--no-obstacles: {self.env} has no uncluttered variant; valid: "
                              f"{', '.join(UNCLUTTERED_TASKS)}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"unknown physics {self.physics!r} (--physics); valid: {', '.join(PHYSICS)}")
         if self.sac_large_h1 and not algo.mode.SPLITS_LARGE:
             raise ValueError(f"--sac-large-h1 applies to sac_large only, not {self.algo}")
         if self.preset is not None:

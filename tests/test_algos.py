@@ -345,6 +345,38 @@ def _lift_hold(t, rs, gripper):
     return placed_like_the_trainer(t, rs)
 
 
+def test_lift_collector_follows_a_planned_path_with_the_lag_compensation(lift_trainer):
+    """The collector's plan following on Sawyer (`rollout.step_targets` -> `plan_follow_target`, the original's
+    q_des,k = q_des,k-1 + clip(w_k - q, +-dq_step)): env 0 follows an 8-waypoint planner path moving three joints
+    0.025-0.031 rad per waypoint, env 1 the same displacements as a direct path (each waypoint targeted as given).
+    Env 0 ends within 0.01 rad of the path's end on every joint and with less than half env 1's summed lag (the
+    servo lags 0.02-0.03 rad behind a waypoint target: tests/envs/test_plan_following.py)."""
+    from mopa_jax.rollout import FOLLOW
+
+    t = lift_trainer
+    rs = t._init_rollout(jax.random.PRNGKey(23))
+    n, n_way = N_LIFT, 8
+    q0 = np.asarray(rs.env.mjx_data.qpos[:, t.env.robot_qpos_ids])
+    delta = np.array([0.2, 0, 0, 0.25, 0, 0.2, 0])
+    path = np.repeat(q0[:, None], t.spec.max_path_len + 1, 1)
+    path[:, : n_way + 1] = q0[:, None] + np.linspace(0, 1, n_way + 1)[None, :, None] * delta
+    path[:, n_way + 1:] = path[:, n_way: n_way + 1]
+    rs = rs.replace(mode=jnp.full((n,), FOLLOW, jnp.int32), path=jnp.asarray(path, jnp.float32),
+                    path_len=jnp.full((n,), n_way, jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
+                    from_planner=jnp.arange(n) == 0, gripper=jnp.zeros((n, 1), jnp.float32),
+                    q_des=jnp.asarray(q0, jnp.float32), option_obs=rs.env.obs,
+                    option_action=jnp.zeros_like(rs.option_action))
+    rs = placed_like_the_trainer(t, rs)
+    replay = replay_lib.init(t.buffer)
+    for k in range(n_way):
+        rs, replay, out = t._advance(rs, replay, jax.random.fold_in(jax.random.PRNGKey(23), k), False)
+    assert bool(out.option_mask[0]) and float(out.option.steps[0]) == n_way
+    error = np.abs(np.asarray(out.option.next_obs[:2, :7]) - path[:2, n_way])  # (2, 7): planner, direct
+    print(f"end error planner {error[0].round(4)}, direct {error[1].round(4)}")
+    assert error[0].max() < 0.01, error
+    assert error[0].sum() < 0.5 * error[1].sum(), error
+
+
 def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
     """A planned Lift path executed with gripper command 1.0 (close): the fingers close along it, and every
     reused sub-segment is labelled 1.0, not 0 (which on Lift means "hold the fingers")."""
@@ -402,10 +434,8 @@ def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
     np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
     after = np.asarray(out.option.next_obs)
     np.testing.assert_allclose(after[0, 14:16], obs0[14:16], atol=1e-3)  # fingers held (start at 0)
-    # Arm held: the position servo sags up to 5.2e-3 rad on the gravity-loaded shoulder / elbow over one 0.15 s
-    # step of the lean model (implicitfast 0.01 s substeps; its tracking tolerance vs the full model is 0.02 rad,
-    # tests/envs/test_lean.py); a moving arm would leave by far more (dq_step = 0.05 rad per step).
-    np.testing.assert_allclose(after[0, :7], q0, atol=1e-2)
+    # Arm held (a moving arm would leave by far more: dq_step = 0.05 rad per step).
+    np.testing.assert_allclose(after[0, :7], q0, atol=5e-3)
     assert np.all(after[1, 14:16] > 0.015), "env 1's direct step did close its fingers (command 1.0)"
 
 

@@ -49,6 +49,8 @@ def test_evaluate_accepts_the_checkpoint_folder_and_uses_the_planner(tiny_run):
     metrics = evaluate.evaluate(tiny_run / "checkpoint", episodes=1, planner_workers=1, log=lambda _: None)
     assert metrics["episodes"] == 1 and 0.0 <= metrics["success_rate"] <= 1.0
     assert 0.0 <= metrics["mp_fraction"] <= 1.0 and metrics["episode_length"] > 0
+    # Contact-budget overflows of the evaluation's env steps (issue 27): counted, at most one per env step.
+    assert 0 <= metrics["eval_contact_overflow_steps"] <= metrics["episode_length"] * metrics["episodes"] * 16
     assert metrics["video"] is None
 
 

@@ -10,7 +10,18 @@ original's collision semantics for the planner; the lean model a task simulates 
   drop it, lower its condim (frictionless condim 1 where friction plays no part, no rolling friction) or
   redirect it to a cheaper stand-in geom (a merged box, a capsule). Friction, solref, solimp and margin of
   each pair are mixed from its two geoms as MuJoCo mixes dynamic contacts (max friction, averaged solref /
-  solimp, max margin), so a kept pair behaves as in the full model.
+  solimp, max margin), so a kept pair has the full model's contact parameters.
+- Softer contacts, stated and bounded rather than compensated: MuJoCo (and MJX) raise every contact's solref
+  time constant to at least 2 timesteps, so at the Sawyer lean models' 0.01 s a contact is at least 0.02 s
+  stiff: the arm's 0.008 s pairs are 2.5x and the objects' 0.001 s pairs (can, peg, furniture) 20x softer
+  than at the full model's 0.002 s, where neither is raised. (Stiffer contacts would need a smaller timestep,
+  which is what the lean model saves, or disabling MuJoCo's `refsafe` guard, which makes such stiff
+  contacts unstable at 0.01 s.) Penetration is deeper, and bounded: with the arm pressed into each obstacle
+  by a random policy (tests/envs/test_lean.py, collision-heavy rows; CPU MuJoCo, 100 steps per obstacle, four
+  obstacles per task) the deepest lean contact is 0.5 mm (Push), 0.8 mm (Lift) and 2.4 mm (Assembly)
+  against 0.7 / 0.1 / 0.6 mm on the full model, always below `SOFT_CONTACT_DEPTH`, and the episode-mean
+  robot contact force stays within 30 % of the full model's. 2D Push's lean model runs at the full model's
+  0.01 s and is not softened.
 - `max_contact_points` (MJX keeps the deepest contacts of each condim group) and `max_geom_pairs` (MJX
   keeps the nearest pairs of each collision-function group by bounding-sphere distance) are MJX custom
   numerics. `contact_overflow` detects at run time the substeps where either budget may have dropped a
@@ -31,6 +42,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+# Deepest penetration (m) a lean model's softer contacts reach in the collision-heavy rows (module docstring).
+SOFT_CONTACT_DEPTH = 0.004
 
 _INTEGRATORS = {"euler": mujoco.mjtIntegrator.mjINT_EULER, "implicitfast": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
                 "implicit": mujoco.mjtIntegrator.mjINT_IMPLICIT, "rk4": mujoco.mjtIntegrator.mjINT_RK4}

@@ -1,10 +1,11 @@
-"""2D Push (paper Sec. 4.1, Fig. 3a; original env `PusherObstacle-v0`, TASKS.md section 3.1).
+"""2D Push (paper Sec. 4.1, Fig. 3a; original env `PusherObstacle-v0`, clvrai/mopa-rl,
+`env/pusher/pusher_obstacle.py` and `env/assets/xml/pusher_obstacle.xml`).
 
 A 4-joint planar arm with a U-shaped pusher must push a small box onto a goal disc among seven
 box obstacles. Horizon 400 env steps of 1 s (100 RK4 substeps of 0.01 s).
 
 Choices where the paper and the original code disagree (task definition follows the code, which
-produced the paper's curves; see TASKS.md section 8):
+produced the paper's curves):
 - Reward: `0.1 (1 - tanh(5 d_eb))` if d_eb < 0.1, `+ 0.3 (1 - tanh(5 d_bg))` if d_bg < 0.1, `+ 150` and
   terminate if d_bg < 0.05; d_bg is the 3-D distance between the box body (z 0.02) and the target
   body (z 0.005), so it carries the original's constant 1.5 cm vertical offset (success needs a
@@ -21,7 +22,7 @@ produced the paper's curves; see TASKS.md section 8):
   velocity actuators' saturation (~0.099 rad/s, so ~0.098 rad per 1-s step at most). The two agree only
   at |u| = omega (a 0.1 rad command either way). Below it the original's step is almost bang-bang: at
   u = omega / 2 it commands 0.5 rad and moves ~0.098 rad, ours commands 0.05 rad and moves ~0.049 rad
-  (TASKS.md section 1.1: 1.0 rad -> 0.098, 0.1 -> 0.092, 0.05 -> 0.049). Eq. 1 makes the direct step
+  (the original's controller, measured: 1.0 rad -> 0.098, 0.1 -> 0.092, 0.05 -> 0.049). Eq. 1 makes the direct step
   linear in u as the paper describes.
 - Physics: timestep 0.01 and 100 substeps as the original, but the `implicitfast` integrator instead
   of RK4 (a quarter of the dynamics evaluations and a much smaller MJX graph). Measured on CPU
@@ -31,11 +32,15 @@ produced the paper's curves; see TASKS.md section 8):
   rad.) Newton solver with 30 iterations and tolerance 1e-6 instead of 100 / 1e-8 (float32 on MJX
   never reaches 1e-8 and would always run the maximum; the contacts here are light planar pushes).
 - Lean model (`lean_push2d_xml`, what `make("push2d")` simulates; the planner and `physics="full"` use the
-  asset): implicitfast at 0.02 s (50 substeps), Newton 8 / line search 6, explicit pairs without the 10
-  link-obstacle pairs beyond the link's reach (`_unreachable`), `max_contact_points` 8 (peak touching
-  contacts over 100 random steps: 3-4): 62 pairs, 8 slots / 32 rows instead of 72 / 149 / 596. CPU MuJoCo,
-  100 random direct steps from 4 reset states, same absolute targets: joints within 0.005 rad of the full
-  model (tests/envs/test_lean.py re-checks 0.02 rad).
+  asset): the full model's implicitfast at 0.01 s (100 substeps), Newton 8 / line search 6, explicit pairs
+  without the 10 link-obstacle pairs beyond the link's reach (`_unreachable`), `max_contact_points` 8 (peak
+  touching contacts over 100 random steps: 3-4): 62 pairs, 8 slots / 32 rows instead of 72 / 149 / 596. Not
+  0.02 s: the controller's `-20 qdot` term is explicit, and at 0.02 s its per-substep update has an
+  eigenvalue of about -1.1, so after a held step the joint velocity kept a +-0.05 rad/s limit cycle that
+  flips sign every substep (4 of the 20 observation entries), and the integral term's per-substep decay
+  would act on a 0.02 s clock instead of the original's 0.01 s. CPU MuJoCo, each model following its own
+  feedback for 100 steps (random direct steps, pushing the box, pressing into an obstacle): the whole
+  observation within 1e-6 of the full model (tests/envs/test_lean_cpu.py checks 1e-3).
 - Reset: rejection sampling of (goal, box) in U([-0.35, -0.24] x [0.13, 0.20]) with
   ||p_box - p_target|| > 0.1 and goal_x <= box_x, done as a vectorised draw of candidates (the
   first accepted one is kept, which has the same distribution); arm qpos noise U(+-0.02), qvel

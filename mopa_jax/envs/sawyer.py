@@ -1,14 +1,15 @@
 """Shared Sawyer task pieces: controller, reset noise, robot observation, planner spec, CPU twin step.
 
-The three Sawyer tasks (paper Sec. 4.1, Fig. 3b-d; TASKS.md sections 1 and 3.2) drive the 7 arm joints
-with MuJoCo position actuators (ctrl = q_des, held for the whole 0.15 s env step = 75 Euler substeps of
-0.002 s) and add full bias compensation: before each substep `qfrc_applied[arm dofs] = qfrc_bias[arm
-dofs]` of the last computed state (one substep stale, as the original). The MJCF comes from
+The three Sawyer tasks (paper Sec. 4.1, Fig. 3b-d; the original's `env/sawyer/sawyer.py` in clvrai/mopa-rl)
+drive the 7 arm joints with MuJoCo position actuators (ctrl = q_des, held for the whole 0.15 s env step: 15
+implicitfast substeps of 0.01 s on the lean model, 75 Euler substeps of 0.002 s on the full one, as the
+original) and add full bias compensation: before each substep `qfrc_applied[arm dofs] = qfrc_bias[arm
+dofs]` of the last computed state (one substep stale, as the original; at reset, of the reset state). The MJCF comes from
 `mopa_jax.envs.sawyer_mjcf`; each task module adds its scene, observation tail and reward.
 
 `cpu_step` runs the same controller on the CPU `mujoco.MjData` twin (tests, scripted policies, render).
 
-Plan following is the original's (TASKS.md section 5.1): along a planner path the collector sets
+Plan following is the original's (clvrai/mopa-rl, `rl/mopa_rollouts.py`): along a planner path the collector sets
 q_des,k = q_des,k-1 + clip(w_k - q, +-0.05) (`mopa_jax.rollout.plan_follow_target`), which makes up for
 the position servo's lag on joints moving below 0.05 rad per waypoint (a joint moving the full 0.05 still
 ends ~0.044 rad short, as in the original); ctrl = q_des as for direct actions.

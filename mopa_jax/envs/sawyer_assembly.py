@@ -1,10 +1,11 @@
-"""Sawyer Assembly (paper Sec. 4.1, Fig. 3d; original env `SawyerAssemblyObstacle-v0`, TASKS.md section 3.5).
+"""Sawyer Assembly (paper Sec. 4.1, Fig. 3d; original env `SawyerAssemblyObstacle-v0`,
+clvrai/mopa-rl, `env/sawyer/sawyer_assembly_obstacle.py`).
 
 The Sawyer holds a table leg (the "peg", welded to its claw gripper) and must carry it around the three
 legs already mounted on an upside-down toy tabletop and insert it tip-down into the octagonal socket at the
 tabletop's free corner. Horizon 250 env steps of 0.15 s.
 
-Task definition follows the original code where the paper disagrees (TASKS.md section 8):
+Task definition follows the original code where the paper disagrees (it produced the paper's curves):
 - Reward: `0.4 (1 - tanh(15 d_h))` if d_h < 0.3, `+ 150` and terminate if d_b < 0.025, with
   d_h = |pegHead - hole| (the socket mouth) and d_b = |pegHead - hole_bottom| (2 cm deeper). (Paper: shaping
   and success both towards the hole bottom, success at 0.05.)
@@ -18,14 +19,18 @@ Task definition follows the original code where the paper disagrees (TASKS.md se
 
 Geometry: the peg and leg cylinders are capsules with the same end points (half-length reduced by the
 radius); the tabletop's mesh is visual-only in the original, so its collision boxes are kept as they are.
-Masses follow TASKS.md section 9.3 (tabletop 1.59 kg: the collision boxes' share plus a 2-cm slab standing in
-for the mesh). `obstacles=False` removes the three mounted legs (the paper's uncluttered variant).
-Physics settings (pyramidal cones, 10 Newton iterations, no noslip): see `mopa_jax.envs.sawyer`.
+Masses follow the original's mesh-derived inertials (clvrai/mopa-rl,
+`env/assets/xml/sawyer_assembly_obstacle.xml`; tabletop 1.59 kg: the collision boxes' share plus a 2-cm slab
+standing in for the mesh). `obstacles=False` removes the three mounted legs (the paper's uncluttered variant).
+Physics settings (pyramidal cones, Newton 10 / line search 10 on the full model, 8 / 8 on the lean one, no
+noslip): see `mopa_jax.envs.sawyer`.
 Lean model (`lean_assembly_xml`, what `make("sawyer_assembly")` simulates; the planner keeps `assembly_xml`):
-the tabletop's plate and four rims are one box (`tabletop_lean`: they rest on the table through 20 box-box
-contacts, now 4), the eight socket boxes one box (`socket_lean`) for every geom but the thin peg end, claws
-as capsules, every pair condim 3 (the peg and claws lose torsional/rolling friction on the furniture), 210
-explicit pairs instead of 346, one condim group of 24 slots / 96 rows instead of 819 / 5,892.
+the tabletop's plate and four rims are one box against the table (`tabletop_lean`: they rest on it through 20
+box-box contacts, now 4) and two boxes against everything else (`tabletop_lean_a`, `_b`), which leave the
+socket corner open as the rims do, so that the peg passes the hole bottom as in the full model (47 mm below the
+mouth; tests/envs/test_lean_cpu.py); the eight socket boxes are one box (`socket_lean`) for every geom but the
+thin peg end, claws capsules, every pair condim 3 (the peg and claws lose torsional/rolling friction on the
+furniture), 221 explicit pairs instead of 346, one condim group of 24 slots / 96 rows instead of 819 / 5,892.
 """
 
 from __future__ import annotations

@@ -1,9 +1,10 @@
-"""Sawyer Lift (paper Sec. 4.1, Fig. 3c; original env `SawyerLiftObstacle-v0`, TASKS.md section 3.3).
+"""Sawyer Lift (paper Sec. 4.1, Fig. 3c; original env `SawyerLiftObstacle-v0`, clvrai/mopa-rl,
+`env/sawyer/sawyer_lift_obstacle.py`).
 
 The Sawyer with an actuated two-finger gripper must reach into a deep open-top bin, grasp the can and lift
 it 5 cm above the bin's rim. 8-D action: 7 joints + a raw gripper command. Horizon 250 env steps of 0.15 s.
 
-Task definition follows the original code where the paper disagrees (TASKS.md section 8):
+Task definition follows the original code where the paper disagrees (it produced the paper's curves):
 - Reward: `max(r_reach, r_grasp, r_lift) + 150 [success]`, r_reach = 0.1 (1 - tanh(10 |grip_site - can|)),
   r_grasp = 0.35 [grasp], r_lift = [grasp] (0.35 + 0.15 (1 - tanh(15 max(z_target - z_can, 0)))),
   z_target = z(bin1) + 0.45 = 1.25; success iff grasp and |z_can - 1.25| < 0.05 (paper: "lifted above the
@@ -31,11 +32,14 @@ initial pose (`CAN_YAW`), so the natural grasp meets flat faces as it met the ca
 
 Also: after each env step only the 7 arm joints are hard-clipped into range (the original clips every
 limited joint, fingers included; the finger limits are enforced by their joint-limit constraints).
-Physics settings (pyramidal cones, 10 Newton iterations, no noslip): see `mopa_jax.envs.sawyer`.
+Physics settings (pyramidal cones, Newton 10 / line search 10 on the full model, 8 / 8 on the lean one, no
+noslip): see `mopa_jax.envs.sawyer`.
 Lean model (`lean_lift_xml`, what `make("sawyer_lift")` simulates; the planner keeps `lift_xml`): each finger
-is one capsule (`l_finger_lean`, `r_finger_lean`, over the long box and the pad) against everything but the
-can, which keeps the six finger boxes (the grasp flag reads them); 139 explicit pairs instead of 195, 36
-slots / 240 rows instead of 501 / 4,120.
+is two capsules against everything but the can, which keeps the six finger boxes (the grasp flag reads them):
+`l_finger_lean` / `r_finger_lean` over the long box and the fingertip pad, `l_knuckle_lean` / `r_knuckle_lean`
+over the knuckle box. They hold 87-92 % of each box's volume (the box edges are rounded off) and stand at most
+3.5 mm proud of the boxes across the closing direction (tests/envs/test_lean_cpu.py); 167 explicit pairs
+instead of 195, 36 slots / 240 rows instead of 501 / 4,120.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""MJCF builder for the Sawyer arm and its three gripper variants (TASKS.md section 3.2), primitives only.
+"""MJCF builder for the Sawyer arm and its three gripper variants (the original's
+`env/assets/xml/common/sawyer_*chain.xml` and `gripper_*chain.xml`, clvrai/mopa-rl), primitives only.
 
 The original model (Vikash Kumar's Sawyer for MuJoCo 2.0, as used by MoPA-RL) collides through a few
 primitives and draws meshes. We keep the kinematic chain, joint ranges, damping, armature, actuators and
@@ -9,7 +10,7 @@ collision primitives of the original and write every dimension ourselves:
   wrist disc and the claw-gripper palm) become boxes of equal cross-section area (half side
   = r * sqrt(pi) / 2) and equal height. Visual-only geoms may stay cylinders.
 - Inertials are explicit. Bodies whose original inertia came from visual meshes (right_l4/l5/l6, the
-  assembly peg) get the mesh-derived masses of TASKS.md section 9.3 with the inertia of the original
+  assembly peg) get the masses MuJoCo derives from the original's meshes, with the inertia of the original
   collision primitive scaled to that mass (their exact mesh inertias are unknown to us; gravity and
   Coriolis forces are compensated exactly anyway, because the controller feeds back this model's own bias
   force).
@@ -37,7 +38,7 @@ Candidate geom pairs MJX evaluates every substep (`contact_budget`; contact slot
             filter; 205 (445 / 3262) with the classes; 147 (346 / 2650) with the excludes;
   Lift      284 (675 / 5276) -> 248 -> 195 (501 / 4120); 139 without bin walls;
   Assembly  524 (1155 / 7452) -> 395 -> 346 (819 / 5892); 266 without the mounted legs.
-The original scenes (with ghost robots) have 250 / 301 / 524 (TASKS.md section 9.6).
+The original scenes (with ghost robots) have 250 / 301 / 524 (MuJoCo's filters on the original's `env/assets/xml/sawyer_*_obstacle.xml`).
 
 Two models per task. The *full* model (`scene_xml`, the task's `*_xml()`) keeps the collision semantics
 above; the planner always checks against it (`PlannerSpec.mjcf_xml`), so a path is rejected for every
@@ -53,13 +54,16 @@ replaces dynamic contacts by explicit pairs (`sawyer_rule`):
   capsule each against everything but the can, the Assembly tabletop's plate and rims one box, its socket
   one box against everything but the thin peg end (task modules);
 - implicitfast at 0.01 s (15 substeps per 0.15 s env step instead of 75), Newton 8 / line search 8 at
-  tolerance 1e-6, and `max_contact_points` 12 per condim group (peak touching contacts in any condim group
-  over the scripted solutions and 6 x 100 random direct steps per task, CPU MuJoCo on the lean model: Push 4,
-  Lift 9 (the grasp), Assembly 6). Assembly gets 24: in MJX, random steps that shove the free furniture
-  filled all 12 slots at one substep (CPU MuJoCo on the same model and targets counted at most 6; not yet
-  explained).
+  tolerance 1e-6, and `max_contact_points` 12 per condim group (Assembly 24), sized from the worst case we could
+  produce: peak touching contacts of one condim group over the scripted solutions, 6 x 100 random direct steps
+  and a random policy pressing the grip site into each of four obstacles per task for 100 steps (CPU MuJoCo on
+  the uncapped lean model: Push 4, Lift 9 at the grasp and 4 pressing, Assembly 9 pressing), so every budget
+  is at least twice the worst CPU case (tests/envs/test_lean_cpu.py); MJX's colliders may report more
+  contacts per pair than CPU MuJoCo's (in MJX, random steps that shove the free furniture once filled 12
+  slots where CPU MuJoCo counted 6), so the MJX pressing rows of tests/envs/test_lean.py check for overflow
+  too, and the trainer counts overflowing steps (`contact_overflow_steps`, `eval_contact_overflow_steps`).
 Slots / rows (`contact_budget`): Push 346 / 2650 -> 34 / 220, Lift 501 / 4120 -> 36 / 240, Assembly
-819 / 5892 -> 24 / 96; candidate pairs 147 -> 147, 195 -> 139, 346 -> 210. Measured against the full model
+819 / 5892 -> 24 / 96; candidate pairs 147 -> 147, 195 -> 167, 346 -> 221. Measured against the full model
 (tests/envs/test_lean.py): see the task modules and `mopa_jax.envs.sawyer`.
 """
 

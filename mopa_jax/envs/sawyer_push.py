@@ -1,9 +1,10 @@
-"""Sawyer Push (paper Sec. 4.1, Fig. 3b; original env `SawyerPushObstacle-v0`, TASKS.md section 3.4).
+"""Sawyer Push (paper Sec. 4.1, Fig. 3b; original env `SawyerPushObstacle-v0`, clvrai/mopa-rl,
+`env/sawyer/sawyer_push_obstacle.py`).
 
 The 7-DoF Sawyer with passive claws must reach into a tunnel-shaped bin lying on its side on a table and
 push the red cube (6 cm) onto the green target disc, 12 cm further inside. Horizon 250 env steps of 0.15 s.
 
-Task definition follows the original code where the paper disagrees (TASKS.md section 8):
+Task definition follows the original code where the paper disagrees (it produced the paper's curves):
 - Reward: `0.1 (1 - tanh(10 d_ec))` if d_ec < 0.1, `+ 0.5 (1 - tanh(5 d_ct))` if d_ct < 0.1, `+ 150` and
   terminate if d_ct < 0.06. d_ec is the 3-D distance from the midpoint of the claw-tip sites
   (`right_eef`, `left_eef`) to the cube body; d_ct is the planar (xy) cube-target distance. (Paper:
@@ -15,8 +16,9 @@ Task definition follows the original code where the paper disagrees (TASKS.md se
   gripper_to_cube 3 (grip_site - cube), cube_to_target 2 (cube xy - target xy).
 - Arm reset: q_init + N(0, 0.02^2) per joint, zero velocities, no collision check.
 
-Physics: primitive-only collision (the four table legs are capsules); pyramidal cones, 10 Newton
-iterations, no noslip: see `mopa_jax.envs.sawyer` for the settings and the numbers behind them.
+Physics: primitive-only collision (the four table legs are capsules); pyramidal cones, Newton 10 / line search
+10 on the full model and 8 / 8 on the lean one, no noslip: see `mopa_jax.envs.sawyer` for the settings and the
+numbers behind them.
 Lean model (`lean_push_xml`, what `make("sawyer_push")` simulates; the planner keeps `push_xml`): the claw
 bars and palm are capsules (with box claws the pushed cube ended 11 mm from the full model at 0.01 s, with
 capsules 2 mm), claw-cube pairs keep condim 6 (condim 4 moved the cube 9 mm), 147 explicit pairs, 34 slots /

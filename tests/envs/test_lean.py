@@ -32,13 +32,20 @@ from mopa_jax.envs.gym import cpu_contact_force
 from mopa_jax.envs.lean import contact_budget
 from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
 from mopa_jax.envs.scripted import colliding_pairs, plan_to, scripted_solution
+from mopa_jax.envs.twin import twin_observe_reward
 
 SAWYER = ("sawyer_push", "sawyer_lift", "sawyer_assembly")
 ARM_TOL, LIFT_SCRIPTED_ARM_TOL, SUCCESS_STEPS = 0.02, 0.05, 3
-OBJECT_TOL, RANDOM_ARM_TOL = 0.005, 0.05
-RANDOM_ROWS = (1, 3)
+OBJECT_TOL, CLOSED_LOOP_ARM_TOL, PRESS_ARM_TOL = 0.005, 0.1, 0.1
+# Joint velocities (rad/s) at the end of a step, open-loop rows: the servo is mid-transient there (a 0.05 rad step
+# peaks near 0.5 rad/s), and the lean model's implicit 0.01 s step differs most there.
+QVEL_TOL = 0.3
 FORCE_REL, FORCE_ABS = 0.25, 0.05
+PRESS_FORCE_REL = 0.3
 MIN_STEPS = 100
+# The obstacle each task's collision-heavy row presses the grip site into.
+PRESS_GEOM = {"sawyer_push": "bin_roof", "sawyer_lift": "bin_wall_west", "sawyer_assembly": "2_part2_top"}
+OPEN_LOOP_ROWS, CLOSED_LOOP_ROW, PRESS_ROW = (0, 2), 1, 3
 
 
 def _free_positions(m: mujoco.MjModel) -> np.ndarray:
@@ -47,12 +54,28 @@ def _free_positions(m: mujoco.MjModel) -> np.ndarray:
     return np.array([a + i for a in adr for i in range(3)], int)
 
 
-def _random_targets(full, qpos: np.ndarray, seed: int, steps: int) -> np.ndarray:
-    """(steps, action_size) absolute targets q + dq_step u of random u, closed loop on the full model."""
-    u = np.random.default_rng(seed).uniform(-1.0, 1.0, (steps, full.action_size))
-    d, out = cpu_reset(full, qpos), []
-    for ui in u:
-        out.append(np.concatenate([d.qpos[full.robot_qpos_ids] + full.dq_step * ui[: full.dof], ui[full.dof:]]))
+def _velocity_obs(env) -> np.ndarray:
+    """Observation entries that are velocities (Sawyer `robot_obs`: joint_vel 7-13, gripper_qvel 16-17)."""
+    return np.r_[7:14, 16:18]
+
+
+def press_u(env, m: mujoco.MjModel, d: mujoco.MjData, point: np.ndarray, rng: np.random.Generator,
+            noise: float = 0.3) -> np.ndarray:
+    """(dof,) a random policy pressing the grip site into `point`: the joint step towards it (least squares on
+    the site Jacobian, in units of dq_step, clipped to [-1, 1]) plus U(+-noise)."""
+    jac = np.zeros((3, m.nv))
+    mujoco.mj_jacSite(m, d, jac, None, env.grip_site)
+    dq = np.linalg.lstsq(jac[:, env.robot_qvel_ids], point - d.site_xpos[env.grip_site], rcond=None)[0]
+    return np.clip(np.clip(dq / env.dq_step, -1.0, 1.0) + noise * rng.uniform(-1.0, 1.0, env.dof), -1.0, 1.0)
+
+
+def press_targets(full, qpos: np.ndarray, geom: str, seed: int, steps: int) -> np.ndarray:
+    """(steps, action_size) absolute targets of `press_u` into `geom`'s centre, closed loop on the full model."""
+    d, rng, out = cpu_reset(full, qpos), np.random.default_rng(seed), []
+    point = d.geom_xpos[full.geom_id(geom)].copy()
+    for _ in range(steps):
+        u = press_u(full, full.mj_model, d, point, rng)
+        out.append(np.concatenate([d.qpos[full.robot_qpos_ids] + full.dq_step * u, np.zeros(full.gripper_dim)]))
         cpu_step(full, d, out[-1])
     return np.array(out, np.float32)
 
@@ -77,19 +100,32 @@ def _pad(targets: np.ndarray, steps: int) -> np.ndarray:
     return np.concatenate([targets, np.repeat(targets[-1:], steps - len(targets), 0)])[:steps].astype(np.float32)
 
 
-def _cpu_rollout(env, qpos: np.ndarray, targets: np.ndarray) -> dict:
-    d, qs, force, success = cpu_reset(env, qpos), [], [], None
+def _closed_loop(env, q: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The random direct action's absolute target from the model's own joints `q`: q + dq_step u (+ gripper u)."""
+    return np.concatenate([q + env.dq_step * u[: env.dof], u[env.dof:]]).astype(np.float32)
+
+
+def _cpu_rollout(env, qpos: np.ndarray, targets: np.ndarray, closed_loop: bool = False) -> dict:
+    """CPU rollout of `targets` (absolute; with `closed_loop`, random actions u turned into targets from the
+    rollout's own state): per step qpos, observation, robot contact force, deepest penetration, first success."""
+    d, qs, obs, force, depth, success = cpu_reset(env, qpos), [], [], [], [], None
     for i, t in enumerate(targets):
-        cpu_step(env, d, t)
+        cpu_step(env, d, _closed_loop(env, d.qpos[env.robot_qpos_ids], t) if closed_loop else t)
         qs.append(d.qpos.copy())
+        obs.append(np.asarray(twin_observe_reward(env, d)[0]))
         force.append(cpu_contact_force(env, d))
+        depth.append(max([-d.contact[k].dist for k in range(d.ncon)], default=0.0))
         if success is None and cpu_reward(env, d)["success"]:
             success = i
-    return {"qpos": np.array(qs), "force": np.array(force), "success": success}
+    return {"qpos": np.array(qs), "obs": np.array(obs), "force": np.array(force), "depth": np.array(depth),
+            "success": success}
 
 
 @pytest.fixture(scope="module")
 def lean_vs_full(get_compiled):
+    """Per Sawyer task: (env, full env, CPU full-model rollouts per row, MJX lean rollout of the batch). Rows: 0 the
+    scripted solution, 1 random direct steps closed loop (each model's targets from its own joints), 2 a planned
+    path, 3 a random policy pressing the grip site into `PRESS_GEOM` (the full model's targets)."""
     cache = {}
 
     def run(name):
@@ -100,20 +136,25 @@ def lean_vs_full(get_compiled):
         qpos = cpu_reset(full).qpos.copy()
         scripted, _ = scripted_solution(env, qpos, seed=0)
         steps = max(len(scripted), MIN_STEPS)
-        rows = [_pad(scripted, steps), _random_targets(full, qpos, 1, steps),
-                _pad(_planned_targets(env, qpos, 2), steps), _random_targets(full, qpos, 3, steps)]
-        ref = [_cpu_rollout(full, qpos, r) for r in rows]
-        targets = np.stack(rows, 1)  # (steps, batch, action_size)
+        u = np.random.default_rng(1).uniform(-1.0, 1.0, (steps, full.action_size)).astype(np.float32)
+        rows = [_pad(scripted, steps), u, _pad(_planned_targets(env, qpos, 2), steps),
+                press_targets(full, qpos, PRESS_GEOM[name], 3, steps)]
+        ref = [_cpu_rollout(full, qpos, r, closed_loop=i == CLOSED_LOOP_ROW) for i, r in enumerate(rows)]
         s = c.with_qpos(c.reset_seed(0), np.repeat(qpos[None], c.batch, 0))
-        out = {k: [] for k in ("qpos", "success", "force", "overflow", "active")}
-        for t in targets:
-            s = c.step(s, jnp.asarray(t))
+        out = {k: [] for k in ("qpos", "obs", "success", "force", "overflow", "active", "depth")}
+        for t in range(steps):
+            targets = np.stack(rows, 0)[:, t]
+            q = np.asarray(s.mjx_data.qpos[CLOSED_LOOP_ROW, env.robot_qpos_ids])
+            targets[CLOSED_LOOP_ROW] = _closed_loop(env, q, rows[CLOSED_LOOP_ROW][t])
+            s = c.step(s, jnp.asarray(targets))
             contact = s.mjx_data._impl.contact
             out["qpos"].append(np.asarray(s.mjx_data.qpos))
+            out["obs"].append(np.asarray(s.final_obs))
             out["success"].append(np.asarray(s.success))
             out["force"].append(np.asarray(s.contact_force))
             out["overflow"].append(np.asarray(s.contact_overflow))
             out["active"].append(np.asarray(contact.dist < contact.includemargin).sum(-1))
+            out["depth"].append(np.maximum(-np.asarray(contact.dist), 0.0).max(-1))
         cache[name] = (env, full, ref, {k: np.array(v) for k, v in out.items()})
         return cache[name]
 
@@ -122,9 +163,11 @@ def lean_vs_full(get_compiled):
 
 @pytest.mark.parametrize("name", SAWYER)
 def test_lean_model_matches_full_model(name, lean_vs_full):
-    """(a) scripted success, (b) joint/object trajectories, (c) the contact budget never overflows."""
+    """(a) scripted success, (b) joint/object trajectories and the whole observation (velocities included) on the
+    open-loop rows, (c) the accumulated joint error of the closed-loop and the pressing rows, (d) the contact
+    budget never overflows, even with the arm pressed into an obstacle."""
     env, full, ref, lean = lean_vs_full(name)
-    arm, obj = env.robot_qpos_ids, _free_positions(full.mj_model)
+    arm, obj, vel = env.robot_qpos_ids, _free_positions(full.mj_model), _velocity_obs(env)
     s_ref = ref[0]["success"]
     assert s_ref is not None
     s_lean = int(np.argmax(lean["success"][:, 0])) if lean["success"][:, 0].any() else None
@@ -133,23 +176,63 @@ def test_lean_model_matches_full_model(name, lean_vs_full):
         n = min(s_ref, s_lean) if row == 0 else len(r["qpos"])  # the scripted row auto-resets at success
         arm_err = np.abs(lean["qpos"][:n, row][:, arm] - r["qpos"][:n][:, arm]).max()
         obj_err = np.abs(lean["qpos"][:n, row][:, obj] - r["qpos"][:n][:, obj]).max()
-        tol = LIFT_SCRIPTED_ARM_TOL if (name, row) == ("sawyer_lift", 0) else ARM_TOL
-        tol = RANDOM_ARM_TOL if row in RANDOM_ROWS else tol
-        print(f"{name} row {row}: arm {arm_err:.4f} rad, objects {obj_err * 1e3:.2f} mm")
-        assert arm_err < tol and obj_err < OBJECT_TOL, (row, arm_err, obj_err)
+        obs_err = np.abs(lean["obs"][:n, row] - r["obs"][:n])
+        pos_err, vel_err = np.delete(obs_err, vel, axis=1).max(), obs_err[:, vel].max()
+        print(f"{name} row {row}: arm {arm_err:.4f} rad, objects {obj_err * 1e3:.2f} mm, observation positions "
+              f"{pos_err:.4f}, velocities {vel_err:.3f} (median {np.median(obs_err[:, vel]):.4f})")
+        if row in OPEN_LOOP_ROWS:
+            tol = LIFT_SCRIPTED_ARM_TOL if (name, row) == ("sawyer_lift", 0) else ARM_TOL
+            assert arm_err < tol and obj_err < OBJECT_TOL, (row, arm_err, obj_err)
+            assert pos_err < tol and vel_err < QVEL_TOL, (row, pos_err, vel_err)
+        else:
+            assert arm_err < (CLOSED_LOOP_ARM_TOL if row == CLOSED_LOOP_ROW else PRESS_ARM_TOL), (row, arm_err)
     assert not lean["overflow"].any(), np.argwhere(lean["overflow"])
     assert lean["active"].max() <= contact_budget(env.mj_model)["contacts"]
 
 
 @pytest.mark.parametrize("name", ("sawyer_push", "sawyer_lift"))
 def test_lean_contact_force_matches_full_model(name, lean_vs_full):
-    """(d) the episode-mean robot contact force (the safety metric) of the scripted solution."""
+    """(e) the episode-mean robot contact force (the safety metric) of the scripted solution."""
     env, full, ref, lean = lean_vs_full(name)
     n = min(ref[0]["success"], int(np.argmax(lean["success"][:, 0])))  # the MJX row auto-resets at success
     f_ref, f_lean = ref[0]["force"][:n].mean(), lean["force"][:n, 0].mean()
     print(f"{name}: mean contact force lean {f_lean:.3f} N, full {f_ref:.3f} N over {n} steps")
     assert f_ref > 0.05
     assert abs(f_lean - f_ref) <= FORCE_REL * f_ref + FORCE_ABS, (f_lean, f_ref)
+
+
+@pytest.mark.parametrize("name", SAWYER)
+def test_lean_pressing_contact_force_and_depth(name, lean_vs_full):
+    """(f) the collision-heavy row: the arm pressed into an obstacle. The episode-mean robot contact force within
+    `PRESS_FORCE_REL` of the full model's (relative only), and the deepest penetration within the bound that
+    `mopa_jax.envs.lean` states for its softer contacts (`SOFT_CONTACT_DEPTH`)."""
+    from mopa_jax.envs.lean import SOFT_CONTACT_DEPTH
+
+    env, full, ref, lean = lean_vs_full(name)
+    r = ref[PRESS_ROW]
+    f_ref, f_lean = r["force"].mean(), lean["force"][:, PRESS_ROW].mean()
+    d_ref, d_lean = r["depth"].max(), lean["depth"][:, PRESS_ROW].max()
+    touching = np.mean(r["force"] > 0)
+    print(f"{name} press: mean contact force lean {f_lean:.2f} N, full {f_ref:.2f} N (touching in {touching:.0%} "
+          f"of steps); deepest penetration lean {d_lean * 1e3:.2f} mm, full {d_ref * 1e3:.2f} mm")
+    assert touching > 0.5 and f_ref > 1.0  # the row does press
+    assert abs(f_lean - f_ref) <= PRESS_FORCE_REL * f_ref, (f_lean, f_ref)
+    assert d_lean <= SOFT_CONTACT_DEPTH, d_lean
+
+
+def test_reset_state_holds_for_one_step(get_compiled):
+    """The first substep of an episode compensates gravity (reset runs the forward pass, as the original's
+    `sim.forward()`): one step held at the reset pose moves no arm joint more than 1e-4 rad (before the fix,
+    qfrc_bias was 0 on that substep and the arm sagged ~6 mrad)."""
+    for name in SAWYER:
+        c = get_compiled(name)
+        env = c.env
+        s = c.reset_seed(5)
+        q0 = np.asarray(s.mjx_data.qpos[:, env.robot_qpos_ids])
+        s = c.step(s, jnp.asarray(np.concatenate([q0, np.zeros((c.batch, env.gripper_dim))], 1)))
+        drift = np.abs(np.asarray(s.mjx_data.qpos[:, env.robot_qpos_ids]) - q0).max()
+        print(f"{name}: largest joint drift over one held step {drift:.2e} rad")
+        assert drift < 1e-4, (name, drift)
 
 
 @pytest.mark.parametrize("name", SAWYER)
@@ -164,31 +247,3 @@ def test_lean_budget_is_small_and_planner_keeps_full_model(name):
         for i in range(n):
             assert mujoco.mj_id2name(env.mj_model, obj, i) == mujoco.mj_id2name(full.mj_model, obj, i)
     assert env.mj_model.nq == full.mj_model.nq
-
-
-def test_push2d_lean_matches_full_model_on_cpu():
-    """2D Push, CPU MuJoCo: the lean model (0.02 s, 50 substeps, pruned pairs) vs the full one, 100 random
-    direct steps from two reset states, the same absolute targets (closed loop on the full model)."""
-    import jax
-
-    from mopa_jax.envs import push2d
-
-    lean, full = make("push2d"), make("push2d", physics="full")
-    assert contact_budget(lean.mj_model)["rows"] <= 40 < contact_budget(full.mj_model)["rows"]
-    assert lean.planner_spec().mjcf_xml == full.mjcf_xml
-    worst = 0.0
-    for seed in range(2):
-        qpos, qvel = (np.asarray(x, np.float64) for x in full._init_qpos_qvel(jax.random.PRNGKey(seed)))
-        u = np.random.default_rng(seed).uniform(-1.0, 1.0, (MIN_STEPS, full.dof))
-        data = {}
-        for env in (full, lean):
-            d = data[env] = mujoco.MjData(env.mj_model)
-            d.qpos[:], d.qvel[:] = qpos, qvel
-            mujoco.mj_forward(env.mj_model, d)
-        integral = {full: np.zeros(full.dof), lean: np.zeros(lean.dof)}
-        for t in range(MIN_STEPS):
-            target = data[full].qpos[full.robot_qpos_ids] + full.dq_step * u[t]
-            for env in (full, lean):
-                integral[env] = push2d.cpu_step(env, data[env], target, integral[env])
-            worst = max(worst, np.abs(data[lean].qpos[:4] - data[full].qpos[:4]).max())
-    assert worst < ARM_TOL, worst

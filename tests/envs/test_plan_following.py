@@ -1,4 +1,5 @@
-"""The original's plan-following controller on the Sawyer tasks (TASKS.md section 5.1; `rollout.plan_follow_target`).
+"""The original's plan-following controller on the Sawyer tasks (clvrai/mopa-rl,
+`rl/mopa_rollouts.py`; `rollout.plan_follow_target`).
 
 A real planner path (9 waypoints, joints moving 0.033-0.05 rad per waypoint) from a reset state is executed
 one waypoint per env step through the task's compiled MJX step (tests/envs/conftest.py: no new compile).

@@ -1,4 +1,4 @@
-"""The three Sawyer tasks (TASKS.md sections 3.2-3.5): MJX vs CPU twin, rewards, contacts, solvability."""
+"""The three Sawyer tasks (paper Sec. 4.1; clvrai/mopa-rl, env/sawyer/sawyer_*_obstacle.py): MJX vs CPU twin, rewards, contacts, solvability."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 <!-- 2D Push (MoPA-RL "PusherObstacle-v0"), written for mopa_jax with primitive geoms only.
-     Dimensions follow the original scene (TASKS.md 3.1); the ghost "goal"/"dummy" arms of the original are
+     Dimensions follow the original scene (clvrai/mopa-rl, env/assets/xml/pusher_obstacle.xml); the ghost "goal"/"dummy" arms of the original are
      dropped (visual only), and the target disc is non-colliding (it never touched anything in the original).
      qpos layout (nq = 8): [0:4] joint0..3, [4:6] target_x/y, [6:8] box_x/y. Slide joints carry ref = body
      offset, so box/target qpos equal world x, y. -->
