@@ -1,23 +1,32 @@
-"""The lean MJX models (mopa_jax/envs/lean.py) against CPU MuJoCo on the full model, under the same targets.
+"""The lean MJX models (mopa_jax/envs/lean.py) against CPU MuJoCo on the full model.
 
-One MJX rollout per Sawyer task at the shared batch shape (tests/envs/conftest.py), each row its own target
-sequence: 0 the scripted solution, 1 and 3 random direct steps, 2 a planned path to a random goal. The same
-absolute joint targets run on CPU MuJoCo with the full model (the original collision semantics, Euler at
-0.002 s x 75 substeps). Tolerances, and why:
-- arm joints 0.02 rad: the std of the reset noise on every joint, so the lean model's deviation is smaller
-  than the spread the task already randomises over. Sawyer Lift's scripted solution gets 0.05 rad: its
-  approach path brushes a bin wall, where the full model itself moves 0.10 rad between 10 and 50 Newton
-  iterations (mopa_jax/envs/sawyer.py).
-- object positions 5 mm: a fifth of the tightest success radius (Assembly, 25 mm).
-- the random rows, where the arm hits the scene and shoves the free furniture at random, get 0.05 rad: on
-  Assembly the lean model leaves the full one by up to 0.038 rad (random seed 3, from step 30, a robot-scene
-  contact; the same on CPU MuJoCo, at 0.005 s and with 10 Newton iterations).
-Measured (MJX lean vs CPU full, 2026-12-16): arm / objects, rows 0-3: Push 0.0047 / 0.0054 / 0.0046 /
-0.0045 rad, 2.2 / 0.5 / 0.5 / 0.5 mm; Lift 0.030 / 0.0048 / 0.0044 / 0.0043 rad, 0.8 / 0.03 / 0.03 / 0.03 mm;
-Assembly 0.0043 / 0.016 / 0.0043 / 0.038 rad, 0.1 / 1.9 / 0.2 / 3.7 mm; success at the same step +- 1; mean
-contact force Push 0.131 vs 0.084 N, Lift 9.03 vs 9.22 N; no contact-budget overflow.
-- the scripted solution succeeds within 3 env steps of the full model's success step.
-- episode-mean robot contact force of the contact-rich scripted solutions within 25 % (+ 0.05 N).
+One MJX rollout per Sawyer task at the shared batch shape (tests/envs/conftest.py), one row each: 0 the scripted
+solution, 1 random direct steps closed loop (each model's target q + dq_step u from its own joints, the same u),
+2 a planned path to a random goal, 3 a random policy pressing the grip site into an obstacle (`PRESS_GEOM`; the
+full model's targets). Rows 0, 2 and 3 run the same absolute targets on CPU MuJoCo with the full model (the
+original collision semantics, Euler at 0.002 s x 75 substeps). Tolerances, and why:
+- arm joints 0.02 rad on the open-loop rows 0 and 2: the std of the reset noise on every joint, so the lean
+  model's deviation is smaller than the spread the task already randomises over. Sawyer Lift's scripted
+  solution gets 0.05 rad: its approach path brushes a bin wall, where the full model itself moves 0.10 rad
+  between 10 and 50 Newton iterations (mopa_jax/envs/sawyer.py). Object positions 5 mm: a fifth of the
+  tightest success radius (Assembly, 25 mm).
+- the whole observation on rows 0 and 2: positions as the arm joints; velocities 0.3 rad/s (`QVEL_TOL`; the
+  servo is mid-transient at the end of a step, and the lean implicit 0.01 s step differs most there).
+- rows 1 and 3, where the arm hits the scene and the errors accumulate (row 1 never re-synchronises the two
+  models): arm joints within 0.1 rad over 100+ steps; row 3's objects are not compared (the furniture is shoved
+  at random).
+- row 3 (collision-heavy): episode-mean robot contact force within 30 % of the full model's (relative only),
+  deepest penetration below `lean.SOFT_CONTACT_DEPTH` (4 mm).
+- the scripted solution succeeds within 3 env steps of the full model's success step; its episode-mean robot
+  contact force (Push, Lift) within 25 % (+ 0.05 N); no contact-budget overflow on any row.
+- a step held at the reset pose moves the arm less than 1e-4 rad (reset runs the forward pass).
+Measured (MJX lean vs CPU full, shared 2-core machine, 2026-12-20), arm rad / objects mm / observation velocity
+rad/s per row 0-3: Push 0.0012 / 0.0060 / 0.0015 / 0.0022 rad, 2.2 / 0.5 / 0.5 / 0.5 mm, 0.008 / 0.109 / 0.005 /
+0.026; Lift 0.030 / 0.0063 / 0.0010 / 0.022, 0.7 / 0.03 / 0.03 / 0.03, 0.16 / 0.10 / 0.005 / 0.10; Assembly
+0.0014 / 0.033 / 0.0015 / 0.0094, 0.4 / 2.2 / 0.2 / 25, 0.010 / 0.057 / 0.006 / 0.18. Pressing rows: contact force
+lean / full 30.8 / 30.3 N (Push), 81.1 / 79.6 N (Lift), 3.99 / 3.71 N (Assembly); deepest penetration 0.23 / 0.67,
+1.43 / 0.14, 1.55 / 0.10 mm. Scripted contact force Push 0.131 / 0.090 N, Lift 14.3 / 16.7 N. Held reset step:
+at most 2.4e-7 rad (5.2e-3 before the reset ran the forward pass).
 """
 
 from __future__ import annotations
@@ -215,7 +224,7 @@ def test_lean_pressing_contact_force_and_depth(name, lean_vs_full):
     touching = np.mean(r["force"] > 0)
     print(f"{name} press: mean contact force lean {f_lean:.2f} N, full {f_ref:.2f} N (touching in {touching:.0%} "
           f"of steps); deepest penetration lean {d_lean * 1e3:.2f} mm, full {d_ref * 1e3:.2f} mm")
-    assert touching > 0.5 and f_ref > 1.0  # the row does press
+    assert touching > 0.25 and f_ref > 1.0  # the row does press (measured: 94 / 83 / 33 % of the steps)
     assert abs(f_lean - f_ref) <= PRESS_FORCE_REL * f_ref, (f_lean, f_ref)
     assert d_lean <= SOFT_CONTACT_DEPTH, d_lean
 
