@@ -26,7 +26,7 @@ rad/s per row 0-3: Push 0.0012 / 0.0060 / 0.0015 / 0.0022 rad, 2.2 / 0.5 / 0.5 /
 0.0014 / 0.033 / 0.0015 / 0.0094, 0.4 / 2.2 / 0.2 / 25, 0.010 / 0.057 / 0.006 / 0.18. Pressing rows: contact force
 lean / full 30.8 / 30.3 N (Push), 81.1 / 79.6 N (Lift), 3.99 / 3.71 N (Assembly); deepest penetration 0.23 / 0.67,
 1.43 / 0.14, 1.55 / 0.10 mm. Scripted contact force Push 0.131 / 0.090 N, Lift 14.3 / 16.7 N. Held reset step:
-at most 2.4e-7 rad (5.2e-3 before the reset ran the forward pass).
+at most 2.4e-7 rad (Sawyer Push: 6.0e-3 before the reset ran the forward pass).
 """
 
 from __future__ import annotations
