@@ -22,7 +22,8 @@ import mopa_jax
 # metrics.csv column -> description
 METRICS = (("success_rate", "episodes that succeeded"), ("return", "mean undiscounted episode return"),
            ("contact_force", "mean per-step robot contact force (N)"), ("episode_length", "mean env steps"),
-           ("mp_fraction", "planner use: fraction of decisions sent to the planner"))
+           ("mp_fraction", "planner use: fraction of decisions sent to the planner"),
+           ("eval_contact_overflow_steps", "env steps whose lean contact budget may have dropped a contact"))
 
 
 class CheckpointError(RuntimeError):

@@ -17,15 +17,18 @@ original's collision semantics for the planner; the lean model a task simulates 
   than at the full model's 0.002 s, where neither is raised. (Stiffer contacts would need a smaller timestep,
   which is what the lean model saves, or disabling MuJoCo's `refsafe` guard, which makes such stiff
   contacts unstable at 0.01 s.) Penetration is deeper, and bounded: with the arm pressed into each obstacle
-  by a random policy (tests/envs/test_lean.py, collision-heavy rows; CPU MuJoCo, 100 steps per obstacle, four
-  obstacles per task) the deepest lean contact is 0.5 mm (Push), 0.8 mm (Lift) and 2.4 mm (Assembly)
-  against 0.7 / 0.1 / 0.6 mm on the full model, always below `SOFT_CONTACT_DEPTH`, and the episode-mean
-  robot contact force stays within 30 % of the full model's. 2D Push's lean model runs at the full model's
+  by a random policy (CPU MuJoCo, 100 steps per obstacle, four obstacles per task) the deepest lean contact
+  is 0.5 mm (Push), 0.8 mm (Lift) and 2.4 mm (Assembly) against 0.7 / 0.1 / 0.6 mm on the full model; on
+  the MJX collision-heavy rows of tests/envs/test_lean.py 0.23 / 1.43 / 1.55 mm against 0.67 / 0.14 / 0.10,
+  always below `SOFT_CONTACT_DEPTH`, and the episode-mean robot contact force there is within 8 % of the
+  full model's (30.8 / 30.3 N, 81.1 / 79.6 N, 3.99 / 3.71 N; the test allows 30 %). 2D Push's lean model runs at the full model's
   0.01 s and is not softened.
 - `max_contact_points` (MJX keeps the deepest contacts of each condim group) and `max_geom_pairs` (MJX
   keeps the nearest pairs of each collision-function group by bounding-sphere distance) are MJX custom
   numerics. `contact_overflow` detects at run time the substeps where either budget may have dropped a
-  touching contact, so the trainer can log how often that happens.
+  touching contact; the trainer counts those env steps in training and in the evaluation episodes (metrics.csv
+  `contact_overflow_steps`, `eval_contact_overflow_steps`). The budgets are sized from a worst case: a random
+  policy pressing the arm into each obstacle (`mopa_jax.envs.sawyer_mjcf`).
 - Timestep, integrator and Newton / line-search iterations come from `LeanPhysics`.
 
 The planner never sees a lean model: `PlannerSpec.mjcf_xml` is always the full model's MJCF.
