@@ -8,6 +8,8 @@ and running in 5 minutes with them; 99 s compile and 2.6 env steps/s at batch 4 
 legacy emitter and the flag with it (jaxlib 0.11), and XLA 0.11+ aborts the process on a flag it does not
 know, so on newer jaxlib nothing is added. The flags are XLA:CPU's only, so GPU kernels are unaffected.
 Set `MOPA_JAX_KEEP_XLA_FLAGS=1` to leave `XLA_FLAGS` alone.
+
+It also filters MJX's notice that the optional MuJoCo Warp backend is not installed (`quiet_imports`).
 """
 
 from __future__ import annotations
@@ -61,6 +63,10 @@ def _add_xla_cpu_flags() -> None:
 
 
 _add_xla_cpu_flags()
+
+from mopa_jax import quiet_imports as _quiet_imports  # noqa: E402  (after the XLA flags, before any MJX import)
+
+_quiet_imports.install()
 
 
 def enable_compilation_cache(path: str | None = None) -> str:

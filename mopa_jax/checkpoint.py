@@ -25,6 +25,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from mopa_jax.paths import absolute
+
 _META, _OLD_ARRAYS, _PREFIX = "meta.json", "arrays.npz", "arrays-"
 _FORMAT = "orbax-checkpoint"
 _INFO = "checkpoint"  # the key of meta.json that describes the arrays; the rest is the caller's meta
@@ -66,8 +68,9 @@ def _write_json(path: Path, data: dict) -> None:
 
 
 def save(directory: str | Path, tree: Any, meta: dict | None = None) -> Path:
-    """Write `tree` (a pytree of arrays) and `meta` (JSON-serialisable) to `directory`, replacing its checkpoint."""
-    directory = Path(directory)
+    """Write `tree` (a pytree of arrays) and `meta` (JSON-serialisable) to `directory` (relative to the working
+    directory unless absolute), replacing its checkpoint."""
+    directory = absolute(directory)
     meta = dict(meta or {})
     if _INFO in meta:
         raise ValueError(f"meta key {_INFO!r} is reserved for the checkpoint's own description")
@@ -86,13 +89,13 @@ def save(directory: str | Path, tree: Any, meta: dict | None = None) -> Path:
 
 
 def exists(directory: str | Path) -> bool:
-    return (Path(directory) / _META).exists()
+    return (absolute(directory) / _META).exists()
 
 
 def read_meta(directory: str | Path) -> dict:
     """The `meta` dict of the checkpoint in `directory` (without reading its arrays); its "checkpoint" entry
     names the arrays folder."""
-    path = Path(directory) / _META
+    path = absolute(directory) / _META
     if not path.exists():
         raise CheckpointError(f"no checkpoint in {directory} ({_META} missing)")
     try:
@@ -125,7 +128,7 @@ def load(directory: str | Path, template: Any) -> dict:
     template leaf. Raises `CheckpointError` (one line, naming the file or the first array whose name, shape
     or dtype differs) if the checkpoint is missing, unreadable or does not fit the template.
     """
-    directory = Path(directory)
+    directory = absolute(directory)
     meta = read_meta(directory)
     if (directory / _OLD_ARRAYS).exists():
         raise CheckpointError(f"cannot read {directory / _OLD_ARRAYS}: the npz format of older mopa_jax versions; "

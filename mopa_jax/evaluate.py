@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import mopa_jax
+from mopa_jax.paths import absolute
 
 # metrics.csv column -> description
 METRICS = (("success_rate", "episodes that succeeded"), ("return", "mean undiscounted episode return"),
@@ -30,8 +31,9 @@ class CheckpointError(RuntimeError):
 
 
 def find_run(path: str | Path) -> tuple[Path, Path]:
-    """(run dir holding config.json, checkpoint dir) for a run dir or its `checkpoint/` folder."""
-    path = Path(path)
+    """(run dir holding config.json, checkpoint dir), both absolute, for a run dir or its `checkpoint/` folder
+    (relative to the working directory unless absolute)."""
+    path = absolute(path)
     if not path.exists():
         raise CheckpointError(f"{path} does not exist")
     if not path.is_dir():
@@ -96,8 +98,10 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
       CheckpointError: no run / config / checkpoint, or the checkpoint does not fit the config.
     """
     run_dir, ckpt_dir = find_run(checkpoint)
+    video = None if video is None else absolute(video)
     # One device, whatever the run trained on (--devices): the policy does not depend on it.
-    overrides = {"progress": False, "resume": False, "devices": 1}
+    # The run's folder as found now (config.json records where it was trained; it may have moved since).
+    overrides = {"progress": False, "resume": False, "devices": 1, "log_dir": str(run_dir)}
     if episodes is not None:
         overrides["eval_episodes"] = episodes
     if planner_workers is not None:

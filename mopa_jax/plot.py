@@ -12,10 +12,12 @@ import json
 import sys
 from pathlib import Path
 
+from mopa_jax.paths import absolute
+
 
 def read_metrics(log_dir: str | Path) -> dict[str, list[float]]:
     """Columns of `log_dir/metrics.csv` as float lists."""
-    path = Path(log_dir) / "metrics.csv"
+    path = absolute(log_dir) / "metrics.csv"
     if not path.exists():
         raise FileNotFoundError(f"no metrics.csv in {log_dir}")
     rows = list(csv.DictReader(path.open()))
@@ -41,7 +43,7 @@ def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | N
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, d in enumerate(log_dirs):
         m = read_metrics(d)
-        label = labels[i] if labels else _label(Path(d))
+        label = labels[i] if labels else _label(absolute(d))
         ax.plot(m["env_steps"], m[metric], label=label, marker="o", markersize=3)
     ax.set_xlabel("environment steps")
     ax.set_ylabel(metric.replace("_", " "))
@@ -52,7 +54,7 @@ def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | N
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    out = Path(out)
+    out = absolute(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)

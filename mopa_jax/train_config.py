@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 from mopa_jax.action_modes import ActionMode, DirectJoint, DiscreteJoint, EndEffector, LargeJoint, MopaJoint
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.config import TASK_PRESETS, TaskPreset
+from mopa_jax.paths import absolute
 
 
 
@@ -175,7 +176,8 @@ class TrainConfig:
       devices: devices of this host to train on, data-parallel (0 = all visible; `mopa_jax.parallel`); must
         divide num_envs, batch_size and replay_capacity.
       seed: PRNG seed (JAX and planners).
-      log_dir: where metrics.csv, TensorBoard events, config.json and checkpoints go.
+      log_dir: where metrics.csv, TensorBoard events, config.json and checkpoints go; a relative path is made
+        absolute (against the working directory) when the config is built, so config.json records where the run is.
       direct: MoPA executes small actions directly; `--no-direct` sends every action to the planner (goal
         q + f(u), f as configured; the paper's "w/o direct action execution" ablation).
       obstacles: `--no-obstacles` builds the uncluttered task (Lift without the bin walls, Assembly without
@@ -243,6 +245,7 @@ class TrainConfig:
     planner: PlannerSettings = field(default_factory=PlannerSettings)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "log_dir", str(absolute(self.log_dir)))
         if self.env not in TASK_PRESETS:
             raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(TASK_PRESETS)}")
         if self.algo not in ALGOS:
@@ -378,7 +381,8 @@ def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
 
     train_defaults = TrainConfig()
     for f in _TRAIN_FIELDS:
-        value = getattr(train_defaults, f.name)
+        # The log dir's default as typed (TrainConfig makes it absolute against the working directory).
+        value = TrainConfig.log_dir if f.name == "log_dir" else getattr(train_defaults, f.name)
         _add_field(parser, f, default(value), " ".join(filter(None, (_HELP.get(f.name), f"(default: {value})"))))
     preset_group = parser.add_argument_group("task preset overrides (default: the paper's per-task value)")
     for f in _PRESET_FIELDS:
@@ -530,7 +534,7 @@ def resume_config(given: dict[str, Any]) -> TrainConfig:
       ValueError (one line) if there is no saved config, it is an older version's flat one, or a flag of
       `FIXED_ON_RESUME` changes its value.
     """
-    log_dir = Path(given.get("log_dir", TrainConfig.log_dir))
+    log_dir = absolute(given.get("log_dir", TrainConfig.log_dir))  # where the run is now (it may have moved)
     path = log_dir / "config.json"
     raw = _read_config_dict(path)
     over = {k: v for k, v in given.items() if k not in ("log_dir", "resume")}

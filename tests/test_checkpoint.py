@@ -63,6 +63,17 @@ def test_round_trip_keeps_values_dtypes_structure_key_and_meta(tmp_path):
     _assert_same(ckpt_lib.load(tmp_path / "ckpt", abstract)["tree"], tree)
 
 
+def test_a_relative_directory_is_taken_against_the_working_directory(tmp_path, monkeypatch):
+    """orbax refuses relative paths; save / load / read_meta / exists take one as the user typed it."""
+    (tmp_path / "a").mkdir()
+    monkeypatch.chdir(tmp_path / "a")
+    ckpt_lib.save("runs/x/checkpoint", _tree(1), {"n": 1})
+    assert (tmp_path / "a" / "runs" / "x" / "checkpoint" / "meta.json").is_file()
+    monkeypatch.chdir(tmp_path)  # the same checkpoint from another working directory
+    assert ckpt_lib.exists("a/runs/x/checkpoint") and ckpt_lib.read_meta("a/runs/x/checkpoint")["n"] == 1
+    _assert_same(ckpt_lib.load("a/runs/x/checkpoint", _tree(0))["tree"], _tree(1))
+
+
 def test_a_new_save_replaces_the_old_one_and_leaves_one_arrays_folder(tmp_path):
     ckpt_lib.save(tmp_path / "ckpt", _tree(1), {"n": 1})
     ckpt_lib.save(tmp_path / "ckpt", _tree(2), {"n": 2})

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import shutil
 
 import pytest
 
-from mopa_jax import evaluate, train
+from mopa_jax import evaluate, plot, train
 from tests.test_train import TINY
 
 # imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
@@ -15,12 +18,24 @@ pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """A 400-step run with the TINY shapes (compiles shared with tests/test_train.py) and a video every eval."""
-    log_dir = tmp_path_factory.mktemp("eval") / "run"
-    rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "400", "--log-dir", str(log_dir),
-                            "--video-every", "1"])
+    """A 400-step run with the TINY shapes (compiles shared with tests/test_train.py) and a video every eval,
+    trained as the README's quick start is: `--log-dir` relative to the working directory."""
+    base = tmp_path_factory.mktemp("eval")
+    with _cwd(base):
+        rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "400", "--log-dir", "run", "--video-every", "1"])
     assert rc == 0
-    return log_dir
+    return base / "run"
+
+
+@contextlib.contextmanager
+def _cwd(path):
+    """Run the block in working directory `path` (what a user's relative paths are relative to)."""
+    old = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(old)
 
 
 def _skip_without_gl(text: str) -> None:
@@ -30,8 +45,9 @@ def _skip_without_gl(text: str) -> None:
 
 def test_evaluate_prints_the_metrics_and_writes_an_mp4(tiny_run, tmp_path, capsys):
     out = tmp_path / "eval.mp4"
-    rc = evaluate.main(["--checkpoint", str(tiny_run), "--episodes", "2", "--video", str(out), "--width", "160",
-                        "--height", "120", "--planner-workers", "1"])
+    with _cwd(tmp_path):  # both paths relative to the working directory, as a user types them
+        rc = evaluate.main(["--checkpoint", os.path.relpath(tiny_run, tmp_path), "--episodes", "2", "--video",
+                            "eval.mp4", "--width", "160", "--height", "120", "--planner-workers", "1"])
     text = capsys.readouterr()
     assert rc == 0, text.err
     for key in ("success_rate", "return", "contact_force", "episode_length", "mp_fraction"):
@@ -80,3 +96,11 @@ def test_evaluate_rejects_bad_checkpoints(tiny_run, tmp_path, capsys):
     assert evaluate.main(["--checkpoint", str(broken)]) == 2
     assert "not a valid training config" in capsys.readouterr().err
     assert evaluate.main(["--checkpoint", str(tiny_run), "--episodes", "0"]) == 2
+
+
+def test_a_relative_log_dir_is_recorded_absolute_and_the_run_plots_from_relative_paths(tiny_run, tmp_path, capsys):
+    assert json.loads((tiny_run / "config.json").read_text())["log_dir"] == str(tiny_run)
+    with _cwd(tiny_run.parent):
+        assert plot.main(["run", "--out", "curves/success.png"]) == 0
+    assert capsys.readouterr().out.strip() == str(tiny_run.parent / "curves" / "success.png")
+    assert (tiny_run.parent / "curves" / "success.png").stat().st_size > 1000

@@ -27,6 +27,17 @@ TINY = ["--env", "push2d", "--num-envs", "4", "--horizon", "60", "--start-steps"
         "--batch-size", "64", "--ckpt-interval", "400", "--no-progress"]
 
 
+@contextlib.contextmanager
+def _cwd(path):
+    """Run the block in working directory `path` (what a user's relative paths are relative to)."""
+    old = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(old)
+
+
 def _rows(log_dir: Path) -> list[dict]:
     return list(csv.DictReader((log_dir / "metrics.csv").open()))
 
@@ -313,10 +324,13 @@ def mopa_run(tmp_path_factory, trainer):
     interrupt. A status line is due every loop iteration (`--status-interval-s 0.001`, host-only: the same
     compiled steps); both parts' stdout is kept. Returns what the tests below check.
     """
-    log_dir = tmp_path_factory.mktemp("mopa") / "run"
-    config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
-                                                          "--start-steps", "100", "--status-interval-s", "0.001",
-                                                          "--log-dir", str(log_dir)]))
+    base = tmp_path_factory.mktemp("mopa")
+    log_dir = base / "run"
+    with _cwd(base):  # `--log-dir run`, relative, as a user types it: part 1's saves and Ctrl-C checkpoint
+        config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
+                                                              "--start-steps", "100", "--status-interval-s", "0.001",
+                                                              "--log-dir", "run"]))
+    assert config.log_dir == str(log_dir)
     before = _children()  # the module's `trainer` fixture's worker
     part1 = train.Trainer(config)
     seen, stop, events = set(part1.pool.worker_pids), threading.Event(), []
@@ -355,8 +369,9 @@ def mopa_run(tmp_path_factory, trainer):
                    "meta": meta, "replay_size": int(replay.size), "agent_step": int(sac.step),
                    "stdout": out.getvalue()}
     err, out = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        rc = train.main(["--log-dir", str(log_dir), "--resume"])
+    # The resume from another working directory, the run's folder relative to it.
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out), _cwd(base.parent):
+        rc = train.main(["--log-dir", f"{base.name}/run", "--resume"])
     sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
     resumed = {"rc": rc, "stderr": err.getvalue(), "left_behind": _children() - before, "meta": meta,
                "replay_size": int(replay.size), "agent_step": int(sac.step), "stdout": out.getvalue()}
@@ -445,8 +460,10 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
 
 def test_sac_baseline_never_plans(tmp_path, capsys):
     log_dir = tmp_path / "sac"
-    rc = train.main(TINY + ["--algo", "sac", "--total-steps", "400", "--log-dir", str(log_dir)])
-    assert rc == 0
+    with _cwd(tmp_path):  # a relative --log-dir: the final checkpoint is saved there too
+        rc = train.main(TINY + ["--algo", "sac", "--total-steps", "400", "--log-dir", "sac"])
+    assert rc == 0, capsys.readouterr().err
+    assert ckpt_lib.read_meta(log_dir / "checkpoint")["counters"]["env_steps"] == 400
     # The default 60 s interval still prints the first status line (after the compiles), without a planner.
     out = capsys.readouterr().out
     assert _status_steps(out, 400)[0] == 4  # the first iteration steps every env

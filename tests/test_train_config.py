@@ -3,6 +3,7 @@ device-step cache key and the agent registry. Nothing here compiles a device ste
 
 import dataclasses
 import json
+import os
 
 import pytest
 
@@ -10,7 +11,7 @@ from mopa_jax import evaluate, train
 from mopa_jax.agents import AGENTS, TD3
 from mopa_jax.agents.td3 import TD3Config
 from mopa_jax.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, PlannerSettings, TD3Settings,
-                                   config_from_json, resolve_config, with_flags)
+                                   build_parser, config_from_json, resolve_config, with_flags)
 
 from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less modules)
 
@@ -115,3 +116,16 @@ def test_every_algo_has_a_registered_agent_and_td3_reads_its_group():
     assert made == TD3Config.from_sac(cfg.sac, target_noise=0.3, noise_clip=0.5, action_noise=0.1, policy_delay=4)
     sac = AGENTS["sac"]
     assert sac.make_config(cfg.sac) is cfg.sac and sac.make_config(cfg.sac, discrete_actions=2).discrete_actions == 2
+
+
+def test_a_relative_log_dir_is_made_absolute_once_against_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert resolve_config(["--log-dir", "runs/quickstart"]).log_dir == str(tmp_path / "runs" / "quickstart")
+    assert resolve_config([]).log_dir == str(tmp_path / "runs" / "default")
+    assert resolve_config(["--log-dir", "~/x"]).log_dir == os.path.expanduser("~/x")
+    # `--resume` finds the run from another working directory by the path relative to that one.
+    config = train.prepare_log_dir(resolve_config(TINY + ["--log-dir", "a/run"]))
+    assert json.loads((tmp_path / "a" / "run" / "config.json").read_text())["log_dir"] == config.log_dir
+    monkeypatch.chdir(tmp_path / "a")
+    assert resolve_config(["--log-dir", "run", "--resume"]).log_dir == str(tmp_path / "a" / "run")
+    assert "(default: runs/default)" in " ".join(build_parser().format_help().split())
