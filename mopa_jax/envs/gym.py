@@ -165,7 +165,7 @@ class MopaEnv(gymnasium.Env):
         qpos, qvel = jax.device_get(self._init(key))
         mujoco.mj_resetData(env.mj_model, d)
         d.qpos[:], d.qvel[:] = qpos, qvel
-        mujoco.mj_kinematics(env.mj_model, d)
+        mujoco.mj_forward(env.mj_model, d)  # as `Env.reset`: the first substep's bias force is the reset state's
         self._ctrl_state = np.zeros(env.dof)
         self._steps = 0
         self.ghost = None

@@ -100,7 +100,7 @@ def test_scripted_lift_succeeds_through_the_gym_env():
     _, log = scripted.run_cpu(env.task, qpos, targets)
     mujoco.mj_resetData(env.task.mj_model, env.data)
     env.data.qpos[:] = qpos
-    mujoco.mj_kinematics(env.task.mj_model, env.data)
+    mujoco.mj_forward(env.task.mj_model, env.data)  # as `cpu_reset` (and `MopaEnv.reset`)
     rewards = []
     for target in targets[: len(log)]:
         _, reward, terminated, truncated, info = env.step_target(target)
