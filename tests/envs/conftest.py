@@ -62,7 +62,9 @@ class CompiledEnv:
         return self.reset(jax.random.split(jax.random.PRNGKey(seed), self.batch))
 
     def with_qpos(self, state: EnvState, qpos: np.ndarray, qvel: np.ndarray | None = None) -> EnvState:
-        """`state` with hand-built (batch, nq) qpos (and qvel, default zeros); the next step runs forward."""
+        """`state` with hand-built (batch, nq) qpos (and qvel, default zeros); the next step runs forward. The
+        first substep's bias compensation is still `state`'s (a reset state's: within the 0.02 rad reset noise
+        of `qpos` for the tests here), not `qpos`'s."""
         qpos = jnp.asarray(qpos, jnp.float32)
         qvel = jnp.zeros(qpos.shape[:1] + (self.env.mj_model.nv,), jnp.float32) if qvel is None else jnp.asarray(qvel)
         data = state.mjx_data.replace(qpos=qpos, qvel=qvel)
