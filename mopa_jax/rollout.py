@@ -8,8 +8,10 @@ kinds of decision: when a path ends (or the episode does) the option's semi-MDP 
 emitted with `H` = executed waypoints and reward `sum_k gamma^k r_k`, plus up to M reused
 sub-segments for planner paths.
 
-One iteration on the host is `decide` -> (planner requests out) -> `receive_plans` -> `advance`;
-each is a pure function of `RolloutState` that the trainer jits.
+One iteration is decide (`sample_actions` -> `route_decisions`) -> (planner requests out) -> `receive_plans`
+-> advance (`step_targets` -> `step_envs` -> `finish_step`); each is a pure function of `RolloutState`, and the
+trainer jits them apart (`mopa_jax.collect`), so that the routing compiles once for the three sampling modes
+and the physics step (`step_envs`, which depends on the task alone) once per task and batch shape.
 
 Plan following (the original's controller, TASKS.md section 5.1): while an env follows a planner path,
 the desired joints carry over from step to step, `q_des,k = q_des,k-1 + clip(w_k - q_k, +-dq_step)`
@@ -209,22 +211,10 @@ def robot_q(env: Env, env_state: EnvState) -> jax.Array:
     return env_state.mjx_data.qpos[:, env.robot_qpos_ids]
 
 
-def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState, policy_params: Params,
-           key: jax.Array, random_actions: bool = False, deterministic: bool = False
-           ) -> tuple[RolloutState, PlanRequests]:
-    """Sample u for every env in ACT mode; direct actions become one-waypoint paths, the rest requests.
-
-    `random_actions` (static) draws u ~ U[-1, 1] (the warm-up); `deterministic` uses tanh(mean).
-    The composition `sample_actions` -> `route_decisions` (the trainer jits them apart, so that the
-    routing, with the IK of the end-effector systems, compiles once for the three sampling modes).
-    """
-    u = sample_actions(spec, networks, rs.env.obs, policy_params, key, random_actions, deterministic)
-    return route_decisions(env, spec, rs, u)
-
-
 def sample_actions(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, policy_params: Params, key: jax.Array,
                    random_actions: bool = False, deterministic: bool = False) -> jax.Array:
-    """Policy outputs u (N, spec.action_size) for observations `obs` (N, obs_size); see `decide`."""
+    """Policy outputs u (N, spec.action_size) for observations `obs` (N, obs_size): u ~ U[-1, 1] with
+    `random_actions` (static; the warm-up), tanh(mean) with `deterministic`, else a policy sample."""
     if random_actions:
         return spec.mode.random_action(key, obs.shape[0])
     if deterministic:
@@ -233,8 +223,8 @@ def sample_actions(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, pol
 
 
 def route_decisions(env: Env, spec: RolloutSpec, rs: RolloutState, u: jax.Array) -> tuple[RolloutState, PlanRequests]:
-    """Turn the envs in ACT mode's actions `u` into direct paths or planner requests (`ActionMode.route`, see
-    `decide`)."""
+    """Turn the envs in ACT mode's actions `u` into direct paths (one waypoint) or planner requests
+    (`ActionMode.route`)."""
     obs = rs.env.obs
     acting = rs.mode == ACT
     q = robot_q(env, rs.env)
@@ -281,18 +271,6 @@ def receive_plans(rs: RolloutState, env_ids: jax.Array, paths: jax.Array, length
         path_pos=rs.path_pos.at[idx].set(0, mode="drop"),
         gripper=rs.gripper.at[idx].set(gripper, mode="drop"),
     )
-
-
-def advance(env: Env, spec: RolloutSpec, rs: RolloutState, key: jax.Array) -> tuple[RolloutState, StepOutput]:
-    """One env step for every env in FOLLOW mode; emits finished options, reused segments and episodes.
-
-    The composition `step_targets` -> `step_envs` -> `finish_step`; the trainer jits the three apart so
-    that the physics step (`step_envs`, which depends on the task alone) compiles once per task and
-    batch shape, whatever the algorithm (the persistent compilation cache then serves it to every run).
-    """
-    target, stepping, q_ref = step_targets(env, spec, rs)
-    env_state, stepped = step_envs(env, rs.env, target, stepping, q_ref)
-    return finish_step(env, spec, rs, env_state, stepped, key)
 
 
 def plan_follow_target(env: Env, q: jax.Array, waypoint: jax.Array, q_prev: jax.Array) -> jax.Array:

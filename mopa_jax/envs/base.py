@@ -171,14 +171,6 @@ class Env:
         return self.preset.dq_step
 
     @property
-    def reuse_m(self) -> int:
-        return self.preset.reuse_m
-
-    @property
-    def reward_scale(self) -> float:
-        return self.preset.reward_scale
-
-    @property
     def full_xml(self) -> str:
         """The full model's MJCF (the planner's collision model)."""
         return self.planner_xml or self.mjcf_xml
@@ -328,23 +320,6 @@ class Env:
         q = data.qpos[self.robot_qpos_ids]
         return data.replace(qpos=data.qpos.at[self.robot_qpos_ids].set(jnp.clip(q, lo, hi)))
 
-    # ---- helpers for task modules ---------------------------------------------------------------
-    def body_id(self, name: str) -> int:
-        return _lookup(self.mj_model, mujoco.mjtObj.mjOBJ_BODY, name)
-
-    def site_id(self, name: str) -> int:
-        return _lookup(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, name)
-
-    def geom_id(self, name: str) -> int:
-        return _lookup(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, name)
-
-
-def _lookup(model: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
-    idx = mujoco.mj_name2id(model, obj, name)
-    if idx < 0:
-        raise ValueError(f"no {obj.name[6:].lower()} named {name!r} in model {model.names[:20]!r}...")
-    return int(idx)
-
 
 def robot_contact_force(m: mjx.Model, d: mjx.Data, robot_geom_ids: np.ndarray) -> jax.Array:
     """Summed normal force (N) of the active contacts that involve a robot geom.
@@ -424,8 +399,3 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
 def batch_step(env: Env, state: EnvState, targets: jax.Array) -> EnvState:
     """Auto-resetting step of a batch: `targets` is (num_envs, action_size)."""
     return jax.vmap(lambda s, t: autoreset_step(env, s, t))(state, targets)
-
-
-def env_fields(env: Env) -> dict[str, Any]:
-    """The base-class field values of `env` (for building a modified copy of a task)."""
-    return {f.name: getattr(env, f.name) for f in dataclasses.fields(Env)}

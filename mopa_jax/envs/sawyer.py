@@ -55,6 +55,7 @@ from mopa_jax.config import TaskPreset
 from mopa_jax.envs.base import Env
 from mopa_jax.envs.lean import LeanPhysics, geom_kinds
 from mopa_jax.envs.sawyer_mjcf import ARM_JOINTS
+from mopa_jax.names import name_id
 from mopa_jax.planner.spec import AttachedObject, PlannerSpec
 
 CONTROL_DT = 0.15  # s per env step
@@ -174,14 +175,6 @@ def cpu_reward(env: SawyerEnv, d: mujoco.MjData) -> dict:
     return {"reward": float(reward), "success": bool(success), **{k: float(v) for k, v in terms.items()}}
 
 
-def name_id(m: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
-    """Id of the named object; raises a ValueError naming what is missing."""
-    idx = mujoco.mj_name2id(m, obj, name)
-    if idx < 0:
-        raise ValueError(f"no {obj.name[6:].lower()} named {name!r} in the Sawyer model")
-    return int(idx)
-
-
 def cpu_reset(env: SawyerEnv, qpos: np.ndarray | None = None) -> mujoco.MjData:
     """A CPU twin MjData at `qpos` (default: the noise-free initial state), zero velocity, kinematics run."""
     d = mujoco.MjData(env.mj_model)
@@ -212,7 +205,7 @@ def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPrese
         raise ValueError(f"timestep {physics.timestep} does not divide the {CONTROL_DT} s control step")
 
     def jid(n):
-        return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
+        return name_id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
 
     arm = [jid(j) for j in ARM_JOINTS]
     fingers = [jid(j) for j in FINGER_JOINTS]
@@ -227,7 +220,7 @@ def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPrese
         init_arm_qpos=np.asarray(init_arm_qpos, np.float32),
         finger_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in fingers]),
         finger_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in fingers]),
-        grip_site=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "grip_site"),
-        ee_body=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "right_ee_attchment"),
+        grip_site=name_id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "grip_site"),
+        ee_body=name_id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "right_ee_attchment"),
         n_ctrl=n_ctrl, **task_ids(mj_model),
     )

@@ -38,7 +38,8 @@ import mujoco
 from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, sawyer_assembly_preset
-from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer, name_id
+from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer
+from mopa_jax.names import name_id
 from mopa_jax.envs.lean import LeanPhysics, resolve_physics
 from mopa_jax.envs.sawyer_mjcf import capsule_claws, sawyer_lean_xml, scene_xml
 from mopa_jax.planner.spec import PlannerSpec

@@ -34,7 +34,8 @@ import numpy as np
 from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, sawyer_push_preset
-from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer, name_id, xyzw
+from mopa_jax.envs.sawyer import ROBOT_OBS_SIZE, SawyerEnv, build_sawyer, xyzw
+from mopa_jax.names import name_id
 from mopa_jax.envs.lean import LeanPhysics, resolve_physics
 from mopa_jax.envs.sawyer_mjcf import capsule_claws, sawyer_lean_xml, scene_xml
 from mopa_jax.planner.spec import PlannerSpec

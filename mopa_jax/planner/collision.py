@@ -18,6 +18,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from mopa_jax.names import name_id
 from mopa_jax.planner.spec import PlannerSpec
 
 _LIMIT_TOL = 1e-9
@@ -25,13 +26,6 @@ _LIMIT_TOL = 1e-9
 
 def _geom_name(model: mujoco.MjModel, geom_id: int) -> str:
     return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom_id) or f"geom{geom_id}"
-
-
-def _lookup(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
-    idx = mujoco.mj_name2id(model, kind, name)
-    if idx < 0:
-        raise ValueError(f"{kind.name.removeprefix('mjOBJ_').lower()} {name!r} not found in the planner model")
-    return idx
 
 
 def _body_geoms(model: mujoco.MjModel, body_id: int) -> np.ndarray:
@@ -90,8 +84,8 @@ class CollisionChecker:
         self._robot_index = slice(int(ids[0]), int(ids[0]) + len(ids)) if contiguous else ids
         self.num_checks = 0
 
-        body = lambda name: _lookup(plain, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
-        geom = lambda name: _lookup(plain, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
+        body = lambda name: name_id(plain, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
+        geom = lambda name: name_id(plain, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
         ngeom = plain.ngeom
         self._ignore_detached = np.zeros((ngeom, ngeom), bool)
         for g1, g2 in spec.ignored_geom_pairs:
@@ -121,8 +115,8 @@ class CollisionChecker:
 
     def _setup_attachment(self, m: mujoco.MjModel, body_pairs) -> tuple:
         att = self.spec.attached
-        self._object_body = _lookup(m, mujoco.mjtObj.mjOBJ_BODY, att.object_body)
-        self._gripper_body = _lookup(m, mujoco.mjtObj.mjOBJ_BODY, att.gripper_body)
+        self._object_body = name_id(m, mujoco.mjtObj.mjOBJ_BODY, att.object_body)
+        self._gripper_body = name_id(m, mujoco.mjtObj.mjOBJ_BODY, att.gripper_body)
         jnt = m.body_jntadr[self._object_body]
         if m.body_jntnum[self._object_body] != 1 or m.jnt_type[jnt] != mujoco.mjtJoint.mjJNT_FREE:
             raise ValueError(f"attached object body {att.object_body!r} must have exactly one free joint")

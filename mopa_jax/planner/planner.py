@@ -29,7 +29,7 @@ Design choices:
   (net goal - start -+ 2 pi, which the original's SO(2) space allowed) is not searched. MoPA goals are
   within dq_mp (1 rad on 2D Push) of the start, where that is the long way.
 - The OMPL metric is the Euclidean one over the robot joints (the original summed per-joint
-  distances, L1); `planner_range` is used as given. The straight-line spacing `spec.spacing` is
+  distances, L1); `planner_range` is used as given. The original's straight-line spacing (0.8 * dq_step) is
   subsumed by the finer `spec.resolution`; the returned path is re-sampled at `dq_step` instead.
 - Status: `failed` (path = the start only, `reason` says why), else `goal_adjusted` whenever the goal
   actually used differs from the one asked for (clipped or backed off) and was reached, whichever way;

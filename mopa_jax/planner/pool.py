@@ -34,7 +34,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from multiprocessing import connection as mp_connection
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -242,14 +242,9 @@ class PlannerPool:
 
     def wait_ready(self, timeout: float | None = None) -> None:
         """Block until every worker has built its planner (optional; requests queue up meanwhile)."""
-        end = None if timeout is None else time.monotonic() + timeout
         with self._cv:
-            while not all(w.ready for w in self._workers):
-                self._raise_if_fatal()
-                left = None if end is None else end - time.monotonic()
-                if left is not None and left <= 0:
-                    raise TimeoutError(f"planner workers not ready after {timeout} s")
-                self._cv.wait(left)
+            if not self._wait_until(lambda: all(w.ready for w in self._workers), timeout):
+                raise TimeoutError(f"planner workers not ready after {timeout} s")
 
     @property
     def worker_pids(self) -> list[int]:
@@ -288,16 +283,10 @@ class PlannerPool:
         Waits until `min_results` are ready (default: every outstanding request) or `timeout` seconds pass
         (None: no limit; 0: return at once what is done), then returns everything done so far.
         """
-        end = None if timeout is None else time.monotonic() + timeout
         with self._cv:
             self._check_open()
             target = len(self._outstanding) if min_results is None else min(min_results, len(self._outstanding))
-            while len(self._done) < target:
-                self._raise_if_fatal()
-                left = None if end is None else end - time.monotonic()
-                if left is not None and left <= 0:
-                    break
-                self._cv.wait(left)
+            self._wait_until(lambda: len(self._done) >= target, timeout)
             out = list(self._done.items())
             self._done.clear()
             self._outstanding.difference_update(rid for rid, _ in out)
@@ -320,15 +309,10 @@ class PlannerPool:
                 seed = None if self.seed is None else request_seed(self.seed, i)
                 self._queue.append(_Task(self._new_tag(), "plan", rid, (q, g, a, seed)))
             self._dispatch()  # send now from this thread; the dispatcher thread handles the rest
-        end = None if timeout is None else time.monotonic() + timeout
         with self._cv:
-            while not all(k in self._done for k in keys):
-                self._raise_if_fatal()
-                left = None if end is None else end - time.monotonic()
-                if left is not None and left <= 0:
-                    raise TimeoutError(f"plan_batch: {sum(k not in self._done for k in keys)} of {len(keys)} "
-                                       f"requests unfinished after {timeout} s")
-                self._cv.wait(left)
+            if not self._wait_until(lambda: all(k in self._done for k in keys), timeout):
+                raise TimeoutError(f"plan_batch: {sum(k not in self._done for k in keys)} of {len(keys)} "
+                                   f"requests unfinished after {timeout} s")
             results = [self._done.pop(k) for k in keys]
             self._outstanding.difference_update(keys)
             return results
@@ -361,20 +345,27 @@ class PlannerPool:
                 self._queue.appendleft(_Task(tag, "lines", None, (q_all[lo:lo + chunk], g_all[lo:lo + chunk],
                                                                   a_all[lo:lo + chunk])))
             self._dispatch()
-        end = None if timeout is None else time.monotonic() + timeout
         with self._cv:
-            while not all(t in self._line_results for t in tags):
-                self._raise_if_fatal()
-                left = None if end is None else end - time.monotonic()
-                if left is not None and left <= 0:
-                    raise TimeoutError(f"straight_line_batch unfinished after {timeout} s")
-                self._cv.wait(left)
+            if not self._wait_until(lambda: all(t in self._line_results for t in tags), timeout):
+                raise TimeoutError(f"straight_line_batch unfinished after {timeout} s")
             for tag, lo in tags.items():
                 res = self._line_results.pop(tag)
                 out[lo:lo + len(res)] = res
         return out
 
     # ---- helpers (caller side) -----------------------------------------------------------------
+
+    def _wait_until(self, done: Callable[[], bool], timeout: float | None) -> bool:
+        """Wait on the pool's condition (held by the caller) until `done()`, raising a worker's fatal error;
+        False if `timeout` seconds (None: no limit) passed first."""
+        end = None if timeout is None else time.monotonic() + timeout
+        while not done():
+            self._raise_if_fatal()
+            left = None if end is None else end - time.monotonic()
+            if left is not None and left <= 0:
+                return False
+            self._cv.wait(left)
+        return True
 
     def _as_requests(self, requests, ids, qpos, goals, attach) -> list[tuple]:
         if requests is not None:

@@ -7,7 +7,7 @@ validity rule this encodes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,10 +46,9 @@ class PlannerSpec:
       ith_step_size: invalid-target back-off step (rad, Euclidean over the robot joints).
       ith_trials: maximum number of back-off steps.
       joint_margin: a start outside limits is clipped to [lo + margin, hi - margin].
-      interp_spacing: max per-joint spacing of the straight-line check (the original uses 0.8 * dq_step).
       check_resolution: largest joint-space step (rad, Euclidean over the robot joints) between two
         validity checks along any motion: the straight-line shortcut, RRT edges and shortcuts alike
-        (`resolution`; 0 = dq_step / 10). It is finer than `spacing`, which it therefore subsumes.
+        (`resolution`; 0 = dq_step / 10), finer than the original's 0.8 * dq_step straight-line spacing.
     """
 
     mjcf_xml: str
@@ -65,17 +64,11 @@ class PlannerSpec:
     ith_step_size: float = 0.02
     ith_trials: int = 100
     joint_margin: float = 0.0
-    interp_spacing: float = field(default=0.0)
     check_resolution: float = 0.0
 
     @property
     def dof(self) -> int:
         return len(self.robot_qpos_ids)
-
-    @property
-    def spacing(self) -> float:
-        """Straight-line check spacing: `interp_spacing` if set, else 0.8 * dq_step (the original's)."""
-        return self.interp_spacing if self.interp_spacing > 0 else 0.8 * self.dq_step
 
     @property
     def resolution(self) -> float:
