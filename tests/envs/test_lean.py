@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from mopa_jax.envs import make
-from mopa_jax.envs.gym import cpu_contact_force
+from mopa_jax.gym import cpu_contact_force
 from mopa_jax.envs.lean import contact_budget
 from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
 from mopa_jax.envs.scripted import colliding_pairs, plan_to, scripted_solution

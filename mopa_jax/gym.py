@@ -4,7 +4,7 @@ Importing this module registers the four tasks with Gymnasium:
 
     mopa_jax/Push2D-v0  mopa_jax/SawyerPush-v0  mopa_jax/SawyerLift-v0  mopa_jax/SawyerAssembly-v0
 
-(`gymnasium.make("mopa_jax.envs.gym:mopa_jax/Push2D-v0")` imports it for you). Every env takes the
+(`gymnasium.make("mopa_jax.gym:mopa_jax/Push2D-v0")` imports it for you). Every env takes the
 task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
 
 - `MopaEnv` (a `gymnasium.Env`) runs one episode on the task's CPU `mujoco.MjData` twin with the task's
@@ -18,9 +18,10 @@ task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
   on the device): an action with `max_j |u_j| > omega` asks our `MotionPlanner` for a path to `q + f(u)` and
   executes it one waypoint per env step inside one wrapper step (reward = the undiscounted sum;
   `info["option_steps"]` = H, `info["option_return"]` = sum gamma^k r_k, the semi-MDP reward the trainer
-  stores). The path is followed with the original's rule as in the trainer
-  (`mopa_jax.rollout.plan_follow_target`). A failed plan holds the joints (and the fingers) for one step,
-  as the trainer does; no path is cut.
+  stores). The path is followed with the collector's own rule (`mopa_jax.rollout.plan_follow_target`,
+  jitted once per task): the desired joints carry over along the path, the first step's reference being the
+  measured joints. A failed plan holds the joints (and the fingers) for one step, as the trainer does; no path
+  is cut.
 - `MopaVectorEnv` (a `gymnasium.vector.VectorEnv`) steps `num_envs` MJX envs under one `jax.jit`, with the
   same direct action mapping and same-step auto-reset (`info["final_obs"]`, Gymnasium's SAME_STEP mode).
   Routing a batch through the planner pool is the trainer's job (`mopa_jax.rollout`), not this wrapper's.
@@ -43,7 +44,9 @@ from gymnasium.vector.utils import batch_space
 from mopa_jax.action_modes import ActionMode, DirectJoint, MopaJoint, joint_space
 from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
 from mopa_jax.envs.twin import twin_observe_reward
+from mopa_jax.parallel import make_mesh, split_leading
 from mopa_jax.planner_link import fit_path
+from mopa_jax.rollout import compile_reset, compile_step_envs, plan_follow_target
 
 # registry name -> Gymnasium id
 GYM_IDS: dict[str, str] = {
@@ -99,6 +102,13 @@ def _cpu_functions(env: Env, mode: ActionMode):
     return jax.jit(init), jax.jit(route)
 
 
+@functools.cache
+def _plan_follow(env: Env):
+    """The collector's plan-following target (`rollout.plan_follow_target`) of `env`, jitted: (q, waypoint,
+    q_prev) -> desired joints, float32 as on the device."""
+    return jax.jit(functools.partial(plan_follow_target, env))
+
+
 def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
     """Summed normal force (N) of the touching contacts that involve a robot geom (as `base.robot_contact_force`)."""
     robot = np.asarray(env.robot_geom_ids)
@@ -109,11 +119,6 @@ def cpu_contact_force(env: Env, d: mujoco.MjData) -> float:
             mujoco.mj_contactForce(env.mj_model, d, i, force)
             total += float(force[0])
     return total
-
-
-def _plan_increment(task: Env, increment: np.ndarray) -> np.ndarray:
-    """`w_k - q` clipped to +-dq_step where the task clips it (`Env.PLAN_INCREMENT_CLIP`), as `plan_follow_target`."""
-    return np.clip(increment, -task.dq_step, task.dq_step) if task.PLAN_INCREMENT_CLIP else increment
 
 
 class MopaEnv(gymnasium.Env):
@@ -280,12 +285,13 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         if failed:  # hold the joints and the fingers (gripper command 0) for one step
             gripper = np.zeros_like(gripper)
         base.ghost = path[-1].copy()
+        follow = _plan_follow(task)
         total, discounted = 0.0, 0.0
-        q_des = q.copy()
+        q_des = q.astype(np.float32)
         try:
-            for k, waypoint in enumerate(path[1:]):
-                q_ref = q_des  # the original's plan following (rollout.plan_follow_target)
-                q_des = q_ref + _plan_increment(task, waypoint - d.qpos[task.robot_qpos_ids])
+            for k, waypoint in enumerate(path[1:].astype(np.float32)):
+                q_ref = q_des  # the collector's plan following: the previous desired joints carry over
+                q_des = np.asarray(follow(d.qpos[task.robot_qpos_ids].astype(np.float32), waypoint, q_ref))
                 obs, reward, terminated, truncated, info = base.step_target(np.concatenate([q_des, gripper]),
                                                                             q_ref=q_ref)
                 total += reward
@@ -355,9 +361,6 @@ class MopaVectorEnv(VectorEnv):
 @functools.cache
 def _batch_functions(env: Env, num_envs: int, mode: ActionMode):
     """Jitted (reset(key) -> batched EnvState, step(state, u) -> EnvState) for a batch of `num_envs`."""
-    from mopa_jax.parallel import make_mesh, split_leading
-    from mopa_jax.rollout import compile_reset, compile_step_envs
-
     def targets(state, u):
         return direct_targets(env, mode, state.mjx_data.qpos[:, env.robot_qpos_ids], u)
 

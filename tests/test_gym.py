@@ -1,8 +1,10 @@
-"""Gymnasium front ends (mopa_jax/envs/gym.py): the checker, the CPU twin's numbers, planner routing, vector env."""
+"""Gymnasium front ends (mopa_jax/gym.py): the checker, the CPU twin's numbers, planner routing, vector env."""
 
 from __future__ import annotations
 
 import gymnasium
+import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -10,7 +12,9 @@ from gymnasium.utils.env_checker import check_env
 from mujoco import mjx
 
 from mopa_jax.envs import TASK_NAMES
-from mopa_jax.envs.gym import GYM_IDS, MopaEnv, MopaVectorEnv, make_gym
+from mopa_jax.gym import GYM_IDS, MopaEnv, MopaVectorEnv, joint_mode, make_gym
+from mopa_jax.parallel import make_mesh
+from mopa_jax.rollout import FOLLOW, RolloutSpec, compile_reset, rollout_of, step_targets
 from mopa_jax.envs.render import RenderUnavailable, render
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is:UserWarning")
@@ -130,6 +134,49 @@ def test_planner_wrapper_routes_large_actions_and_passes_the_checker():
     _, _, _, _, info = env.step(np.full(4, 0.1, np.float32))  # small: direct
     assert not info["planner"] and info["option_steps"] == 1
     check_env(env, skip_render_check=True)
+
+
+@pytest.mark.filterwarnings("ignore:.*different from the unwrapped version:UserWarning")
+def test_planner_wrapper_follows_a_plan_with_the_collectors_targets(monkeypatch):
+    """Along a planned path the wrapper sends, step by step, the collector's own (target, q_ref): those of
+    `rollout.step_targets` for the same path, measured joints and previous desired joints, bit for bit."""
+    env = make_gym("push2d", use_planner=True)
+    base, planner = env.unwrapped, env.planner
+    env.reset(seed=1)
+    plans, sent = [], []
+    plan, step_target = planner.plan, base.step_target
+    monkeypatch.setattr(planner, "plan", lambda *a, **k: plans.append(plan(*a, **k)) or plans[-1])
+
+    def recording_step_target(target, q_ref=None):  # the real step, recording what it was sent
+        sent.append((base.data.qpos.copy(), np.array(target), np.array(q_ref)))
+        return step_target(target, q_ref)
+
+    monkeypatch.setattr(base, "step_target", recording_step_target)
+    _, _, _, _, info = env.step(np.full(4, 0.95, np.float32))  # |u| > omega: the planner
+    assert info["planner"] and info["plan_status"] != "failed" and info["option_steps"] == len(sent) > 3
+    path = np.asarray(plans[0].path, np.float32)  # (n, dof), the start first
+    assert len(path) == len(sent) + 1
+    moved = np.abs(sent[-1][0][:4] - sent[0][0][:4]).max()
+    assert moved > base.task.dq_step, "the arm followed the path"
+
+    task = base.task
+    spec = RolloutSpec(mode=joint_mode(task), max_path_len=len(path) - 1)
+    rs = rollout_of(task, spec, compile_reset(task, make_mesh(1))(jax.random.split(jax.random.PRNGKey(0), 4)),
+                    jax.random.PRNGKey(1))
+    n = rs.mode.shape[0]
+    rs = rs.replace(mode=jnp.full(n, FOLLOW, jnp.int32), path=jnp.broadcast_to(path, rs.path.shape),
+                    path_len=jnp.full(n, len(path) - 1, jnp.int32), from_planner=jnp.ones(n, bool))
+    q_des = None
+    for k, (qpos, target, q_ref) in enumerate(sent):
+        measured = jnp.broadcast_to(jnp.asarray(qpos, jnp.float32), rs.env.mjx_data.qpos.shape)
+        data = rs.env.mjx_data.replace(qpos=measured)
+        rs = rs.replace(env=rs.env.replace(mjx_data=data), path_pos=jnp.full(n, k, jnp.int32),
+                        q_des=rs.q_des if q_des is None else jnp.broadcast_to(q_des, rs.q_des.shape))
+        want_target, stepping, want_q_ref = jax.device_get(step_targets(task, spec, rs))
+        assert stepping.all()
+        np.testing.assert_array_equal(target, want_target[0], err_msg=f"target of waypoint {k + 1}")
+        np.testing.assert_array_equal(q_ref, want_q_ref[0], err_msg=f"controller reference of waypoint {k + 1}")
+        q_des = want_target[0, :task.dof]  # the collector carries its desired joints over (`finish_step`)
 
 
 def test_vector_env_steps_a_batch_of_4_with_auto_reset():
