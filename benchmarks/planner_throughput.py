@@ -1,21 +1,20 @@
 """Planner throughput on realistic MoPA queries: collision checks/s, plan time per status, pool plans/s.
 
 `python -m benchmarks.planner_throughput [--task push2d] [--quick] [--workers 1 2 16] [--stream 2000]
-[--legacy] [--out FILE.json]` prints a table (and writes the JSON); `run()` returns the same figures as a
-dict for `benchmarks.run`. `--legacy` also runs the planner as it was before issue 19
-(`benchmarks/legacy_planner`) on the same queries and seeds, and reports success rate and mean path length
-of both (the acceptance check: within 2%).
+[--sweep] [--out FILE.json]` prints a table (and writes the JSON); `run()` returns the same figures as a
+dict for `benchmarks.run`. (The A/B against the planner as it was before issue 19 is recorded in
+benchmarks/RESULTS.md; that old copy of the planner is no longer kept.)
 
-Queries follow the MoPA action interface (paper Sec. 3.2-3.3, TASKS.md section 2): the start is a state
+Queries follow the MoPA action interface (paper Sec. 3.2-3.3 and Eq. 1): the start is a state
 of the task's reset distribution (the CPU twin's qpos0 with the task's initial arm pose, the arm
 joints perturbed by U(-0.02, 0.02), 2D Push's box and target drawn in their reset region), the goal
 is start + a with a ~ U(-dq_mp, dq_mp) per joint, kept only if max|a| > dq_step (a planner action).
 Invalid starts are redrawn. In-process query i is planned with seed `request_seed(seed, i)`. The pool is
 timed on a steady stream (`--stream` queries submitted at once, so every worker always has work queued,
 as in training) and on the old 100-query batch; straight-line figures are the best of 3 runs (1 with
---quick): the CPU is shared, and the fastest run is the one least disturbed. Collision checking stays on the CPU: batched MJX collision runs at ~20
-checks/s on this CPU against ~1e5/s here (OMPL_MJX_NOTES.md), so device-side straight-line checks
-are out of scope.
+--quick): the CPU is shared, and the fastest run is the one least disturbed. Collision checking stays on the
+CPU: batched MJX collision runs at ~20 checks/s on a CPU against ~1e5/s here, so device-side straight-line
+checks are out of scope.
 
 The env (and so JAX) is imported inside `run` only: the pool's 'spawn' workers re-import this module.
 """
@@ -93,15 +92,6 @@ def _best_time(fn, repeats: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return min(times)
-
-
-def _implementation(legacy: bool):
-    """(CollisionChecker, MotionPlanner, PlannerPool, request_seed) of the current or the pre-issue-19 planner."""
-    if legacy:
-        from benchmarks.legacy_planner import collision, planner, pool
-    else:
-        from mopa_jax.planner import collision, planner, pool
-    return collision.CollisionChecker, planner.MotionPlanner, pool.PlannerPool, planner.request_seed
 
 
 def _plan_in_process(planner_cls, seed_fn, spec, starts, goals, seed: int, keep: bool = False) -> dict:
@@ -190,8 +180,12 @@ def _time_straight_lines(planner, pool, starts, goals, repeats: int) -> dict:
             "pool_batch_ms": batch * 1e3, "pool_one_by_one_ms": one_by_one * 1e3, "workers": pool.num_workers}
 
 
-def _measure(legacy: bool, spec, starts, goals, stream_q, workers, seed: int, quick: bool, sweep: bool = False) -> dict:
-    checker_cls, planner_cls, pool_cls, seed_fn = _implementation(legacy)
+def _measure(spec, starts, goals, stream_q, workers, seed: int, quick: bool, sweep: bool = False) -> dict:
+    from mopa_jax.planner import CollisionChecker as checker_cls
+    from mopa_jax.planner import MotionPlanner as planner_cls
+    from mopa_jax.planner import PlannerPool as pool_cls
+    from mopa_jax.planner import request_seed as seed_fn
+
     checks_per_s, valid_fraction = _checks_per_second(checker_cls, spec, starts, goals,
                                                       2_000 if quick else 20_000, seed)
     out = {"checks_per_s": checks_per_s, "valid_fraction": valid_fraction,
@@ -212,21 +206,8 @@ def _measure(legacy: bool, spec, starts, goals, stream_q, workers, seed: int, qu
     return out
 
 
-def _compare(new: dict, old: dict) -> dict:
-    """Relative changes new vs legacy on the same queries (the 2% acceptance check)."""
-    rel = lambda a, b: (a - b) / b if b else float("nan")  # noqa: E731
-    return {"success_rate_rel": rel(new["success_rate"], old["success_rate"]),
-            "mean_steps_rel": rel(new["mean_steps"], old["mean_steps"]),
-            "within_2pct": abs(rel(new["success_rate"], old["success_rate"])) <= 0.02
-            and abs(rel(new["mean_steps"], old["mean_steps"])) <= 0.02,
-            "inprocess_speedup": new["plans_per_s"] / old["plans_per_s"],
-            "pool_stream_speedup": {w: new["pool"][w]["stream_plans_per_s"] / old["pool"][w]["stream_plans_per_s"]
-                                    for w in new["pool"]}}
-
-
 def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: int | None = None,
-        workers: list[int] | None = None, stream: int | None = None, legacy: bool = False,
-        sweep: bool = False) -> dict:
+        workers: list[int] | None = None, stream: int | None = None, sweep: bool = False) -> dict:
     """Measure the planner on `task`; returns a dict of the figures printed by `main`.
 
     Args:
@@ -236,7 +217,6 @@ def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: i
       num_queries: in-process planner queries (default 24 quick, 200 full).
       workers: pool sizes to time (default 1, 2 and the CPU count; 2 with quick).
       stream: queries of the steady-stream pool measurement (default 2000; 32 with quick).
-      legacy: also measure the pre-issue-19 planner on the same queries (key "legacy", and "compare").
       sweep: re-plan the RRT queries with the `SWEEP` ranges and simplify budgets (key "new" / "sweep").
     """
     from mopa_jax.envs import make
@@ -250,13 +230,12 @@ def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: i
     starts, goals = make_queries(env, spec, max(n, stream), seed)
     stream_q = (starts[:stream], goals[:stream])
     starts, goals = starts[:n], goals[:n]
-    probe = _implementation(False)[1](spec)
+    from mopa_jax.planner import MotionPlanner
+
+    probe = MotionPlanner(spec)
     out = {"task": task, "cpu_count": cores, "num_queries": n, "resolution_rad": spec.resolution,
            "time_limit_s": probe.time_limit, "simplify_time_s": probe.simplify_time, "planner_range": spec.planner_range,
-           "workers": workers, "new": _measure(False, spec, starts, goals, stream_q, workers, seed, quick, sweep)}
-    if legacy:
-        out["legacy"] = _measure(True, spec, starts, goals, stream_q, workers, seed, quick)
-        out["compare"] = _compare(out["new"], out["legacy"])
+           "workers": workers, "new": _measure(spec, starts, goals, stream_q, workers, seed, quick, sweep)}
     return out
 
 
@@ -292,12 +271,6 @@ def print_table(out: dict) -> None:
           f"resolution {out['resolution_rad']:.3g} rad, range {out['planner_range']:g}, time limit "
           f"{out['time_limit_s']:g} s, simplify {out['simplify_time_s']:g} s")
     _print_one("new", out["new"])
-    if "legacy" in out:
-        _print_one("legacy", out["legacy"])
-        c = out["compare"]
-        print(f"new vs legacy: success {c['success_rate_rel']:+.2%}, mean path length {c['mean_steps_rel']:+.2%} "
-              f"({'within' if c['within_2pct'] else 'NOT within'} 2%); in-process x{c['inprocess_speedup']:.2f}; "
-              "pool stream " + ", ".join(f"{w}w x{v:.2f}" for w, v in c["pool_stream_speedup"].items()))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -308,12 +281,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--num-queries", type=int, default=None)
     parser.add_argument("--workers", type=int, nargs="+", default=None, help="pool sizes (default 1 2 CPU count)")
     parser.add_argument("--stream", type=int, default=None, help="queries of the steady-stream measurement")
-    parser.add_argument("--legacy", action="store_true", help="also measure the pre-issue-19 planner")
     parser.add_argument("--sweep", action="store_true", help="re-plan the RRT queries with other ranges/budgets")
     parser.add_argument("--out", default=None, help="write the figures as JSON here")
     args = parser.parse_args(argv)
     out = run(args.task, quick=args.quick, seed=args.seed, num_queries=args.num_queries, workers=args.workers,
-              stream=args.stream, legacy=args.legacy, sweep=args.sweep)
+              stream=args.stream, sweep=args.sweep)
     print_table(out)
     if args.out:
         path = Path(args.out)

@@ -2,7 +2,8 @@
 
 One CPU MuJoCo env (the task's CPU twin with the task's controller), the motion planner called
 in-process and waited for, one SAC update per policy decision (jitted, on the default JAX device),
-no batching — the structure of the original PyTorch + mujoco-py trainer (TASKS.md section 6). Run on
+no batching — the structure of the original PyTorch + mujoco-py trainer (clvrai/mopa-rl, `rl/trainer.py` and
+`rl/mopa_rollouts.py`). Run on
 the same machine in the same call as `benchmarks.train_throughput`, the ratio of the two is the
 speed-up of our design.
 

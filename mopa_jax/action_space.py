@@ -1,6 +1,6 @@
 """MoPA action space: piecewise rescaling f(u), its inverse, and direct-vs-planner routing.
 
-Implements the action-space rescaling of paper Sec. 3.3, Eq. (1) (TASKS.md Sec. 2): the policy
+Implements the action-space rescaling of paper Sec. 3.3, Eq. (1): the policy
 output ``u in [-1, 1]^d`` maps per joint to a displacement
 
     f(u) = (dq_step / omega) * u                                           if |u| < omega
@@ -133,8 +133,9 @@ def direct_joint_delta(u: jax.Array, space: ActionSpace) -> jax.Array:
     """Joint displacement for direct execution: ``clip(f(u), -dq_step, dq_step)`` on joints.
 
     For ``|u| <= omega`` this is ``(dq_step / omega) * u``, matching the Sawyer env's
-    ``clip(s * u / omega, -s, s)`` (TASKS.md Sec. 1.1); the clip only matters for inputs that
-    would have routed to the planner.
+    ``clip(s * u / omega, -s, s)`` (clvrai/mopa-rl: `rl/mopa_rollouts.py` divides u by omega, the task env's `_step`,
+    e.g. `env/sawyer/sawyer_push_obstacle.py`, scales by `_ac_scale` = s and clips); the clip only matters for
+    inputs that would have routed to the planner.
 
     Args:
       u: ``(..., action_dim)`` policy output.

@@ -257,7 +257,7 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
             from mopa_jax.planner import MotionPlanner
 
             planner = MotionPlanner(base.task.planner_spec(), algorithm=algorithm,
-                                    time_limit=base.task.preset.planner_time_limit)
+                                    time_limit=base.task.preset.planner.time_limit)
         self.planner = planner
         self.max_path_len = max_path_len
         self.gamma = gamma

@@ -1,7 +1,8 @@
 """Damped-least-squares inverse kinematics on the device (MJX), for SAC IK and MoPA-SAC IK.
 
 The paper's end-effector baselines (Sec. 4.2) turn a Cartesian action into a joint target by IK; the
-original ran dm_control's `qpos_from_site_pose` on a CPU copy of the env (TASKS.md section 6). Here it
+original ran dm_control's `qpos_from_site_pose` on a CPU copy of the env (clvrai/mopa-rl,
+`env/inverse_kinematics.py`, called from `rl/mopa_rollouts.py`). Here it
 is a jitted Gauss-Newton loop on the MJX model, one env at a time (vmap it): each iteration runs
 `mjx.kinematics` + `mjx.com_pos` at the current joints, takes the site Jacobian from `mjx.jac` on the
 robot's dofs and steps
@@ -43,7 +44,8 @@ from mopa_jax.envs.base import Env
 
 @dataclass(frozen=True)
 class IKConfig:
-    """IK solver settings (defaults: the original's, TASKS.md section 6)."""
+    """IK solver settings (defaults: the original's call, clvrai/mopa-rl, `rl/mopa_rollouts.py`, of
+    `qpos_from_site_pose` in `env/inverse_kinematics.py`)."""
 
     max_iterations: int = 100
     tolerance: float = 0.01
@@ -101,14 +103,17 @@ class IKResult:
 
 
 def ik_site(env: Env) -> int:
-    """The IK target site, `Env.ik_site_id`: `fingertip` on 2D Push, `grip_site` on Sawyer (TASKS.md section 6)."""
+    """The IK target site, `Env.ik_site_id`: `fingertip` on 2D Push, `grip_site` on Sawyer (the original's
+    `--ik_target`: clvrai/mopa-rl, `config/__init__.py` and `scripts/3d/*/*_ik.sh`)."""
     site = env.ik_site_id
     if site is None or site < 0:
         raise ValueError(f"task {env.name!r} has no IK site (Env.ik_site_id)")
     return int(site)
 
 
-# The original scripts' Cartesian action ranges (TASKS.md section 7): (task, with planner) -> metres per unit u.
+# The original scripts' Cartesian action ranges (`--action_range` of clvrai/mopa-rl, `scripts/2d/baseline_ik.sh`,
+# `scripts/2d/mopa_ik.sh`, `scripts/3d/*/baseline_ik.sh`, `scripts/3d/*/mopa_ik.sh`): (task, with planner) ->
+# metres per unit u.
 IK_ACTION_RANGES = {
     ("push2d", False): 0.01, ("sawyer_push", False): 0.001, ("sawyer_lift", False): 0.001,
     ("sawyer_assembly", False): 0.001,

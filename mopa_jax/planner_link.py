@@ -182,5 +182,5 @@ def start_pool(config: "TrainConfig", env: "Env") -> "PlannerPool":
 
     planner = config.planner
     return PlannerPool(env.planner_spec(), num_workers=planner.workers or os.cpu_count() or 1,
-                       algorithm=planner.algorithm, time_limit=config.preset.planner_time_limit, seed=config.seed,
+                       algorithm=planner.algorithm, time_limit=planner.time_limit, seed=config.seed,
                        invalid_target=planner.invalid_target, simplify=planner.simplify)

@@ -1,9 +1,10 @@
 """Device ring-buffer replay of SMDP transitions, and reuse of motion-plan sub-segments.
 
 A transition is ``(obs, action, reward, next_obs, done, steps)`` where ``steps`` is the option
-length H used in the semi-MDP target ``gamma**H`` (paper Alg. 1; TASKS.md Sec. 5.2); H = 1 for a
-direct step or a planner failure. ``reuse_segments`` builds the extra transitions of paper
-Sec. 3.3 / Alg. 1 ("Reuse motion plan trajectories", TASKS.md Sec. 5.4) with fixed shapes.
+length H used in the semi-MDP target ``gamma**H`` (paper Alg. 1); H = 1 for a direct step or a planner
+failure. ``reuse_segments`` builds the extra transitions of paper Sec. 3.4 and Alg. 1 ("Reuse motion plan
+trajectories"; appendix A.1) with fixed shapes, sampled as the original code does (clvrai/mopa-rl,
+`rl/mopa_rollouts.py`).
 
 Brax style: ``ReplayBuffer`` holds only static facts; all data lives in a ``ReplayState``
 pytree that the pure ``init`` / ``insert`` / ``sample`` take and return. Inserts take a
@@ -33,7 +34,8 @@ class Transition:
       reward: ``()`` f32, discounted sum of rewards over the option.
       next_obs: ``(obs_size,)`` f32 observation after the option.
       done: ``()`` f32, 1 for a true terminal only (timeouts are not terminal unless the
-        trainer chooses to reproduce the original's quirk, TASKS.md Sec. 1).
+        trainer chooses to reproduce the original's quirk: clvrai/mopa-rl, `env/base.py`, ends an episode at
+        `max_episode_steps` as a terminal).
       steps: ``()`` f32, the option length H (>= 1).
     """
 
@@ -181,7 +183,7 @@ def reuse_segments(
     (The original held the fingers at their plan-start values during a plan and labelled segments with
     the passive finger difference, 0; our collector applies the decision's command on every waypoint.)
 
-    Sampling follows the original (TASKS.md Sec. 5.4): ``min(n_exec, m)`` draws of
+    Sampling follows the original (clvrai/mopa-rl, `rl/mopa_rollouts.py`): ``min(n_exec, m)`` draws of
     ``n ~ U{n_min, ..., n_exec - 1}``, ``k ~ U{n + 1, ..., n_exec}``; repeated pairs are
     dropped through the mask; a draw is kept only if its action would itself call the planner
     (``needs_planner``) and ``all |u'| <= 1``; nothing is kept unless ``n_exec > 3``.

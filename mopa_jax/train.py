@@ -77,10 +77,10 @@ class TrainingError(RuntimeError):
 
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
 # two configs that differ in these alone build the same device programs (`device_steps`).
-HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner.workers", "planner.algorithm", "planner.invalid_target",
-                    "planner.simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
-                    "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every",
-                    "status_interval_s")
+HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
+                    "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes",
+                    "ckpt_interval", "start_steps", "updates_per_transition", "max_minutes", "resume", "progress",
+                    "profile", "video_every", "status_interval_s")
 
 
 @dataclass(frozen=True)
@@ -268,7 +268,7 @@ class Trainer:
         if config.algorithm.planner and planner_pool:
             self.pool = start_pool(config, self.env)
             self.link = PlannerLink(self.pool, self._receive, self.spec.max_path_len, self.env.horizon, self.env.dof,
-                                    wait_s=5.0 * config.preset.planner_time_limit + 5.0)
+                                    wait_s=5.0 * config.planner.time_limit + 5.0)
 
     # ---- the collector's steps (`collect`), under the names the tests use -----------------------------
     def _decide(self, rs, policy_params, key, random_actions: bool = False, deterministic: bool = False):

@@ -2,12 +2,13 @@
 
 Flags map one-to-one onto fields (`--num-envs` -> `num_envs`). One concern, one group: the SAC hyperparameters
 (`sac: SACConfig`, `--batch-size` -> `sac.batch_size`), the TD3 settings (`td3: TD3Settings`, `--td3-target-noise`
--> `td3.target_noise`), the IK setting (`ik: IKSettings`, `--ik-action-range` -> `ik.action_range`) and the
-planner pool's settings (`planner: PlannerSettings`, `--planner-workers` -> `planner.workers`, `--invalid-target`
--> `planner.invalid_target`); `FLAG_PATHS` maps every flag's field name to its dotted path. config.json holds
-the groups nested. Task-preset fields (`--omega`,
-`--dq-mp`, `--reuse-m`, `--reward-scale`, ...) default to the paper's per-task values (see
-`mopa_jax.config`) and are applied with `TaskPreset.replace`.
+-> `td3.target_noise`), the IK setting (`ik: IKSettings`, `--ik-action-range` -> `ik.action_range`) and the task
+preset (`preset: TaskPreset`), which holds the motion planner's settings (`preset.planner: PlannerConfig`,
+`--planner-workers` -> `preset.planner.workers`, `--invalid-target` -> `preset.planner.invalid_target`,
+`--planner-range` -> `preset.planner.range`; `TrainConfig.planner` reads it); `FLAG_PATHS` maps every flag's
+field name to its dotted path. config.json holds the groups nested. Task-preset fields (`--omega`, `--dq-mp`,
+`--reuse-m`, `--reward-scale`, the planner's, ...) default to the paper's per-task values (see `mopa_jax.config`)
+and are applied with `TaskPreset.replace`.
 
 `--resume` continues the run in `--log-dir` from its saved config.json: flags given beside it override
 only what they name, and the fields of `FIXED_ON_RESUME` (array shapes, the task, the algorithm) are
@@ -28,8 +29,8 @@ from typing import Any, ClassVar
 
 from mopa_jax.action_modes import ActionMode, DirectJoint, DiscreteJoint, EndEffector, LargeJoint, MopaJoint
 from mopa_jax.agents.sac import SACConfig
-from mopa_jax.config import TASK_PRESETS, TaskPreset
-
+from mopa_jax.agents.td3 import TD3Settings
+from mopa_jax.config import TASK_PRESETS, PlannerConfig, TaskPreset, check, flag, flag_of
 
 
 @dataclass(frozen=True)
@@ -58,52 +59,6 @@ ALGORITHMS: dict[str, Algorithm] = {
     "mopa_sac_ik": Algorithm("sac", EndEffector, planner=True),
 }
 ALGOS = tuple(ALGORITHMS)
-INVALID_TARGETS = ("backoff", "naive")
-PLANNER_ALGORITHMS = ("rrt_connect", "rrt_star")
-
-
-def _flag_of(group: Any, name: str) -> str:
-    """The flag's field name (`--td3-policy-delay` -> "td3_policy_delay") of field `name` of settings `group`:
-    `FLAG_PREFIX + name` unless the field's metadata names it ("flag")."""
-    f = next(f for f in dataclasses.fields(group) if f.name == name)
-    return f.metadata.get("flag", group.FLAG_PREFIX + name)
-
-
-def _check(group: Any, name: str, ok: bool, requirement: str) -> None:
-    """Raise a ValueError naming the flag of `group.name` unless `ok`."""
-    if not ok:
-        flat = _flag_of(group, name)
-        raise ValueError(f"{flat} must be {requirement} ({_flag(flat)}), got {getattr(group, name)}")
-
-
-def _check_choice(group: Any, name: str, choices: tuple[str, ...]) -> None:
-    value = getattr(group, name)
-    if value not in choices:
-        flat = _flag_of(group, name)
-        raise ValueError(f"unknown {flat} {value!r} ({_flag(flat)}); valid: {', '.join(choices)}")
-
-
-@dataclass(frozen=True)
-class TD3Settings:
-    """mopa_td3's own settings (the shared ones are `sac`'s); flags `--td3-<name>`.
-
-    Attributes:
-      target_noise / noise_clip: the target policy smoothing noise (std) and its clip.
-      action_noise: the exploration noise (std, in policy-output units).
-      policy_delay: critic updates per actor (and target) update.
-    """
-
-    FLAG_PREFIX: ClassVar[str] = "td3_"
-
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
-    action_noise: float = 0.1
-    policy_delay: int = 2
-
-    def __post_init__(self) -> None:
-        for name in ("target_noise", "noise_clip", "action_noise"):
-            _check(self, name, getattr(self, name) >= 0, ">= 0")
-        _check(self, "policy_delay", self.policy_delay >= 1, ">= 1")
 
 
 @dataclass(frozen=True)
@@ -120,38 +75,11 @@ class IKSettings:
     action_range: float = 0.0
 
     def __post_init__(self) -> None:
-        _check(self, "action_range", self.action_range >= 0, ">= 0")
-
-
-@dataclass(frozen=True)
-class PlannerSettings:
-    """The motion-planner pool's settings (host only: no device program depends on them); flags
-    `--planner-<name>`, and `--invalid-target`.
-
-    Attributes:
-      workers: planner processes (0 = one per CPU core).
-      algorithm: "rrt_connect" or "rrt_star" (the paper's planner ablation).
-      simplify: shortcut RRT paths (the paper, default); `--no-planner-simplify` uses the raw RRT-Connect paths
-        as the original code did (TASKS.md section 4).
-      invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (an invalid goal fails and the
-        robot stays in place, the paper's ablation).
-    """
-
-    FLAG_PREFIX: ClassVar[str] = "planner_"
-
-    workers: int = 0
-    algorithm: str = "rrt_connect"
-    simplify: bool = True
-    invalid_target: str = field(default="backoff", metadata={"flag": "invalid_target"})
-
-    def __post_init__(self) -> None:
-        _check(self, "workers", self.workers >= 0, ">= 0")
-        _check_choice(self, "algorithm", PLANNER_ALGORITHMS)
-        _check_choice(self, "invalid_target", INVALID_TARGETS)
+        check(self, "action_range", self.action_range >= 0, ">= 0")
 
 
 # The settings groups of TrainConfig besides `preset` and `sac`: {attribute: class}.
-SETTINGS_GROUPS: dict[str, type] = {"td3": TD3Settings, "ik": IKSettings, "planner": PlannerSettings}
+SETTINGS_GROUPS: dict[str, type] = {"td3": TD3Settings, "ik": IKSettings}
 # Tasks whose builder takes `obstacles=False` (the paper's uncluttered variants, appendix C).
 UNCLUTTERED_TASKS = ("sawyer_lift", "sawyer_assembly")
 # What a resumed run keeps (dotted paths of config fields, `FLAG_PATHS`): the task and the algorithm, and every
@@ -204,11 +132,11 @@ class TrainConfig:
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
       video_every: write an MP4 of one eval episode every this many evals to `log_dir/videos/` (0 = off;
         needs a headless GL backend, EGL or OSMesa; rendering costs CPU time).
-      preset: the task preset after overrides (filled in by `resolve_config`).
+      preset: the task preset after overrides (filled in by `resolve_config`), with the planner's settings.
       sac: SAC hyperparameters (reward scale comes from the preset for mopa_sac, 10 for sac); TD3 shares them.
       td3: mopa_td3's own settings (`TD3Settings`).
       ik: the end-effector systems' settings (`IKSettings`).
-      planner: the planner pool's settings (`PlannerSettings`).
+    The motion planner's settings are the preset's (`planner`, a `PlannerConfig`).
     """
 
     env: str = "push2d"
@@ -240,7 +168,6 @@ class TrainConfig:
     sac: SACConfig = field(default_factory=SACConfig)
     td3: TD3Settings = field(default_factory=TD3Settings)
     ik: IKSettings = field(default_factory=IKSettings)
-    planner: PlannerSettings = field(default_factory=PlannerSettings)
 
     def __post_init__(self) -> None:
         if self.env not in TASK_PRESETS:
@@ -289,6 +216,11 @@ class TrainConfig:
             raise ValueError(f"updates_per_transition must be >= 0, got {self.updates_per_transition}")
 
     @property
+    def planner(self) -> PlannerConfig:
+        """The motion planner's settings: the preset's (the task's defaults before `resolve_config` fills it)."""
+        return (self.preset or TASK_PRESETS[self.env]()).planner
+
+    @property
     def algorithm(self) -> Algorithm:
         """The `Algorithm` of `algo`."""
         return ALGORITHMS[self.algo]
@@ -308,8 +240,10 @@ class TrainConfig:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
 
 
-# The preset's `total_steps` is reached through TrainConfig.total_steps (0 = the preset's budget).
-_PRESET_FIELDS = [f for f in dataclasses.fields(TaskPreset) if f.name != "total_steps"]
+# The preset's `total_steps` is reached through TrainConfig.total_steps (0 = the preset's budget); its planner
+# group's fields have flags of their own (`flag_of`).
+_PRESET_FIELDS = [f for f in dataclasses.fields(TaskPreset) if f.name not in ("total_steps", "planner")]
+_PLANNER_FIELDS = dataclasses.fields(PlannerConfig)
 # discrete_actions is set by the trainer from the algo (mopa_sac_discrete), not a flag.
 _SAC_FIELDS = [f for f in dataclasses.fields(SACConfig) if f.name not in ("reward_scale", "discrete_actions")]
 _SECTIONS = ("preset", "sac", *SETTINGS_GROUPS)
@@ -319,48 +253,43 @@ _TRAIN_FIELDS = [f for f in dataclasses.fields(TrainConfig) if f.name not in _SE
 def _flag_paths() -> dict[str, str]:
     paths = {f.name: f.name for f in _TRAIN_FIELDS}
     paths.update({f.name: f"preset.{f.name}" for f in _PRESET_FIELDS})
+    paths.update({flag_of(PlannerConfig, f.name): f"preset.planner.{f.name}" for f in _PLANNER_FIELDS})
     paths.update({f.name: f"sac.{f.name}" for f in _SAC_FIELDS})
     for group, cls in SETTINGS_GROUPS.items():
-        paths.update({_flag_of(cls, f.name): f"{group}.{f.name}" for f in dataclasses.fields(cls)})
-    assert len(paths) == len(_TRAIN_FIELDS) + len(_PRESET_FIELDS) + len(_SAC_FIELDS) + sum(
+        paths.update({flag_of(cls, f.name): f"{group}.{f.name}" for f in dataclasses.fields(cls)})
+    assert len(paths) == len(_TRAIN_FIELDS) + len(_PRESET_FIELDS) + len(_PLANNER_FIELDS) + len(_SAC_FIELDS) + sum(
         len(dataclasses.fields(c)) for c in SETTINGS_GROUPS.values()), "two config fields share a flag"
     return paths
 
 
 # {flag field name (the flag without "--", "-" as "_"): the field's dotted path in TrainConfig / config.json},
 # e.g. "batch_size": "sac.batch_size", "td3_target_noise": "td3.target_noise", "invalid_target":
-# "planner.invalid_target", "num_envs": "num_envs". The one map between the flat CLI and the nested config.
+# "preset.planner.invalid_target", "num_envs": "num_envs". The one map between the flat CLI and the nested config.
 FLAG_PATHS: dict[str, str] = _flag_paths()
 _PATH_FLAGS = {path: flat for flat, path in FLAG_PATHS.items()}
 # --help text of a run setting, before its default (the other fields' docs are in TrainConfig's docstring).
 _HELP = {"status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
                               "success, planner use, updates, time split); the first comes after the first loop "
                               "iteration; 0 = off"}
-_GROUP_TITLES = {"td3": "TD3 settings (mopa_td3)", "ik": "end-effector settings (sac_ik, mopa_sac_ik)",
-                 "planner": "motion planner settings (MoPA algos)"}
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
+_GROUP_TITLES = {"td3": "TD3 settings (mopa_td3)", "ik": "end-effector settings (sac_ik, mopa_sac_ik)"}
 
 def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: Any, help_text: str,
                name: str | None = None) -> None:
     """Add the flag of field `f` (named `--<name>`, default `--<f.name>`) to `parser`."""
-    flag = _flag(name or f.name)
+    option = flag(name or f.name)
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
     if kind == "bool":
-        parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_text)
+        parser.add_argument(option, action=argparse.BooleanOptionalAction, default=default, help=help_text)
     elif kind == "int":
-        parser.add_argument(flag, type=int, default=default, help=help_text)
+        parser.add_argument(option, type=int, default=default, help=help_text)
     elif kind == "float":
-        parser.add_argument(flag, type=float, default=default, help=help_text)
+        parser.add_argument(option, type=float, default=default, help=help_text)
     elif kind.startswith("float"):  # "float | None"
-        parser.add_argument(flag, type=float, default=default, help=help_text)
+        parser.add_argument(option, type=float, default=default, help=help_text)
     elif kind.startswith("tuple"):  # layer widths, "tuple[int, ...] | None"
-        parser.add_argument(flag, type=int, nargs="+", default=default, help=help_text)
+        parser.add_argument(option, type=int, nargs="+", default=default, help=help_text)
     else:
-        parser.add_argument(flag, type=str, default=default, help=help_text)
+        parser.add_argument(option, type=str, default=default, help=help_text)
 
 
 def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
@@ -383,6 +312,9 @@ def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
     preset_group = parser.add_argument_group("task preset overrides (default: the paper's per-task value)")
     for f in _PRESET_FIELDS:
         _add_field(preset_group, f, default(None), "")
+    planner_group = parser.add_argument_group("motion planner settings (MoPA algos; default: the task preset's)")
+    for f in _PLANNER_FIELDS:
+        _add_field(planner_group, f, default(None), "", name=flag_of(PlannerConfig, f.name))
     sac_group = parser.add_argument_group("SAC hyperparameters")
     sac_defaults = SACConfig()
     for f in _SAC_FIELDS:
@@ -392,7 +324,7 @@ def build_parser(defaults: bool = True) -> argparse.ArgumentParser:
         arg_group, group_defaults = parser.add_argument_group(_GROUP_TITLES[group]), cls()
         for f in dataclasses.fields(cls):
             value = getattr(group_defaults, f.name)
-            _add_field(arg_group, f, default(value), f"(default: {value})", name=_flag_of(cls, f.name))
+            _add_field(arg_group, f, default(value), f"(default: {value})", name=flag_of(cls, f.name))
     return parser
 
 
@@ -419,6 +351,10 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     preset_over = {f.name: args.pop(f.name) for f in _PRESET_FIELDS if f.name in args}
     preset_over = {k: v for k, v in preset_over.items() if v is not None}
     preset = TASK_PRESETS[env]().replace(**preset_over)
+    planner_over = {f.name: args.pop(flag_of(PlannerConfig, f.name)) for f in _PLANNER_FIELDS
+                    if flag_of(PlannerConfig, f.name) in args}
+    preset = preset.replace(planner=preset.planner.replace(**{k: v for k, v in planner_over.items()
+                                                               if v is not None}))
     sac_over = {f.name: args.pop(f.name) for f in _SAC_FIELDS if f.name in args}
     algo = args.get("algo", "mopa_sac")
     # Reward scale: the preset's for the MoPA systems; the SAC baselines used 10 (TASKS.md section 7).
@@ -426,22 +362,24 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     reward_scale = preset.reward_scale if is_mopa or "reward_scale" in preset_over else 10.0
     sac = SACConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in sac_over.items()},
                     reward_scale=reward_scale)
-    groups = {group: cls(**{f.name: args.pop(_flag_of(cls, f.name)) for f in dataclasses.fields(cls)
-                            if _flag_of(cls, f.name) in args})
+    groups = {group: cls(**{f.name: args.pop(flag_of(cls, f.name)) for f in dataclasses.fields(cls)
+                            if flag_of(cls, f.name) in args})
               for group, cls in SETTINGS_GROUPS.items()}
     train_args = {f.name: args[f.name] for f in _TRAIN_FIELDS if f.name in args}
     return TrainConfig(**train_args, preset=preset, sac=sac, **groups)
 
 
 def _legacy_fields(raw: dict) -> list[str]:
-    """The flat fields of a config dict written before the td3 / ik / planner groups (empty for this layout)."""
-    return sorted(k for k in raw if k in FLAG_PATHS and FLAG_PATHS[k].partition(".")[0] in SETTINGS_GROUPS)
+    """What marks a config dict of an older layout (empty for this one): top-level fields that this version nests
+    (the flat td3 / ik / planner settings), or a top-level planner group (now the preset's)."""
+    flat = sorted(k for k in raw if k in FLAG_PATHS and "." in FLAG_PATHS[k])
+    return flat + (["planner"] if isinstance(raw.get("planner"), dict) else [])
 
 
 def _legacy_message(path: Path, legacy: list[str]) -> str:
     return (f"{path} is the flat config of an older version ({', '.join(legacy)}; this version nests them under "
-            f"{' / '.join(SETTINGS_GROUPS)} and names the checkpoint's agent 'agent'), so its run cannot be "
-            f"continued or evaluated here")
+            f"{' / '.join(SETTINGS_GROUPS)} / preset.planner and names the checkpoint's agent 'agent'), so its run "
+            f"cannot be continued or evaluated here")
 
 
 def _config_from_dict(raw: dict) -> TrainConfig:
@@ -451,7 +389,10 @@ def _config_from_dict(raw: dict) -> TrainConfig:
     missing = [s for s in _SECTIONS if not isinstance(raw.get(s), dict)]
     if missing:
         raise TypeError(f"no {', '.join(missing)} section(s)")
-    raw["preset"] = TaskPreset(**raw["preset"])
+    preset = dict(raw["preset"])
+    if not isinstance(preset.get("planner"), dict):
+        raise TypeError("no preset.planner section")
+    raw["preset"] = TaskPreset(**{**preset, "planner": PlannerConfig(**preset["planner"])})
     sac = dict(raw["sac"])
     for k in ("hidden", "policy_hidden"):
         if sac.get(k) is not None:
@@ -474,16 +415,22 @@ def config_from_json(path: Path) -> TrainConfig:
 def with_flags(config: TrainConfig, **flags: Any) -> TrainConfig:
     """`config` with the settings named by their flag field names (`FLAG_PATHS`'s keys, e.g.
     `planner_workers=2`, `batch_size=64`) replaced; validated again."""
-    top: dict[str, Any] = {}
-    nested: dict[str, dict[str, Any]] = {}
+    changes: dict[str, Any] = {}
     for flat, value in flags.items():
         if flat not in FLAG_PATHS:
-            raise ValueError(f"unknown setting {flat!r} (no flag {_flag(flat)})")
-        section, _, name = FLAG_PATHS[flat].rpartition(".")
-        (nested.setdefault(section, {}) if section else top)[name] = value
-    for section, changes in nested.items():
-        top[section] = dataclasses.replace(getattr(config, section), **changes)
-    return dataclasses.replace(config, **top)
+            raise ValueError(f"unknown setting {flat!r} (no flag {flag(flat)})")
+        node = changes
+        *sections, name = FLAG_PATHS[flat].split(".")
+        for section in sections:
+            node = node.setdefault(section, {})
+        node[name] = value
+    return _replaced(config, changes)
+
+
+def _replaced(obj: Any, changes: dict[str, Any]) -> Any:
+    """`obj` (a dataclass) with `changes` applied, nested dicts replacing inside the nested dataclasses."""
+    return dataclasses.replace(obj, **{k: _replaced(getattr(obj, k), v) if isinstance(v, dict) else v
+                                       for k, v in changes.items()})
 
 
 def _read_config_dict(path: Path) -> dict:
@@ -537,8 +484,8 @@ def resume_config(given: dict[str, Any]) -> TrainConfig:
     saved = fixed_on_resume(raw)
     fixed = [p for p in FIXED_ON_RESUME if _PATH_FLAGS[p] in over and over[_PATH_FLAGS[p]] != saved[p]]
     if fixed:
-        changes = ", ".join(f"{_as_flag(_PATH_FLAGS[p], over[_PATH_FLAGS[p]])} (it has "
-                            f"{_as_flag(_PATH_FLAGS[p], saved[p])})" for p in fixed)
+        changes = ", ".join(f"{_asflag(_PATH_FLAGS[p], over[_PATH_FLAGS[p]])} (it has "
+                            f"{_asflag(_PATH_FLAGS[p], saved[p])})" for p in fixed)
         raise ValueError(f"--resume cannot change {changes} of the run in {log_dir}: a run keeps its task, algorithm "
                          f"and array shapes; start a new run in another --log-dir to change them")
     try:
@@ -550,10 +497,10 @@ def resume_config(given: dict[str, Any]) -> TrainConfig:
     return with_flags(config, **over)
 
 
-def _as_flag(name: str, value: Any) -> str:
+def _asflag(name: str, value: Any) -> str:
     """Flag field `name` = `value` as it is typed on the command line (`--num-envs 4`, `--no-obstacles`)."""
     if isinstance(value, bool):
-        return _flag(name) if value else "--no-" + _flag(name)[2:]
+        return flag(name) if value else "--no-" + flag(name)[2:]
     if isinstance(value, (tuple, list)):
-        return f"{_flag(name)} {' '.join(str(v) for v in value)}"
-    return f"{_flag(name)} {value}"
+        return f"{flag(name)} {' '.join(str(v) for v in value)}"
+    return f"{flag(name)} {value}"

@@ -152,7 +152,7 @@ def test_planner_wrapper_follows_a_plan_with_the_collectors_targets(monkeypatch)
         return step_target(target, q_ref)
 
     monkeypatch.setattr(base, "step_target", recording_step_target)
-    _, _, _, _, info = env.step(np.full(4, 0.95, np.float32))  # |u| > omega: the planner
+    _, _, _, _, info = env.step(np.full(4, -0.95, np.float32))  # |u| > omega: an RRT plan of ~100 waypoints
     assert info["planner"] and info["plan_status"] != "failed" and info["option_steps"] == len(sent) > 3
     path = np.asarray(plans[0].path, np.float32)  # (n, dof), the start first
     assert len(path) == len(sent) + 1

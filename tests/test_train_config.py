@@ -9,8 +9,9 @@ import pytest
 from mopa_jax import evaluate, train
 from mopa_jax.agents import AGENTS, TD3
 from mopa_jax.agents.td3 import TD3Config
-from mopa_jax.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, PlannerSettings, TD3Settings,
-                                   config_from_json, resolve_config, with_flags)
+from mopa_jax.config import PlannerConfig, push2d_preset
+from mopa_jax.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, TD3Settings, config_from_json,
+                                   resolve_config, with_flags)
 
 from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less modules)
 
@@ -23,14 +24,22 @@ def test_the_old_flags_reach_the_nested_groups():
     cfg = resolve_config(GROUP_FLAGS)
     assert cfg.td3 == TD3Settings(target_noise=0.3, noise_clip=0.4, action_noise=0.2, policy_delay=3)
     assert cfg.ik == IKSettings(action_range=0.05)
-    assert cfg.planner == PlannerSettings(workers=2, algorithm="rrt_star", simplify=False, invalid_target="naive")
+    task_planner = push2d_preset().planner  # the task's planning constants stay
+    assert cfg.planner == dataclasses.replace(task_planner, workers=2, algorithm="rrt_star", simplify=False,
+                                              invalid_target="naive")
+    assert cfg.planner is cfg.preset.planner
     default = resolve_config([])
-    assert (default.td3, default.ik, default.planner) == (TD3Settings(), IKSettings(), PlannerSettings())
+    assert (default.td3, default.ik, default.planner) == (TD3Settings(), IKSettings(), task_planner)
+    assert (task_planner.workers, task_planner.algorithm, task_planner.simplify, task_planner.invalid_target,
+            task_planner.range) == (0, "rrt_connect", True, "backoff", 0.2)
     assert (default.td3.target_noise, default.td3.noise_clip, default.td3.action_noise, default.td3.policy_delay,
             default.ik.action_range) == (0.2, 0.5, 0.1, 2, 0.0)
-    assert FLAG_PATHS["batch_size"] == "sac.batch_size" and FLAG_PATHS["invalid_target"] == "planner.invalid_target"
-    assert with_flags(default, planner_workers=3, batch_size=64, num_envs=4) == dataclasses.replace(
-        default, num_envs=4, planner=PlannerSettings(workers=3), sac=dataclasses.replace(default.sac, batch_size=64))
+    assert FLAG_PATHS["batch_size"] == "sac.batch_size"
+    assert FLAG_PATHS["invalid_target"] == "preset.planner.invalid_target"
+    assert FLAG_PATHS["planner_range"] == "preset.planner.range"
+    assert with_flags(default, planner_workers=3, planner_range=0.3, batch_size=64, num_envs=4) == dataclasses.replace(
+        default, num_envs=4, preset=default.preset.replace(planner=task_planner.replace(workers=3, range=0.3)),
+        sac=dataclasses.replace(default.sac, batch_size=64))
 
 
 @pytest.mark.parametrize("make, flag", [
@@ -38,10 +47,12 @@ def test_the_old_flags_reach_the_nested_groups():
     (lambda: TD3Settings(noise_clip=-1.0), "td3_noise_clip must be >= 0 (--td3-noise-clip)"),
     (lambda: TD3Settings(action_noise=float("nan")), "td3_action_noise must be >= 0 (--td3-action-noise)"),
     (lambda: IKSettings(action_range=-0.1), "ik_action_range must be >= 0 (--ik-action-range)"),
-    (lambda: PlannerSettings(workers=-1), "planner_workers must be >= 0 (--planner-workers)"),
-    (lambda: PlannerSettings(algorithm="prm"), "unknown planner_algorithm 'prm' (--planner-algorithm); valid: "
-                                               "rrt_connect, rrt_star"),
-    (lambda: PlannerSettings(invalid_target="skip"), "unknown invalid_target 'skip' (--invalid-target)"),
+    (lambda: PlannerConfig(workers=-1), "planner_workers must be >= 0 (--planner-workers)"),
+    (lambda: PlannerConfig(algorithm="prm"), "unknown planner_algorithm 'prm' (--planner-algorithm); valid: "
+                                             "rrt_connect, rrt_star"),
+    (lambda: PlannerConfig(invalid_target="skip"), "unknown invalid_target 'skip' (--invalid-target)"),
+    (lambda: PlannerConfig(time_limit=0.0), "planner_time_limit must be > 0 (--planner-time-limit), got 0.0"),
+    (lambda: PlannerConfig(ith_step_size=-0.1), "ith_step_size must be > 0 (--ith-step-size)"),
 ])
 def test_group_validation_names_the_flag(make, flag):
     with pytest.raises(ValueError, match=flag.replace("(", r"\(").replace(")", r"\)")):
@@ -59,8 +70,11 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
     raw = json.loads((log_dir / "config.json").read_text())
     assert raw["td3"] == {"target_noise": 0.3, "noise_clip": 0.4, "action_noise": 0.2, "policy_delay": 3}
     assert raw["ik"] == {"action_range": 0.05}
-    assert raw["planner"] == {"workers": 2, "algorithm": "rrt_star", "simplify": False, "invalid_target": "backoff"}
-    assert not set(raw) & {"td3_target_noise", "planner_workers", "ik_action_range", "invalid_target"}
+    assert raw["preset"]["planner"] == {"workers": 2, "algorithm": "rrt_star", "simplify": False,
+                                        "invalid_target": "backoff", "time_limit": 1.0, "range": 0.2,
+                                        "ith_step_size": 0.04, "ith_trials": 100, "contact_threshold": -0.0015,
+                                        "joint_margin": 0.0}
+    assert not set(raw) & {"td3_target_noise", "planner_workers", "ik_action_range", "invalid_target", "planner"}
     assert config_from_json(log_dir / "config.json") == dataclasses.replace(saved, resume=False)
     resumed = resolve_config(["--log-dir", str(log_dir), "--resume"])
     assert resumed == dataclasses.replace(saved, resume=True)
@@ -68,7 +82,8 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
                            "0.15", "--planner-simplify", "--ik-action-range", "0.1"])
     assert more == dataclasses.replace(saved, resume=True, td3=dataclasses.replace(saved.td3, action_noise=0.15),
                                        ik=IKSettings(action_range=0.1),
-                                       planner=dataclasses.replace(saved.planner, workers=3, simplify=True))
+                                       preset=saved.preset.replace(planner=saved.planner.replace(workers=3,
+                                                                                                 simplify=True)))
 
 
 def test_an_old_flat_config_json_is_a_one_line_error(tmp_path, capsys):

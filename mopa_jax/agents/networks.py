@@ -5,15 +5,17 @@ MoPA rescaling f(u) of paper Eq. (1) consumes (paper Sec. 3.4). Its log-density 
 of variables ``log pi(u) = log N(x) - sum_i log(1 - tanh(x_i)^2)`` (Haarnoja et al. 2018,
 Appendix C, Eq. 21), written in the stable form ``2 (log 2 - x - softplus(-2x))``.
 
-Architecture and initialisation follow the original code (TASKS.md Sec. 6): ReLU MLPs, separate
-linear heads for mean and log-std, log-std clamped to [-10, 2]; hidden kernels
+Architecture and initialisation follow the original code (clvrai/mopa-rl, `rl/policies/mlp_actor_critic.py`
+and the `fanin_init` of `rl/policies/utils.py`; the paper says 3 layers of 256 in Sec. 3.4, 2 in Table 2): ReLU
+MLPs, separate linear heads for mean and log-std, log-std clamped to [-10, 2]; hidden kernels
 ``U(+-1/sqrt(fan))`` with the original's fan = the layer's *output* width (it read the first dim
 of a PyTorch ``(out, in)`` weight), hidden biases 0.1, output layers ``U(+-1e-3)``. The original
 actor has 3 hidden layers and the critics 2; both are configurable here (default (256, 256)).
 
-`HybridSACNetworks` (MoPA-SAC Discrete, TASKS.md Sec. 5.5) adds a categorical head: the action is
+`HybridSACNetworks` (MoPA-SAC Discrete, paper Sec. 4.2) adds a categorical head: the action is
 ``u ⊕ one_hot(k)``, ``k`` drawn with a straight-through Gumbel-softmax (Jang et al. 2017; temperature
-1.0 as in the paper's appendix), and ``log pi = log pi(u) + log p(k)``; the critics see the one-hot.
+1.0 as in the paper's appendix C; clvrai/mopa-rl, `rl/policies/distributions.py`), and
+``log pi = log pi(u) + log p(k)``; the critics see the one-hot.
 """
 
 from __future__ import annotations

@@ -1,17 +1,17 @@
 """Soft Actor-Critic with the semi-MDP target used by MoPA-SAC.
 
 Losses follow Haarnoja et al. (2018) with automatic temperature tuning; the critic target is the
-semi-MDP form of paper Alg. 1 / TASKS.md Sec. 5.2, where an option of H primitive steps
-(a motion-plan execution) is discounted by ``gamma**H``:
+semi-MDP form of paper Alg. 1 (the original's `use_smdp_update`, clvrai/mopa-rl, `rl/sac_agent.py`), where an
+option of H primitive steps (a motion-plan execution) is discounted by ``gamma**H``:
 
     y = reward_scale * R + gamma**H * (1 - done) * (min_i Q'_i(s', a') - alpha * log pi(a'|s')),
     a' ~ pi(.|s'),
 
 with H = 1 for a direct step or a failed plan (the plain-SAC baselines store H = 1 always).
 
-One update follows the original's order (TASKS.md Sec. 6): the temperature step first, then the
-actor loss with the *new* alpha and the min of the two critics, then both critics (0.5 * MSE
-each) on the same batch, then a Polyak update of the target critics. As in the original, all
+One update follows the original's order (clvrai/mopa-rl, `rl/sac_agent.py`, `_update_network`): the
+temperature step first, then the actor loss with the *new* alpha and the min of the two critics, then both
+critics (0.5 * MSE each) on the same batch, then a Polyak update of the target critics. As in the original, all
 losses are computed from the pre-update actor and critic parameters (it evaluates every loss
 before stepping any optimiser), and the actor and temperature losses share one action sample.
 The temperature loss is ``-log_alpha * (log pi + target_entropy)`` (gradient on log alpha), the form
@@ -43,7 +43,8 @@ from mopa_jax.replay import Transition
 
 @dataclass(frozen=True)
 class SACConfig:
-    """SAC hyperparameters (defaults: the original's values, TASKS.md Sec. 6).
+    """SAC hyperparameters (defaults: paper Table 2, appendix C; the initial alpha 1.0 is the original's,
+    clvrai/mopa-rl, `config/__init__.py`).
 
     ``target_entropy=None`` means ``-action_size``; ``policy_hidden=None`` means ``hidden``
     (the original actor uses (256, 256, 256), its critics (256, 256)). ``discrete_actions > 0``

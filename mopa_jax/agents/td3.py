@@ -1,7 +1,8 @@
-"""TD3 with the semi-MDP target, for MoPA-TD3 (the paper's RL-algorithm ablation, appendix C.6).
+"""TD3 with the semi-MDP target, for MoPA-TD3 (the paper's RL-algorithm ablation, appendix A.6).
 
 Fujimoto et al. (2018): a deterministic actor ``mu(s) = tanh(mean(s))`` and twin critics. The critic
-target uses target policy smoothing and the semi-MDP discount of paper Alg. 1 / TASKS.md Sec. 5.2:
+target is SAC's semi-MDP target (`sac.smdp_target`, the discount gamma**H of paper Alg. 1) without the entropy
+term, on a target action with target policy smoothing:
 
     a' = clip(mu'(s') + clip(target_noise * eps, -noise_clip, noise_clip), -1, 1),  eps ~ N(0, I),
     y  = reward_scale * R + gamma**H * (1 - done) * min_i Q'_i(s', a').
@@ -9,10 +10,12 @@ target uses target policy smoothing and the semi-MDP discount of paper Alg. 1 / 
 Each update steps both critics (0.5 * MSE each, as SAC here); every ``policy_delay``-th update (the
 2nd, 4th, ...) also steps the actor on ``-mean Q_1(s, mu(s))`` with the just-updated critics and
 moves the target actor and target critics by Polyak averaging (delayed policy updates). Exploration
-adds ``N(0, action_noise)`` to ``mu(s)`` and clips to [-1, 1] (`TD3Networks.sample_action`). Values
-from TASKS.md Sec. 6: target noise 0.2, noise clip 0.5, action noise 0.1; the delay (2) and the rest
-are TD3's and SAC's defaults. Same replay and transitions as SAC; the actor reuses SAC's policy
-network (its log-std head is unused), so the collector is shared.
+adds ``N(0, action_noise)`` to ``mu(s)`` and clips to [-1, 1] (`TD3Networks.sample_action`). The original
+code's values (clvrai/mopa-rl, `config/__init__.py`, used by `rl/td3_agent.py`): target noise 0.2, noise clip
+0.5, action noise 0.1; the delay (2) and the rest are TD3's and SAC's defaults. TD3's own knobs are declared
+once, in `TD3Settings` (the trainer's `--td3-*` flags); `TD3Config` adds the hyperparameters shared with SAC.
+Same replay and transitions as SAC; the actor reuses SAC's policy network (its log-std head is unused), so the
+collector is shared.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 from functools import partial
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -29,13 +33,38 @@ from flax import struct
 from mopa_jax import replay as replay_lib
 from mopa_jax.agents.agent import Agent
 from mopa_jax.agents.networks import Params, PolicyModule, SACNetworks, TwinQModule
-from mopa_jax.agents.sac import SACConfig, scan_updates, smdp_discount
+from mopa_jax.agents.sac import SACConfig, scan_updates, smdp_target
+from mopa_jax.config import check
 from mopa_jax.replay import Transition
 
 
 @dataclass(frozen=True)
-class TD3Config:
-    """TD3 hyperparameters; the shared ones default to SAC's (`from_sac` copies them from a `SACConfig`)."""
+class TD3Settings:
+    """TD3's own knobs (the hyperparameters shared with SAC are `SACConfig`'s); the trainer's flags `--td3-<name>`.
+
+    Attributes:
+      target_noise / noise_clip: the target policy smoothing noise (std) and its clip.
+      action_noise: the exploration noise (std, in policy-output units).
+      policy_delay: critic updates per actor (and target) update.
+    """
+
+    FLAG_PREFIX: ClassVar[str] = "td3_"
+
+    target_noise: float = 0.2
+    noise_clip: float = 0.5
+    action_noise: float = 0.1
+    policy_delay: int = 2
+
+    def __post_init__(self) -> None:
+        for name in ("target_noise", "noise_clip", "action_noise"):
+            check(self, name, getattr(self, name) >= 0, ">= 0")
+        check(self, "policy_delay", self.policy_delay >= 1, ">= 1")
+
+
+@dataclass(frozen=True)
+class TD3Config(TD3Settings):
+    """TD3 hyperparameters: `TD3Settings` plus the ones shared with SAC, which default to SAC's (`from_sac` copies
+    them from a `SACConfig`)."""
 
     gamma: float = 0.99
     tau: float = 0.005
@@ -45,12 +74,9 @@ class TD3Config:
     hidden: tuple[int, ...] = (256, 256)
     policy_hidden: tuple[int, ...] | None = None
     reward_scale: float = 1.0
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
-    action_noise: float = 0.1
-    policy_delay: int = 2
 
     def __post_init__(self):
+        super().__post_init__()
         object.__setattr__(self, "hidden", tuple(self.hidden))
         if self.policy_hidden is not None:
             object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
@@ -61,13 +87,8 @@ class TD3Config:
         for name in ("actor_lr", "critic_lr", "reward_scale"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("target_noise", "noise_clip", "action_noise"):
-            if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if self.policy_delay < 1:
-            raise ValueError(f"policy_delay must be >= 1, got {self.policy_delay}")
 
     @classmethod
     def from_sac(cls, sac: SACConfig, **td3_fields) -> "TD3Config":
@@ -147,8 +168,9 @@ def critic_loss(q_params: Params, target_q_params: Params, target_policy_params:
     next_u = smoothed_target_action(networks, target_policy_params, batch.next_obs, key, config.target_noise,
                                     config.noise_clip)
     next_q_min = jnp.min(networks.q_apply(target_q_params, batch.next_obs, next_u), axis=-1)
-    target = jax.lax.stop_gradient(config.reward_scale * batch.reward
-                                   + smdp_discount(config.gamma, batch.steps) * (1.0 - batch.done) * next_q_min)
+    # SAC's semi-MDP target with no entropy term (a deterministic target policy: log-prob and alpha 0).
+    target = jax.lax.stop_gradient(smdp_target(batch.reward, batch.done, batch.steps, next_q_min, 0.0, 0.0,
+                                               config.gamma, config.reward_scale))
     q = networks.q_apply(q_params, batch.obs, batch.action)
     loss = jnp.sum(0.5 * jnp.mean((q - target[:, None]) ** 2, axis=0))
     return loss, (jnp.mean(q), jnp.mean(target))

@@ -1,7 +1,7 @@
 """Task registry: `make(name, **overrides)` builds one of the paper's four tasks.
 
 Overrides are either `TaskPreset` fields (`dq_step`, `dq_mp`, `omega`, `reuse_m`, `reward_scale`,
-`horizon`, planner constants, ...) or options of the task's builder (e.g. `obstacles=False` where a
+`horizon`, `planner` (a `PlannerConfig`), ...) or options of the task's builder (e.g. `obstacles=False` where a
 task offers it). Unknown names raise a `ValueError` that lists what is accepted.
 
 `make` returns the same frozen `Env` for the same task, preset and options, so every user of a task in a

@@ -140,11 +140,11 @@ class Push2D(Env):
         return PlannerSpec(
             mjcf_xml=self.full_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
             joint_limits=np.asarray(self.joint_limits), dq_step=self.preset.dq_step,
-            contact_threshold=self.preset.contact_threshold,
+            contact_threshold=self.preset.planner.contact_threshold,
             ignored_geom_pairs=tuple(("box", g) for g in OBSTACLE_GEOMS),
-            time_limit=self.preset.planner_time_limit, planner_range=self.preset.planner_range,
-            ith_step_size=self.preset.ith_step_size, ith_trials=self.preset.ith_trials,
-            joint_margin=self.preset.joint_margin,
+            time_limit=self.preset.planner.time_limit, planner_range=self.preset.planner.range,
+            ith_step_size=self.preset.planner.ith_step_size, ith_trials=self.preset.planner.ith_trials,
+            joint_margin=self.preset.planner.joint_margin,
         )
 
     @property

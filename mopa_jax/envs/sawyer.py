@@ -121,12 +121,12 @@ class SawyerEnv(Env):
 
     def make_planner_spec(self, ignored_body_pairs: tuple[tuple[str, str], ...],
                           attached: AttachedObject | None = None) -> PlannerSpec:
-        p = self.preset
+        p = self.preset.planner
         return PlannerSpec(
             mjcf_xml=self.full_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
-            joint_limits=np.asarray(self.joint_limits), dq_step=p.dq_step,
+            joint_limits=np.asarray(self.joint_limits), dq_step=self.preset.dq_step,
             contact_threshold=p.contact_threshold, ignored_body_pairs=ignored_body_pairs,
-            attached=attached, time_limit=p.planner_time_limit, planner_range=p.planner_range,
+            attached=attached, time_limit=p.time_limit, planner_range=p.range,
             ith_step_size=p.ith_step_size, ith_trials=p.ith_trials, joint_margin=p.joint_margin,
         )
 

@@ -1,7 +1,9 @@
 """MotionPlanner: one MoPA motion-planner call, the paper's MP(q, g).
 
-Implements paper Sec. 3.5 ("Motion Planner Implementation") and the appendix on invalid target joint
-states; TASKS.md sections 4 and 5.3 describe the original code.
+Implements paper Sec. 3.5 ("Motion Planner Implementation") and appendix A.4 on invalid target joint
+states. The original code's procedure: clvrai/mopa-rl, `rl/sac_agent.py` (`plan`, `clip_qpos`,
+`simple_interpolate`), `rl/mopa_rollouts.py` (the invalid-target back-off) and
+`motion_planners/KinematicPlanner.cpp` (the OMPL call); docs/ORIGINAL_CODE.md lists where we follow it.
 
 The procedure, in the paper's order:
 1. clip the start's limited joints into [lo + joint_margin, hi - joint_margin]; an invalid start fails;
@@ -12,8 +14,9 @@ The procedure, in the paper's order:
 4. otherwise solve with OMPL RRT-Connect (RRT* selectable) within `time_limit`; only exact solutions
    count; then shorten the path with OMPL's shortcutting (reduceVertices + partialShortcutPath, i.e.
    Geraerts & Overmars 2007, the paper's reference) within `simplify_time`. The paper says paths are
-   smoothed by shortcutting; the original code leaves it off (TASKS.md section 4). The paper is
-   authoritative for the method, so it is on by default (`simplify=False` reproduces the code);
+   smoothed by shortcutting; the original code leaves it off (`is_simplified=False`,
+   `motion_planners/sampling_based_planner.py`). The paper is authoritative for the method, so it is on
+   by default (`simplify=False` reproduces the code);
 5. re-sample so that no step moves any joint more than `dq_step`: one waypoint per env step.
 
 Design choices:
@@ -57,12 +60,12 @@ from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
 
+from mopa_jax.config import INVALID_TARGETS as INVALID_TARGET_CHOICES
+from mopa_jax.config import PLANNER_ALGORITHMS
 from mopa_jax.planner.collision import CollisionChecker
 from mopa_jax.planner.spec import PlannerSpec
 
 ou.setLogLevel(ou.LOG_WARN)
-
-INVALID_TARGET_CHOICES = ("backoff", "naive")
 _MAX_SHORTCUT_ROUNDS = 5
 
 
@@ -142,10 +145,7 @@ def _make_rrt_star(si: ob.SpaceInformation, planner_range: float):
 
 
 # name -> factory(si, range) -> (planner, optimization objective or None)
-ALGORITHMS: dict[str, Callable] = {
-    "rrt_connect": _make_rrt_connect,
-    "rrt_star": _make_rrt_star,
-}
+ALGORITHMS: dict[str, Callable] = dict(zip(PLANNER_ALGORITHMS, (_make_rrt_connect, _make_rrt_star)))
 
 
 def _set_ompl_seed(seed: int) -> None:

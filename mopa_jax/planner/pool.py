@@ -1,4 +1,4 @@
-"""PlannerPool: MoPA planner calls in worker processes, asynchronous submit / collect (DESIGN.md, planner/).
+"""PlannerPool: MoPA planner calls in worker processes, asynchronous submit / collect (docs/ARCHITECTURE.md).
 
 Each worker process (started with 'spawn': the parent runs JAX threads, so never 'fork') rebuilds its
 own `MotionPlanner` from the picklable `PlannerSpec`; OMPL's bindings never release the GIL, so

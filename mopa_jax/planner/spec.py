@@ -1,8 +1,9 @@
 """What the motion planner needs to know about a task, as plain picklable data.
 
 An `Env` produces a `PlannerSpec` (`env.planner_spec()`); planner worker processes rebuild a CPU
-`mujoco.MjModel` from `mjcf_xml` so they never import JAX. TASKS.md section 4 describes the
-validity rule this encodes.
+`mujoco.MjModel` from `mjcf_xml` so they never import JAX. It encodes the original's validity rule
+(clvrai/mopa-rl, `motion_planners/src/mujoco_ompl_interface.cpp`, `MujocoStateValidityChecker::isValid`): no
+contact deeper than `contact_threshold` except the ignored pairs.
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@ from mopa_jax.planner import CollisionChecker
 
 
 def _reference_valid(spec, m, d, qpos) -> bool:
-    """The TASKS.md section 4 rule with mj_forward and name lookups per contact."""
+    """The original's rule (clvrai/mopa-rl, `motion_planners/src/mujoco_ompl_interface.cpp`,
+    `MujocoStateValidityChecker::isValid`) with mj_forward and name lookups per contact."""
     d.qpos[:] = qpos
     mujoco.mj_forward(m, d)
     ignored = {frozenset(p) for p in spec.ignored_geom_pairs}
