@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from mopa_jax.config import check_joint_steps
+
 
 @dataclass(frozen=True)
 class ActionSpace:
@@ -51,12 +53,7 @@ class ActionSpace:
             raise ValueError(f"joint_dim must be >= 1, got {self.joint_dim}")
         if self.gripper_dim not in (0, 1):
             raise ValueError(f"gripper_dim must be 0 or 1, got {self.gripper_dim}")
-        if not self.dq_step > 0:
-            raise ValueError(f"dq_step must be > 0, got {self.dq_step}")
-        if not self.dq_mp > self.dq_step:
-            raise ValueError(f"dq_mp must be > dq_step ({self.dq_step}), got {self.dq_mp}")
-        if not 0.0 <= self.omega < 1.0:
-            raise ValueError(f"omega must be in [0, 1), got {self.omega}")
+        check_joint_steps(self.dq_step, self.dq_mp, self.omega)
 
     @property
     def action_dim(self) -> int:

@@ -50,6 +50,16 @@ def check_choice(group: Any, name: str, choices: tuple[str, ...]) -> None:
         raise ValueError(f"unknown {flat} {value!r} ({flag(flat)}); valid: {', '.join(choices)}")
 
 
+def check_joint_steps(dq_step: float, dq_mp: float, omega: float) -> None:
+    """Raise a ValueError unless 0 < dq_step < dq_mp and 0 <= omega < 1 (the MoPA action space, paper Eq. 1)."""
+    if not dq_step > 0:
+        raise ValueError(f"dq_step must be > 0, got {dq_step}")
+    if not dq_mp > dq_step:
+        raise ValueError(f"dq_mp must be > dq_step ({dq_step}), got {dq_mp}")
+    if not 0.0 <= omega < 1.0:
+        raise ValueError(f"omega must be in [0, 1), got {omega}")
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     """Every setting of the motion planner (MoPA algos): the pool's and the planning constants of a task.
@@ -134,12 +144,7 @@ class TaskPreset:
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
-        if not self.dq_step > 0:
-            raise ValueError(f"dq_step must be > 0, got {self.dq_step}")
-        if not self.dq_mp > self.dq_step:
-            raise ValueError(f"dq_mp must be > dq_step ({self.dq_step}), got {self.dq_mp}")
-        if not 0.0 <= self.omega < 1.0:
-            raise ValueError(f"omega must be in [0, 1), got {self.omega}")
+        check_joint_steps(self.dq_step, self.dq_mp, self.omega)
         if self.reuse_m < 0:
             raise ValueError(f"reuse_m must be >= 0, got {self.reuse_m}")
         if not self.reward_scale > 0:

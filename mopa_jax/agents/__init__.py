@@ -1,7 +1,7 @@
 """The RL agents of MoPA-RL: SAC (tanh-Gaussian policy, twin Q, the SMDP update) and TD3, behind one `Agent`
 protocol; `AGENTS` maps the algorithm table's agent names (`train_config.Algorithm.agent`) to them."""
 
-from mopa_jax.agents.agent import Agent
+from mopa_jax.agents.agent import ActorCriticConfig, Agent
 
 from mopa_jax.agents.networks import SACNetworks, make_sac_networks
 from mopa_jax.agents.sac import (
@@ -24,6 +24,7 @@ AGENTS: dict[str, Agent] = {"sac": SAC, "td3": TD3}
 
 __all__ = [
     "AGENTS",
+    "ActorCriticConfig",
     "Agent",
     "SAC",
     "TD3",

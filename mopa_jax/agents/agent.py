@@ -1,9 +1,46 @@
-"""`Agent`: what the trainer needs of an RL algorithm, one entry of `mopa_jax.agents.AGENTS` per algorithm."""
+"""`Agent`: what the trainer needs of an RL algorithm, one entry of `mopa_jax.agents.AGENTS` per algorithm; and
+`ActorCriticConfig`, the hyperparameters every agent shares (`SACConfig` and `TD3Config` extend it)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Callable
+
+
+@dataclass(frozen=True)
+class ActorCriticConfig:
+    """The hyperparameters SAC and TD3 share (defaults: paper Table 2, appendix C).
+
+    ``policy_hidden=None`` means ``hidden`` (the original actor uses (256, 256, 256), its critics (256, 256)).
+    """
+
+    gamma: float = 0.99
+    tau: float = 0.005
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    policy_hidden: tuple[int, ...] | None = None
+    reward_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        # Keep the config hashable (it is a static jit argument) even if lists were passed.
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        if self.policy_hidden is not None:
+            object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
+        if not 0.0 < self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
+        for name in ("actor_lr", "critic_lr", "reward_scale"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        for name in ("hidden", "policy_hidden"):
+            widths = getattr(self, name)
+            if widths is not None and (not widths or any(w < 1 for w in widths)):
+                raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {widths}")
 
 
 @dataclass(frozen=True)

@@ -36,55 +36,33 @@ import optax
 from flax import struct
 
 from mopa_jax import replay as replay_lib
-from mopa_jax.agents.agent import Agent
+from mopa_jax.agents.agent import ActorCriticConfig, Agent
 from mopa_jax.agents.networks import Params, SACNetworks, make_sac_networks
 from mopa_jax.replay import Transition
 
 
 @dataclass(frozen=True)
-class SACConfig:
-    """SAC hyperparameters (defaults: paper Table 2, appendix C; the initial alpha 1.0 is the original's,
-    clvrai/mopa-rl, `config/__init__.py`).
+class SACConfig(ActorCriticConfig):
+    """SAC hyperparameters: the shared ones (`ActorCriticConfig`) and the temperature's (defaults: paper Table 2,
+    appendix C; the initial alpha 1.0 is the original's, clvrai/mopa-rl, `config/__init__.py`).
 
-    ``target_entropy=None`` means ``-action_size``; ``policy_hidden=None`` means ``hidden``
-    (the original actor uses (256, 256, 256), its critics (256, 256)). ``discrete_actions > 0``
+    ``target_entropy=None`` means ``-action_size``. ``discrete_actions > 0``
     (MoPA-SAC Discrete; set by the trainer, not a flag) appends a one-hot choice of that many classes to
     the action, so the default entropy target becomes ``-(d + discrete_actions)`` as in the original.
     """
 
-    gamma: float = 0.99
-    tau: float = 0.005
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
     alpha_lr: float = 3e-4
-    batch_size: int = 256
-    hidden: tuple[int, ...] = (256, 256)
-    policy_hidden: tuple[int, ...] | None = None
     init_alpha: float = 1.0
     target_entropy: float | None = None
-    reward_scale: float = 1.0
     discrete_actions: int = 0
 
     def __post_init__(self):
-        # Keep the config hashable (it is a static jit argument) even if lists were passed.
-        object.__setattr__(self, "hidden", tuple(self.hidden))
-        if self.policy_hidden is not None:
-            object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("actor_lr", "critic_lr", "alpha_lr", "init_alpha", "reward_scale"):
+        super().__post_init__()
+        for name in ("alpha_lr", "init_alpha"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.discrete_actions < 0:
             raise ValueError(f"discrete_actions must be >= 0, got {self.discrete_actions}")
-        for name in ("hidden", "policy_hidden"):
-            widths = getattr(self, name)
-            if widths is not None and (not widths or any(w < 1 for w in widths)):
-                raise ValueError(f"{name} must be a non-empty tuple of positive ints, got {widths}")
 
     def resolved_target_entropy(self, action_size: int) -> float:
         """The entropy target: ``target_entropy`` or ``-action_size``."""

@@ -31,7 +31,7 @@ import optax
 from flax import struct
 
 from mopa_jax import replay as replay_lib
-from mopa_jax.agents.agent import Agent
+from mopa_jax.agents.agent import ActorCriticConfig, Agent
 from mopa_jax.agents.networks import Params, PolicyModule, SACNetworks, TwinQModule
 from mopa_jax.agents.sac import SACConfig, scan_updates, smdp_target
 from mopa_jax.config import check
@@ -62,38 +62,18 @@ class TD3Settings:
 
 
 @dataclass(frozen=True)
-class TD3Config(TD3Settings):
-    """TD3 hyperparameters: `TD3Settings` plus the ones shared with SAC, which default to SAC's (`from_sac` copies
-    them from a `SACConfig`)."""
-
-    gamma: float = 0.99
-    tau: float = 0.005
-    actor_lr: float = 3e-4
-    critic_lr: float = 3e-4
-    batch_size: int = 256
-    hidden: tuple[int, ...] = (256, 256)
-    policy_hidden: tuple[int, ...] | None = None
-    reward_scale: float = 1.0
+class TD3Config(ActorCriticConfig, TD3Settings):
+    """TD3 hyperparameters: the shared ones (`ActorCriticConfig`; `from_sac` copies them from a `SACConfig`) and
+    TD3's own (`TD3Settings`)."""
 
     def __post_init__(self):
-        super().__post_init__()
-        object.__setattr__(self, "hidden", tuple(self.hidden))
-        if self.policy_hidden is not None:
-            object.__setattr__(self, "policy_hidden", tuple(self.policy_hidden))
-        if not 0.0 < self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in (0, 1], got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {self.tau}")
-        for name in ("actor_lr", "critic_lr", "reward_scale"):
-            if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        ActorCriticConfig.__post_init__(self)
+        TD3Settings.__post_init__(self)
 
     @classmethod
     def from_sac(cls, sac: SACConfig, **td3_fields) -> "TD3Config":
         """The shared hyperparameters of ``sac`` plus the TD3-only ``td3_fields``."""
-        shared = {f.name: getattr(sac, f.name) for f in dataclasses.fields(cls) if hasattr(sac, f.name)}
+        shared = {f.name: getattr(sac, f.name) for f in dataclasses.fields(ActorCriticConfig)}
         return cls(**{**shared, **td3_fields})
 
 
