@@ -104,6 +104,24 @@ def test_an_old_flat_config_json_is_a_one_line_error(tmp_path, capsys):
         evaluate.load_config(log_dir)
 
 
+def test_a_config_json_with_a_top_level_planner_group_is_a_one_line_error(tmp_path, capsys):
+    # The layout before PlannerConfig: a top-level planner section and the planner constants flat in the preset.
+    log_dir = tmp_path / "run"
+    train.prepare_log_dir(resolve_config(TINY + ["--log-dir", str(log_dir)]))
+    raw = json.loads((log_dir / "config.json").read_text())
+    planner = raw["preset"].pop("planner")
+    raw["planner"] = {k: planner[k] for k in ("workers", "algorithm", "simplify", "invalid_target")}
+    raw["preset"].update(planner_time_limit=1.0, planner_range=0.2, ith_step_size=0.04, ith_trials=100,
+                         contact_threshold=-0.0015, joint_margin=0.0)
+    (log_dir / "config.json").write_text(json.dumps(raw))
+    assert train.main(["--log-dir", str(log_dir), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "of an older version (planner; this version nests them under td3 / ik / preset.planner" in err, err
+    assert err.count("\n") == 1, err
+    with pytest.raises(evaluate.CheckpointError, match="flat config of an older version"):
+        evaluate.load_config(log_dir)
+
+
 def test_fixed_and_host_only_paths_name_config_fields():
     # Every leaf of a TrainConfig: the flags' paths plus the three fields that have no flag.
     leaves = set(FLAG_PATHS.values()) | {"preset.total_steps", "sac.reward_scale", "sac.discrete_actions"}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -78,6 +80,12 @@ def test_ignored_pairs_and_robot_object_contacts(push2d_spec, push2d_qpos):
     qpos[6:8] = (0.2, 0.0)  # box on link1/link2 at the zero pose: robot-object contact counts
     assert not checker.is_valid(qpos)
     assert any("box" in pair for pair in checker.colliding_pairs(qpos))
+
+
+def test_a_missing_ignored_body_is_named(push2d_spec):
+    spec = dataclasses.replace(push2d_spec, ignored_body_pairs=(("box", "no_such_body"),))
+    with pytest.raises(ValueError, match="no body named 'no_such_body' in the model"):
+        CollisionChecker(spec)
 
 
 def test_joint_limits(push2d_spec, push2d_qpos):
