@@ -140,7 +140,12 @@ def test_planner_wrapper_routes_large_actions_and_passes_the_checker():
 def test_planner_wrapper_follows_a_plan_with_the_collectors_targets(monkeypatch):
     """Along a planned path the wrapper sends, step by step, the collector's own (target, q_ref): those of
     `rollout.step_targets` for the same path, measured joints and previous desired joints, bit for bit."""
-    env = make_gym("push2d", use_planner=True)
+    from mopa_jax.planner import MotionPlanner
+
+    task = MopaEnv("push2d").task
+    # A generous RRT time limit: on a loaded CPU the 1 s default can run out and fail the plan.
+    env = make_gym("push2d", use_planner=True, planner_kwargs={"planner": MotionPlanner(task.planner_spec(),
+                                                                                       time_limit=30.0)})
     base, planner = env.unwrapped, env.planner
     env.reset(seed=1)
     plans, sent = [], []
@@ -159,7 +164,7 @@ def test_planner_wrapper_follows_a_plan_with_the_collectors_targets(monkeypatch)
     moved = np.abs(sent[-1][0][:4] - sent[0][0][:4]).max()
     assert moved > base.task.dq_step, "the arm followed the path"
 
-    task = base.task
+    assert base.task is task
     spec = RolloutSpec(mode=joint_mode(task), max_path_len=len(path) - 1)
     rs = rollout_of(task, spec, compile_reset(task, make_mesh(1))(jax.random.split(jax.random.PRNGKey(0), 4)),
                     jax.random.PRNGKey(1))
