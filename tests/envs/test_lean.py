@@ -81,7 +81,7 @@ def press_u(env, m: mujoco.MjModel, d: mujoco.MjData, point: np.ndarray, rng: np
 def press_targets(full, qpos: np.ndarray, geom: str, seed: int, steps: int) -> np.ndarray:
     """(steps, action_size) absolute targets of `press_u` into `geom`'s centre, closed loop on the full model."""
     d, rng, out = cpu_reset(full, qpos), np.random.default_rng(seed), []
-    point = d.geom_xpos[full.geom_id(geom)].copy()
+    point = d.geom_xpos[full.mj_model.geom(geom).id].copy()
     for _ in range(steps):
         u = press_u(full, full.mj_model, d, point, rng)
         out.append(np.concatenate([d.qpos[full.robot_qpos_ids] + full.dq_step * u, np.zeros(full.gripper_dim)]))

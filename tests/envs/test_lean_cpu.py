@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from mopa_jax.envs import make, push2d
-from mopa_jax.envs.gym import cpu_contact_force
+from mopa_jax.gym import cpu_contact_force
 from mopa_jax.envs.lean import contact_budget, uncapped
 from mopa_jax.envs.sawyer import cpu_reset, cpu_step
 from mopa_jax.envs.twin import twin_observe_reward
@@ -218,7 +218,7 @@ def test_contact_budget_covers_pressing_into_every_obstacle(name):
     peak: dict[int, int] = {}
     for k, geom in enumerate(PRESS_OBSTACLES[name]):
         d, rng = cpu_reset(env), np.random.default_rng(k)
-        point = d.geom_xpos[env.geom_id(geom)].copy()
+        point = d.geom_xpos[env.mj_model.geom(geom).id].copy()
         for _ in range(STEPS):
             u = press_u(env, m, d, point, rng)
             ctrl = env.cpu_ctrl(d, np.concatenate([d.qpos[env.robot_qpos_ids] + env.dq_step * u,
