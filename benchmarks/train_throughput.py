@@ -14,7 +14,7 @@ import csv
 import tempfile
 from pathlib import Path
 
-from mopa_jax import train
+from mopa_jax import run_dir, train
 from mopa_jax.train_config import resolve_config
 
 
@@ -28,7 +28,7 @@ def run(task: str = "push2d", algo: str = "mopa_sac", steps: int = 100_000, num_
                 "--eval-interval", str(max(steps // windows, 1)), "--eval-episodes", str(min(num_envs, 32)),
                 "--ckpt-interval", str(10 * steps), "--planner-workers", str(planner_workers),
                 "--profile", "--no-progress", "--log-dir", str(log_dir)] + list(extra or [])
-        config = train.prepare_log_dir(resolve_config(argv))
+        config = run_dir.prepare_log_dir(resolve_config(argv))
         trainer = train.Trainer(config)
         try:
             trainer.run()

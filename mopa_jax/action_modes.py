@@ -1,10 +1,11 @@
-"""Action modes: what a policy output u means for each of the paper's systems (Sec. 4.2, TASKS.md sections 5-7).
+"""Action modes: what a policy output u means for each of the paper's systems (Sec. 3.2-3.3, the baselines of Sec. 4.2).
 
-An algorithm (`train_config.ALGORITHMS`) is an agent plus an action mode. A mode is a frozen, hashable
+An algorithm (`train_config.ALGORITHMS`) is an agent plus an action mode's factory. A mode is a frozen, hashable
 dataclass (a jit-static value) that holds the task's joint `ActionSpace` (`space`: dq_step, dq_mp, omega; the
 collector reads these numbers from it alone) and answers, for the collector (`mopa_jax.rollout`):
 
-- `action_size`, `discrete_actions` (the agent's one-hot choice, 0 for none), `uses_planner`;
+- `action_size`, `discrete_actions` (the agent's one-hot choice, 0 for none), `uses_planner` (a class
+  attribute: the planner pool runs, reused segments apply);
 - `random_action(key, n)`: the warm-up action (n, action_size);
 - `route(env, data, u, acting, q)`: a `Routing` of every env's decision: planner mask, direct joint target,
   planner goal (both clipped into the joint limits), gripper command;
@@ -14,23 +15,24 @@ collector reads these numbers from it alone) and answers, for the collector (`mo
 - `reuse_requires_planner`, `segment_action(env, data, gripper)`: which reused sub-segments of a planner
   path are kept and their action label (`replay.reuse_segments`).
 
-The systems (one class each; `build(env, config)` makes the mode of a `TrainConfig`):
+The systems (one class each; `build(env, options)` makes the mode of a run from its `ModeOptions`):
 - `MopaJoint` (MoPA-SAC, MoPA-TD3): u maps to f(u) (Eq. 1, `action_space`); max_j |u_j| > omega plans to
   q + f(u), else the env steps to q + clip(f(u), +-dq_step). `direct=False` (the "w/o direct action execution"
   ablation) plans every decision; reused segments then need not exceed omega.
 - `DirectJoint` (SAC): q + dq_step * u, never plans.
 - `LargeJoint` (SAC Large): the goal q + u * dq_mp (the linear map: omega = dq_step / dq_mp; joint limits
   applied) becomes a device path of ceil(max_j |dq_j| / dq_step) equal sub-steps executed directly (no
-  planner, collisions possible), one SMDP transition with its true H (`store_h1` keeps the original's H = 1,
-  TASKS.md section 6 quirk).
-- `DiscreteJoint` (MoPA-SAC Discrete, TASKS.md 5.5): u ⊕ one_hot(k); k = 1 plans to q + f(u) with the linear
+  planner, collisions possible), one SMDP transition with its true H (`store_h1` keeps the original's H = 1:
+  clvrai/mopa-rl, `rl/rollouts.py`, which stores every split action as one step).
+- `DiscreteJoint` (MoPA-SAC Discrete, paper Sec. 5.1 "MoPA-SAC Discrete"): u ⊕ one_hot(k); k = 1 plans to q + f(u) with the linear
   map u * dq_mp (the original's `normal`; its Push script used `piecewise` with omega = 0), k = 0 executes
   dq_step * u directly. Reused segments get k = 1 and are kept when the displacement exceeds dq_step (the
   original compared with omega = 1, so no segment ever passed: a quirk).
-- `EndEffector` (SAC IK, MoPA-SAC IK; paper Sec. 4.2, TASKS.md section 6): u is an end-effector displacement
+- `EndEffector` (SAC IK) and `MopaEndEffector` (MoPA-SAC IK; paper Sec. 4.2): u is an end-effector displacement
   (`mopa_jax.ik`); the device IK gives the joint target q_ik. With the planner, an env plans to q_ik iff some
   |q_ik - q| > dq_step, else it steps to q_ik directly (the scripts' omega equals dq_step; the original passed
-  (q_ik - q) / omega through the env's action scaling, TASKS.md section 6); without the planner it steps to
+  (q_ik - q) / omega through the env's action scaling: clvrai/mopa-rl, `rl/mopa_rollouts.py`); without the
+  planner it steps to
   q + clip(q_ik - q, +-dq_step). Reused segments of MoPA-SAC IK paths are labelled with the end-effector
   action that spans them: the IK site's displacement between the two waypoints' forward kinematics
   (`ik.ik_segment_action`), kept if some joint moves more than dq_step and the action is within [-1, 1].
@@ -46,7 +48,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar, NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -56,10 +58,24 @@ from mopa_jax.envs.base import Env
 from mopa_jax.ik import IK_ACTION_RANGES, IKSpace, batch_joint_targets, ik_segment_action, make_ik_space
 from mopa_jax.replay import SegmentAction, joint_segment_action
 
-if TYPE_CHECKING:
-    from mopa_jax.train_config import TrainConfig
-
 DISCRETE_SIZE = 2  # MoPA-SAC Discrete's choice: one_hot index 0 = direct, 1 = planner
+
+
+@dataclass(frozen=True)
+class ModeOptions:
+    """The run settings a mode's `build` reads (`TrainConfig.mode_options`).
+
+    Attributes:
+      task: the task's registry name (the end-effector modes' script action range, `ik.IK_ACTION_RANGES`).
+      direct: MoPA executes small actions directly (`--no-direct`: every decision plans).
+      store_h1: SAC Large stores H = 1 (`--sac-large-h1`).
+      ik_action_range: the end-effector step per unit action; 0 = the original script's.
+    """
+
+    task: str = "push2d"
+    direct: bool = True
+    store_h1: bool = False
+    ik_action_range: float = 0.0
 
 
 class Routing(NamedTuple):
@@ -113,29 +129,28 @@ def split_large(path: jax.Array, path_len: jax.Array, acting: jax.Array, q: jax.
 class ActionMode:
     """The protocol (module docstring) with the joint-action defaults; subclasses are the systems.
 
-    Class attributes (read by `TrainConfig`'s checks): `THRESHOLD_ROUTING`: a planner mode that routes by a
-    threshold, so `--no-direct` applies; `SPLITS_LARGE`: `--sac-large-h1` applies.
+    Class attributes (the same on the class, the factory in `train_config.ALGORITHMS`, and on a built mode):
+    `uses_planner`: decisions may go to the motion planner (a planner pool runs; reused segments apply);
+    `THRESHOLD_ROUTING`: a planner mode that routes by a threshold, so `--no-direct` applies; `SPLITS_LARGE`:
+    `--sac-large-h1` applies.
     """
 
     space: ActionSpace
 
+    uses_planner: ClassVar[bool] = False
     THRESHOLD_ROUTING: ClassVar[bool] = False
     SPLITS_LARGE: ClassVar[bool] = False
     discrete_actions: ClassVar[int] = 0
 
     @classmethod
-    def build(cls, env: Env, config: "TrainConfig") -> "ActionMode":
-        """The mode of `config` on `env` (the factory in `train_config.ALGORITHMS`)."""
+    def build(cls, env: Env, options: ModeOptions) -> "ActionMode":
+        """The mode of a run on `env` with `options`."""
         raise NotImplementedError
 
     @classmethod
     def max_direct_steps(cls, dq_step: float, dq_mp: float) -> int:
         """The most waypoints of a direct path (for the path buffer's size check)."""
         return 1
-
-    @property
-    def uses_planner(self) -> bool:
-        raise NotImplementedError
 
     @property
     def action_size(self) -> int:
@@ -177,15 +192,12 @@ class MopaJoint(ActionMode):
 
     direct: bool = True
 
+    uses_planner: ClassVar[bool] = True
     THRESHOLD_ROUTING: ClassVar[bool] = True
 
     @classmethod
-    def build(cls, env: Env, config: "TrainConfig") -> "MopaJoint":
-        return cls(joint_space(env), direct=config.direct)
-
-    @property
-    def uses_planner(self) -> bool:
-        return True
+    def build(cls, env: Env, options: ModeOptions) -> "MopaJoint":
+        return cls(joint_space(env), direct=options.direct)
 
     @property
     def reuse_requires_planner(self) -> bool:
@@ -202,12 +214,8 @@ class DirectJoint(ActionMode):
     """SAC: the direct step q + dq_step * u; never plans (the goal q + f(u) is never requested)."""
 
     @classmethod
-    def build(cls, env: Env, config: "TrainConfig") -> "DirectJoint":
+    def build(cls, env: Env, options: ModeOptions) -> "DirectJoint":
         return cls(joint_space(env))
-
-    @property
-    def uses_planner(self) -> bool:
-        return False
 
     def route(self, env: Env, data, u: jax.Array, acting: jax.Array, q: jax.Array) -> Routing:
         return Routing(jnp.zeros_like(acting), scaled_step(env, self.space, u, q), joint_goal(env, self.space, u, q),
@@ -223,8 +231,8 @@ class LargeJoint(DirectJoint):
     SPLITS_LARGE: ClassVar[bool] = True
 
     @classmethod
-    def build(cls, env: Env, config: "TrainConfig") -> "LargeJoint":
-        return cls(joint_space(env, linear=True), store_h1=config.sac_large_h1)
+    def build(cls, env: Env, options: ModeOptions) -> "LargeJoint":
+        return cls(joint_space(env, linear=True), store_h1=options.store_h1)
 
     @classmethod
     def max_direct_steps(cls, dq_step: float, dq_mp: float) -> int:
@@ -242,15 +250,12 @@ class LargeJoint(DirectJoint):
 class DiscreteJoint(ActionMode):
     """MoPA-SAC Discrete: u ⊕ one_hot(k); k = 1 plans to q + u * dq_mp (`space` linear), k = 0 steps dq_step * u."""
 
+    uses_planner: ClassVar[bool] = True
     discrete_actions: ClassVar[int] = DISCRETE_SIZE
 
     @classmethod
-    def build(cls, env: Env, config: "TrainConfig") -> "DiscreteJoint":
+    def build(cls, env: Env, options: ModeOptions) -> "DiscreteJoint":
         return cls(joint_space(env, linear=True))
-
-    @property
-    def uses_planner(self) -> bool:
-        return True
 
     @property
     def action_size(self) -> int:
@@ -283,27 +288,21 @@ class DiscreteJoint(ActionMode):
 
 @dataclass(frozen=True)
 class EndEffector(ActionMode):
-    """SAC IK (`planner=False`) / MoPA-SAC IK: end-effector actions through the device IK (`ik`); `space` gives
-    dq_step, the threshold between a direct step and a plan; `direct=False` plans every decision."""
+    """SAC IK: end-effector actions through the device IK (`ik`), stepped directly by at most dq_step (`space`);
+    `MopaEndEffector` adds the planner."""
 
     ik: IKSpace
-    planner: bool = False
     direct: bool = True
 
     THRESHOLD_ROUTING: ClassVar[bool] = True
 
     @classmethod
-    def build(cls, env: Env, config: "TrainConfig") -> "EndEffector":
-        """Rotation weight 2 for SAC IK, 1 for MoPA-SAC IK (TASKS.md section 6); the script's action range
-        unless `config.ik.action_range` sets one."""
-        planner = config.algorithm.planner
-        action_range = config.ik.action_range or IK_ACTION_RANGES[(config.env, planner)]
-        ik = make_ik_space(env, action_range, rot_weight=1.0 if planner else 2.0)
-        return cls(joint_space(env), ik=ik, planner=planner, direct=config.direct)
-
-    @property
-    def uses_planner(self) -> bool:
-        return self.planner
+    def build(cls, env: Env, options: ModeOptions) -> "EndEffector":
+        """Rotation weight 2 for SAC IK (clvrai/mopa-rl, `rl/rollouts.py`), 1 for MoPA-SAC IK (the default of
+        `env/inverse_kinematics.py`); the script's action range unless `options.ik_action_range` sets one."""
+        action_range = options.ik_action_range or IK_ACTION_RANGES[(options.task, cls.uses_planner)]
+        ik = make_ik_space(env, action_range, rot_weight=1.0 if cls.uses_planner else 2.0)
+        return cls(joint_space(env), ik=ik, direct=options.direct)
 
     @property
     def action_size(self) -> int:
@@ -320,7 +319,7 @@ class EndEffector(ActionMode):
         """`route` given the IK joint targets `q_ik` (..., dof) of `u`."""
         dq_step = self.space.dq_step
         dq = q_ik - q
-        if not self.planner:
+        if not self.uses_planner:
             planner = jnp.zeros_like(acting)
         elif not self.direct:
             planner = acting
@@ -332,3 +331,11 @@ class EndEffector(ActionMode):
     def segment_action(self, env: Env, data, gripper: jax.Array) -> SegmentAction:
         """The IK site's displacement between the segment's waypoints (`ik.ik_segment_action`)."""
         return ik_segment_action(env, self.ik, data, self.space.dq_step, gripper)
+
+
+@dataclass(frozen=True)
+class MopaEndEffector(EndEffector):
+    """MoPA-SAC IK: `EndEffector` whose env plans to q_ik when some joint moves more than dq_step; `direct=False`
+    plans every decision."""
+
+    uses_planner: ClassVar[bool] = True

@@ -118,11 +118,12 @@ def _target(leaf: Any) -> Any:
     return jax.ShapeDtypeStruct(np.shape(leaf), leaf.dtype, sharding=sharding)
 
 
-def load(directory: str | Path, template: Any) -> dict:
+def load(directory: str | Path, template: Any, partial: bool = False) -> dict:
     """Read a checkpoint into the structure of `template`; returns {"tree": ..., "meta": ...}.
 
     `template` may hold arrays or `jax.ShapeDtypeStruct`s; each array is restored with the sharding of its
-    template leaf. Raises `CheckpointError` (one line, naming the file or the first array whose name, shape
+    template leaf. With `partial`, `template` holds some of the saved subtrees (e.g. the agent alone) and only
+    their arrays are read. Raises `CheckpointError` (one line, naming the file or the first array whose name, shape
     or dtype differs) if the checkpoint is missing, unreadable or does not fit the template.
     """
     directory = Path(directory)
@@ -132,18 +133,19 @@ def load(directory: str | Path, template: Any) -> dict:
                               f"this version reads only orbax checkpoints: start a new run")
     info, arrays = meta[_INFO], directory / meta[_INFO]["arrays"]
     names, leaves, treedef = _flatten(template)
-    if info["num_leaves"] != len(leaves):
+    if not partial and info["num_leaves"] != len(leaves):
         raise CheckpointError(f"checkpoint in {directory} has {info['num_leaves']} arrays, the run expects "
                               f"{len(leaves)} (written by another algorithm or config?)")
     if not arrays.is_dir():
         raise CheckpointError(f"cannot read {arrays}: the arrays folder that {directory / _META} names is missing")
     ocp, checkpointer = _checkpointer()
     with checkpointer:
-        restored = _restore(ocp, checkpointer, directory, arrays, dict(zip(names, leaves)))
+        restored = _restore(ocp, checkpointer, directory, arrays, dict(zip(names, leaves)), partial)
     return {"tree": jax.tree_util.tree_unflatten(treedef, [restored[name] for name in names]), "meta": meta}
 
 
-def _restore(ocp, checkpointer, directory: Path, arrays: Path, template: dict[str, Any]) -> dict[str, Any]:
+def _restore(ocp, checkpointer, directory: Path, arrays: Path, template: dict[str, Any], partial: bool = False
+             ) -> dict[str, Any]:
     """The arrays in `arrays` with the names, shapes, dtypes and shardings of `template`'s leaves, after
     checking that they fit."""
     try:
@@ -162,6 +164,12 @@ def _restore(ocp, checkpointer, directory: Path, arrays: Path, template: dict[st
                                   f"the run expects {want}{list(np.shape(leaf))} (written by another config?)")
     target = {name: _target(leaf) for name, leaf in template.items()}
     try:
+        if partial:  # the pytree handler reads the named arrays alone (the standard one wants them all)
+            restore_args = {name: ocp.ArrayRestoreArgs(sharding=t.sharding) if isinstance(t, jax.ShapeDtypeStruct)
+                            else ocp.RestoreArgs(restore_type=np.ndarray) for name, t in target.items()}
+            with ocp.Checkpointer(ocp.PyTreeCheckpointHandler()) as reader:
+                return reader.restore(arrays, args=ocp.args.PyTreeRestore(target, restore_args=restore_args,
+                                                                         partial_restore=True))
         return checkpointer.restore(arrays, args=ocp.args.StandardRestore(target))
     except Exception as err:  # a truncated or corrupt TensorStore file
         raise CheckpointError(f"cannot read {arrays}: {_one_line(err)}") from err

@@ -1,58 +1,67 @@
-"""One iteration of the batched collector on a config's compiled steps (`train.DeviceSteps`), shared by
-training and evaluation: decide (device) -> planner round trip (host, `planner_link`) -> advance (device,
-with the replay insert unless `store` is False). `rollout.decide` / `rollout.advance` are the pure functions
-these compiled steps split up."""
+"""One iteration of the batched collector on a config's compiled steps (`programs.DeviceSteps`), shared by training
+and evaluation: decide (device) -> planner round trip (host, `planner_link`) -> advance (device).
+
+Training's advance stores its transitions in the replay and counts them in the device `programs.RunStats`
+(`advance_and_store`); evaluation's keeps only the ended episodes (`advance_episodes`). The planner round trip
+(`plan`) is the iteration's one blocking device-to-host read, the planner requests, and its one upload, the
+finished plans; an iteration without a planner link reads nothing. `rollout.decide` / `rollout.advance` are the
+pure functions these compiled steps split up.
+"""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import jax
 
 if TYPE_CHECKING:
     from mopa_jax.metrics import PhaseTimer
     from mopa_jax.planner_link import Lane, PlanCounters, PlannerLink
-    from mopa_jax.rollout import PlanRequests, RolloutState, StepOutput
-    from mopa_jax.train import DeviceSteps
+    from mopa_jax.programs import DeviceSteps, RunStats
+    from mopa_jax.rollout import EpisodeStats, PlanRequests, RolloutState, StepOutput
 
 
-def decide(steps: "DeviceSteps", rs: "RolloutState", policy_params: Any, key: jax.Array, random_actions: bool = False,
-           deterministic: bool = False) -> tuple["RolloutState", "PlanRequests"]:
-    """`rollout.decide` on the device: (rollout state, planner requests)."""
-    u = steps.sample_actions(rs.env.obs, policy_params, key, random_actions=random_actions,
-                             deterministic=deterministic)
+def decide(steps: "DeviceSteps", rs: "RolloutState", policy_params: Any, key: jax.Array,
+           random_actions: jax.Array | bool = False, deterministic: bool = False
+           ) -> tuple["RolloutState", "PlanRequests"]:
+    """`rollout.decide` on the device: (rollout state, planner requests). `random_actions` may be a device flag
+    (`RunStats.warmup`): nothing is read back."""
+    u = steps.sample_actions(rs.env.obs, policy_params, key, random_actions, deterministic=deterministic)
     return steps.route(rs, u)
 
 
-def advance(steps: "DeviceSteps", rs: "RolloutState", replay: Any, key: jax.Array, store: bool = True
-            ) -> tuple["RolloutState", Any, "StepOutput"]:
-    """`rollout.advance` on the device, storing its transitions in `replay` unless `store` is False."""
+def plan(link: "PlannerLink | None", lane: "Lane | None", rs: "RolloutState", requests: "PlanRequests",
+         counters: "PlanCounters | None" = None, timer: "PhaseTimer | None" = None, read_with: Any = None
+         ) -> tuple["RolloutState", Any]:
+    """Submit the planner requests on `lane` (the one blocking read, which also brings `read_with` to the host)
+    and deliver its finished plans (the upload); without a `link` (the baselines) nothing leaves the device.
+    `counters` counts the delivered plans; `timer` gets the "decide" and "planner_wait" laps. Returns (rollout
+    state, `read_with` on the host; None without a link)."""
+    if link is None:
+        return rs, None
+    requests, extra = jax.device_get((requests, read_with))
+    link.submit(lane, requests)
+    if timer is not None:
+        timer.lap("decide")
+    rs = link.deliver(lane, rs, counters)
+    if timer is not None:
+        timer.lap("planner_wait")
+    return rs, extra
+
+
+def advance_and_store(steps: "DeviceSteps", rs: "RolloutState", replay: Any, stats: "RunStats", key: jax.Array
+                      ) -> tuple["RolloutState", Any, "RunStats", "StepOutput"]:
+    """Training's `rollout.advance` on the device: its transitions into `replay`, its counts into `stats`.
+    Returns (rollout state, replay, stats, step output)."""
     target, stepping, q_ref = steps.step_targets(rs)
     env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)
-    return steps.finish_and_store(rs, replay, env_state, stepped, key, store)
+    return steps.finish_and_store(rs, replay, stats, env_state, stepped, key)
 
 
-def collect_step(steps: "DeviceSteps", link: "PlannerLink | None", lane: "Lane | None", rs: "RolloutState",
-                 replay: Any, policy_params: Any, key_decide: jax.Array, key_advance: jax.Array, *,
-                 random_actions: bool = False, deterministic: bool = False, store: bool = True,
-                 counters: "PlanCounters | None" = None, timer: "PhaseTimer | None" = None,
-                 on_step: Callable[..., None] | None = None) -> tuple["RolloutState", Any, "StepOutput"]:
-    """decide -> submit the planner requests on `lane` -> deliver its finished plans -> advance.
-
-    Without a `link` (the baselines) no request leaves the device. `counters` counts the delivered plans;
-    `timer` gets the "decide" and "planner_wait" laps (the caller times the advance, which it syncs on);
-    `on_step(rs_before, out, rs_after)` sees the advance. Returns (rollout state, replay, step output).
-    """
-    rs, requests = decide(steps, rs, policy_params, key_decide, random_actions, deterministic)
-    if link is not None:
-        link.submit(lane, jax.device_get(requests))
-        if timer is not None:
-            timer.lap("decide")
-        rs = link.deliver(lane, rs, counters)
-        if timer is not None:
-            timer.lap("planner_wait")
-    rs_before = rs
-    rs, replay, out = advance(steps, rs, replay, key_advance, store)
-    if on_step is not None:
-        on_step(rs_before, out, rs)
-    return rs, replay, out
+def advance_episodes(steps: "DeviceSteps", rs: "RolloutState", key: jax.Array
+                     ) -> tuple["RolloutState", "EpisodeStats"]:
+    """Evaluation's `rollout.advance` on the device: no replay, no reuse. Returns (rollout state, the episodes that
+    ended)."""
+    target, stepping, q_ref = steps.step_targets(rs)
+    env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)
+    return steps.finish_episodes(rs, env_state, stepped, key)

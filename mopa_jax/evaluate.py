@@ -1,10 +1,10 @@
 """Evaluate a trained agent: `python -m mopa_jax.evaluate --checkpoint runs/x [--episodes N] [--video out.mp4]`.
 
-Loads the run's `config.json` and the agent from its checkpoint (written by `Trainer._save`), rebuilds the
-trainer's env, jitted rollout steps and planner pool from the config, and runs `Trainer.evaluate`
-(`evaluator.Evaluator`: the same code as the evaluation rows of metrics.csv: the first episode of each of `num_envs` fresh envs, in
-rounds; MoPA-SAC samples the stochastic policy and routes large actions to the planner, the baselines act
-deterministically). Prints success rate, return, contact force, episode length and planner use. With
+Loads the run's `config.json` and the agent alone from its checkpoint (written by the trainer; the replay is not
+read), rebuilds the trainer's env, jitted rollout steps and planner pool from the config, and runs its
+`evaluator.Evaluator` (the same code as the evaluation rows of metrics.csv: the first episode of each of
+`num_envs` fresh envs, in rounds; MoPA-SAC samples the stochastic policy and routes large actions to the planner,
+the baselines act deterministically). Prints success rate, return, contact force, episode length and planner use. With
 `--video`, the first episode of env 0 is rendered offscreen (EGL or OSMesa) with the goal of each planned
 path drawn as a translucent ghost of the robot, and written as an MP4 (imageio + ffmpeg); without a
 headless GL backend the video is skipped with a message and the metrics are still printed.
@@ -59,24 +59,21 @@ def load_config(run_dir: Path, **overrides):
     return with_flags(config, **overrides)
 
 
-def load_agent(trainer, ckpt_dir: Path):
-    """(agent state, replay, meta) restored from `ckpt_dir` in the structure `trainer` builds."""
+def load_agent(steps, ckpt_dir: Path):
+    """(agent state, meta) restored from `ckpt_dir` in the structure of `steps` (`programs.DeviceSteps`); the
+    checkpoint's replay is not read."""
     import jax
 
     from mopa_jax import checkpoint as ckpt_lib
-    from mopa_jax import replay as replay_lib
-
-    key = jax.random.PRNGKey(0)
     from mopa_jax.train import AGENT_KEY
 
-    template = {AGENT_KEY: jax.eval_shape(trainer._init_agent, key),
-                "replay": jax.eval_shape(lambda: replay_lib.init(trainer.buffer)), "key": key}
+    template = {AGENT_KEY: jax.eval_shape(steps.init_agent, jax.random.PRNGKey(0))}
     try:
-        restored = ckpt_lib.load(ckpt_dir, template)
+        restored = ckpt_lib.load(ckpt_dir, template, partial=True)
     except (ValueError, KeyError, OSError) as err:
         # checkpoint.CheckpointError (a ValueError): another config's shapes, missing, old-format or corrupt arrays
         raise CheckpointError(f"cannot load the checkpoint in {ckpt_dir}: {type(err).__name__}: {err}") from err
-    return restored["tree"][AGENT_KEY], restored["tree"]["replay"], restored["meta"]
+    return restored["tree"][AGENT_KEY], restored["meta"]
 
 
 def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | Path | None = None, seed: int = 0,
@@ -114,12 +111,12 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
 
     trainer = Trainer(config)
     try:
-        agent, replay, meta = load_agent(trainer, ckpt_dir)
+        agent, meta = load_agent(trainer.steps, ckpt_dir)
         steps = meta.get("counters", {}).get("env_steps", "?")
         log(f"evaluating {config.algo} on {config.env} from {ckpt_dir} (env step {steps}): "
             f"{config.eval_episodes} episodes, {config.num_envs} envs")
         recorder = EpisodeRecorder() if video is not None else None
-        metrics, _ = trainer.evaluate(agent, replay, jax.random.PRNGKey(seed), on_step=recorder)
+        metrics = trainer.evaluator.run(agent, jax.random.PRNGKey(seed), on_step=recorder)
     finally:
         trainer.close()
     metrics = {**metrics, "episodes": config.eval_episodes, "env_steps": steps, "video": None, "video_skipped": None}
@@ -127,7 +124,7 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
         from mopa_jax.envs.render import RenderUnavailable
 
         try:
-            metrics["video"] = str(write_video(trainer.env, recorder, video, fps=fps, width=width, height=height))
+            metrics["video"] = str(write_video(trainer.steps.env, recorder, video, fps=fps, width=width, height=height))
         except RenderUnavailable as err:
             metrics["video_skipped"] = f"video skipped: {err} (set MUJOCO_GL=egl or osmesa; Debian packages " \
                                        f"libegl1 / libosmesa6)"

@@ -1,9 +1,9 @@
-"""Evaluation episodes on fresh envs with the training loop's collect step (`collect.collect_step`).
+"""Evaluation episodes on fresh envs with the training loop's collector (`collect`).
 
-`Evaluator.run` plays `episodes` episodes, the first episode of each env in rounds of `num_envs`, with
-`store=False` (the same compiled steps as training; nothing enters the replay) and the planner requests on
-the link's evaluation lane (`planner_link.EVAL_ID_OFFSET`), and returns the mean success rate, return,
-contact force, episode length and planner fraction.
+`Evaluator.run` plays `episodes` episodes, the first episode of each env in rounds of `num_envs`, with the
+training's compiled decide and physics and evaluation's own finish (`collect.advance_episodes`: no replay, no
+run statistics), the planner requests on the link's evaluation lane (`planner_link.EVAL_ID_OFFSET`), and returns
+the mean success rate, return, contact force, episode length and planner fraction.
 """
 
 from __future__ import annotations
@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING, Any, Callable
 import jax
 import numpy as np
 
-from mopa_jax.collect import collect_step
+from mopa_jax import collect
 from mopa_jax.planner_link import EVAL_ID_OFFSET, Lane
 
 if TYPE_CHECKING:
     from mopa_jax.planner_link import PlannerLink
+    from mopa_jax.programs import DeviceSteps
     from mopa_jax.rollout import EpisodeStats
-    from mopa_jax.train import DeviceSteps
 
 EPISODE_FIELDS = ("success", "ret", "length", "contact_force", "planner_fraction")  # of `rollout.EpisodeStats`
 
@@ -45,8 +45,9 @@ class Evaluator:
     """Evaluation episodes of a config's compiled steps.
 
     Args:
-      steps: the `train.DeviceSteps` (its `eval_deterministic` picks the policy's sampling mode: MoPA scripts
-        evaluate the stochastic policy, the SAC baselines and TD3 the deterministic one, TASKS.md 6).
+      steps: the `programs.DeviceSteps` (its `eval_deterministic`, `train_config.Algorithm.eval_deterministic`,
+        picks the policy's sampling mode: the MoPA-SAC scripts evaluate the stochastic policy, the SAC baselines
+        and TD3 the deterministic one).
       link: the trainer's `PlannerLink` (None: no planner).
       num_envs / episodes: the batch and the number of episodes.
     """
@@ -54,22 +55,20 @@ class Evaluator:
     def __init__(self, steps: "DeviceSteps", link: "PlannerLink | None", num_envs: int, episodes: int):
         self.steps, self.link, self.num_envs, self.episodes = steps, link, num_envs, episodes
 
-    def run(self, agent_state: Any, replay: Any, key: jax.Array, on_step: Callable[..., None] | None = None
-            ) -> tuple[dict[str, float], Any]:
-        """`episodes` episodes from `key`; `on_step(rs_before, out, rs_after)`, if given, sees every `advance`
-        (e.g. `video.EpisodeRecorder`). Returns (metrics, replay): the replay passes through the donated step
-        unchanged."""
+    def run(self, agent_state: Any, key: jax.Array, on_step: Callable[..., None] | None = None) -> dict[str, float]:
+        """The metrics of `episodes` episodes from `key`; `on_step(rs_before, episodes, rs_after)`, if given, sees
+        every `advance` (e.g. `video.EpisodeRecorder`)."""
         stats: dict[str, list[float]] = {k: [] for k in EPISODE_FIELDS}
         for _ in range(math.ceil(self.episodes / self.num_envs)):
-            first, replay, key = self._round(agent_state, replay, key, on_step)
+            first, key = self._round(agent_state, key, on_step)
             for k in stats:
                 stats[k].extend(first[k].tolist())
-        return summarize(stats, self.episodes), replay
+        return summarize(stats, self.episodes)
 
-    def _round(self, agent_state: Any, replay: Any, key: jax.Array, on_step: Callable[..., None] | None
-               ) -> tuple[dict[str, np.ndarray], Any, jax.Array]:
+    def _round(self, agent_state: Any, key: jax.Array, on_step: Callable[..., None] | None
+               ) -> tuple[dict[str, np.ndarray], jax.Array]:
         """One round: every env of a fresh batch until its first episode ends; its outstanding plans are then
-        waited for and dropped. Returns (first episodes per field, replay, key)."""
+        waited for and dropped. Returns (first episodes per field, key)."""
         n = self.num_envs
         key, init_key = jax.random.split(key)
         rs = self.steps.init_rollout(init_key)
@@ -78,10 +77,13 @@ class Evaluator:
         lane = Lane(EVAL_ID_OFFSET)
         while not done.all():
             key, k_decide, k_advance = jax.random.split(key, 3)
-            rs, replay, out = collect_step(self.steps, self.link, lane, rs, replay, agent_state.policy_params,
-                                           k_decide, k_advance, deterministic=self.steps.eval_deterministic,
-                                           store=False, on_step=on_step)
-            done = record_first(first, done, jax.device_get(out.episodes))
+            rs, requests = collect.decide(self.steps, rs, agent_state.policy_params, k_decide,
+                                          deterministic=self.steps.eval_deterministic)
+            rs_before, _ = collect.plan(self.link, lane, rs, requests)
+            rs, episodes = collect.advance_episodes(self.steps, rs_before, k_advance)
+            if on_step is not None:
+                on_step(rs_before, episodes, rs)
+            done = record_first(first, done, jax.device_get(episodes))
         if self.link is not None:
             self.link.drain(lane)
-        return first, replay, key
+        return first, key

@@ -1,6 +1,7 @@
 """The training run's numbers: host counters, phase timing, the metrics.csv / TensorBoard rows, eval videos.
 
-`Counters` are the run's running totals (saved in checkpoints); `PhaseTimer` splits the loop's host time
+`Counters` are the run's running totals as the host holds them (saved in checkpoints; the device counts them in
+`programs.RunStats`, which the host reads into them when it writes a row or a checkpoint); `PhaseTimer` splits the loop's host time
 into `status.PHASES`; `eval_row` turns the counters, the window since the last row and an evaluation into
 one metrics.csv row (a pure function); `append_csv` / `TensorBoard` write it; `EvalVideos` records every
 `video_every`-th evaluation's first episode of env 0 and writes it as an MP4.
@@ -15,9 +16,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
-
-import numpy as np
+from typing import Any, Mapping
 
 from mopa_jax import status as status_lib
 
@@ -32,7 +31,8 @@ LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy")  # TD3 has no al
 
 @dataclass
 class Counters:
-    """Host-side run counters; saved in checkpoints (`to_dict` / `from_dict`)."""
+    """Host-side run counters; saved in checkpoints (`to_dict` / `from_dict`). The step and update counts are the
+    device `RunStats` as last read; the plan counts and `next_eval` / `next_ckpt` / `wall_s` are the host's own."""
 
     env_steps: int = 0
     transitions: int = 0
@@ -47,6 +47,8 @@ class Counters:
     plans_too_long: int = 0
     contact_overflow_steps: int = 0
     path_len_sum: int = 0
+    episodes: int = 0  # training episodes finished
+    successes: int = 0  # of which succeeded
 
     @property
     def decisions(self) -> int:
@@ -57,16 +59,6 @@ class Counters:
     def plans(self) -> int:
         """Planner results received."""
         return sum(self.plan_status.values())
-
-    def add_step(self, env_steps: int, stored: int, stored_planner: int, stored_reused: int,
-                 contact_overflow: int) -> None:
-        """Count one `advance`'s env steps, stored transitions (of which planner options / reused segments)
-        and contact-budget overflows (`rollout.StepOutput`)."""
-        self.contact_overflow_steps += int(contact_overflow)
-        self.env_steps += int(env_steps)
-        self.transitions += int(stored)
-        self.planner_transitions += int(stored_planner)
-        self.reused_transitions += int(stored_reused)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -104,30 +96,31 @@ class PhaseTimer:
 
 @dataclass(frozen=True)
 class Window:
-    """Where the window of the next metrics row started: wall clock, env steps and decisions."""
+    """Where the window of the next metrics row started: wall clock, env steps, decisions and training episodes."""
 
     clock: float
     env_steps: int
     decisions: int
+    episodes: int = 0
+    successes: int = 0
 
     @classmethod
     def now(cls, counters: Counters) -> "Window":
-        return cls(time.time(), counters.env_steps, counters.decisions)
+        return cls(time.time(), counters.env_steps, counters.decisions, counters.episodes, counters.successes)
 
 
 def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float, start_wall: float,
-             window: Window, timing: Mapping[str, float], train_success: Sequence[bool],
-             last_metrics: Any) -> dict:
+             window: Window, timing: Mapping[str, float], last_metrics: Any) -> dict:
     """One metrics.csv row (`METRIC_FIELDS`): `counters` after the window that began at `window` and ends at
     wall clock `now` (the run started at `start_wall`), the `evaluation` metrics (`Evaluator.run`), the
-    window's host seconds per phase `timing`, its finished training episodes' successes and the last update
-    chunk's metrics (None before the first update: the losses are nan)."""
+    window's host seconds per phase `timing` and the last update chunk's metrics (None or nan before the first
+    update: the losses are nan). The training success rate is the window's finished episodes'."""
     status, plans = counters.plan_status, counters.plans
     row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
            "transitions": counters.transitions, "planner_transitions": counters.planner_transitions,
            "reused_transitions": counters.reused_transitions, "updates": counters.updates, **evaluation,
            "steps_per_s": round(status_lib.rate(counters.env_steps - window.env_steps, now - window.clock), 1),
-           "train_success_rate": float(np.mean(train_success)) if train_success else float("nan"),
+           "train_success_rate": _ratio(counters.successes - window.successes, counters.episodes - window.episodes),
            "plans": plans, "mean_path_len": counters.path_len_sum / plans if plans else 0.0}
     for s in PLAN_STATUSES:
         row[f"plan_{s}"] = status.get(s, 0)
@@ -140,6 +133,10 @@ def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float,
     for name in LOSS_FIELDS:
         row[name] = float(getattr(last_metrics, name, float("nan"))) if last_metrics is not None else float("nan")
     return row
+
+
+def _ratio(part: int, whole: int) -> float:
+    return part / whole if whole else float("nan")
 
 
 def append_csv(path: Path, row: dict) -> None:

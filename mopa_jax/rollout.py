@@ -1,4 +1,4 @@
-"""The batched MoPA collector on the device (paper Alg. 1, TASKS.md section 5).
+"""The batched MoPA collector on the device (paper Alg. 1, Sec. 3.2 and 3.4).
 
 Every env is in one of three modes: `ACT` (waiting for a policy decision), `WAIT` (a planner request
 is out on the host pool) or `FOLLOW` (executing a path, one waypoint per env step). A direct action
@@ -11,7 +11,8 @@ sub-segments for planner paths.
 One iteration on the host is `decide` -> (planner requests out) -> `receive_plans` -> `advance`;
 each is a pure function of `RolloutState` that the trainer jits.
 
-Plan following (the original's controller, TASKS.md section 5.1): while an env follows a planner path,
+Plan following (the original's controller: clvrai/mopa-rl, `env/base.py` `_get_control` and
+`env/pusher/pusher_obstacle.py`): while an env follows a planner path,
 the desired joints carry over from step to step, `q_des,k = q_des,k-1 + clip(w_k - q_k, +-dq_step)`
 with `q_des,-1` = the measured joints at the decision and `q_k` the measured joints before step k
 (`plan_follow_target`). This compensates the arm's lag behind the path. The Sawyer tasks clip the
@@ -92,6 +93,11 @@ class RolloutSpec:
     def action_size(self) -> int:
         """Length of the policy output (the mode's)."""
         return self.mode.action_size
+
+    @property
+    def reused_per_path(self) -> int:
+        """Reused sub-segments stored per finished planner path: M for a mode with the planner, else 0."""
+        return self.reuse_m if self.mode.uses_planner else 0
 
 
 @struct.dataclass
@@ -214,7 +220,7 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
            ) -> tuple[RolloutState, PlanRequests]:
     """Sample u for every env in ACT mode; direct actions become one-waypoint paths, the rest requests.
 
-    `random_actions` (static) draws u ~ U[-1, 1] (the warm-up); `deterministic` uses tanh(mean).
+    `random_actions` draws the mode's warm-up action (u ~ U[-1, 1]); `deterministic` uses tanh(mean).
     The composition `sample_actions` -> `route_decisions` (the trainer jits them apart, so that the
     routing, with the IK of the end-effector systems, compiles once for the three sampling modes).
     """
@@ -223,13 +229,18 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
 
 
 def sample_actions(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, policy_params: Params, key: jax.Array,
-                   random_actions: bool = False, deterministic: bool = False) -> jax.Array:
-    """Policy outputs u (N, spec.action_size) for observations `obs` (N, obs_size); see `decide`."""
-    if random_actions:
-        return spec.mode.random_action(key, obs.shape[0])
+                   random_actions: jax.Array | bool = False, deterministic: bool = False) -> jax.Array:
+    """Policy outputs u (N, spec.action_size) for observations `obs` (N, obs_size); see `decide`.
+
+    `random_actions` is data (a () bool on the device: the trainer's warm-up flag, `programs.RunStats.warmup`), so
+    one program serves the warm-up and the policy; `deterministic` (static) picks tanh(mean) over a sample.
+    """
+    key_random, key_policy = jax.random.split(key)
     if deterministic:
-        return networks.deterministic_action(policy_params, obs)
-    return networks.sample_action(policy_params, obs, key)[0]
+        policy = networks.deterministic_action(policy_params, obs)
+    else:
+        policy = networks.sample_action(policy_params, obs, key_policy)[0]
+    return jnp.where(random_actions, spec.mode.random_action(key_random, obs.shape[0]), policy)
 
 
 def route_decisions(env: Env, spec: RolloutSpec, rs: RolloutState, u: jax.Array) -> tuple[RolloutState, PlanRequests]:
@@ -390,10 +401,11 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
                         next_obs=stepped.final_obs, done=terminal.astype(jnp.float32),
                         steps=spec.mode.stored_steps(pos).astype(jnp.float32))
     key, reuse_key = jax.random.split(key)
-    if spec.reuse_m > 0 and spec.mode.uses_planner:
+    m = spec.reused_per_path
+    if m > 0:
         def reuse_one(o, r, d, w, k, kk, data, g):
             # g: the gripper command executed on every waypoint, hence the segments' gripper label.
-            return reuse_segments(o, r, d, w, k, kk, spec.reuse_m, spec.space, spec.gamma,
+            return reuse_segments(o, r, d, w, k, kk, m, spec.space, spec.gamma,
                                   require_planner=spec.mode.reuse_requires_planner,
                                   segment_action=spec.mode.segment_action(env, data, g))
 
@@ -401,7 +413,7 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
         reused, reused_mask = jax.vmap(reuse_one)(seg_obs, seg_reward, seg_done, rs.path, pos,
                                                   jax.random.split(reuse_key, n), env_state.mjx_data, rs.gripper)
         reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
-        reused = jax.tree.map(lambda x: x.reshape((n * spec.reuse_m,) + x.shape[2:]), reused)
+        reused = jax.tree.map(lambda x: x.reshape((n * m,) + x.shape[2:]), reused)
         reused_mask = reused_mask.reshape(-1)
     else:
         reused = jax.tree.map(lambda x: x[:0], option)

@@ -13,8 +13,9 @@ the groups nested. Task-preset fields (`--omega`,
 only what they name, and the fields of `FIXED_ON_RESUME` (array shapes, the task, the algorithm) are
 refused there.
 
-`ALGORITHMS` lists the paper's systems (Sec. 4.2, TASKS.md sections 5-7); each is an `Algorithm` (agent, action
-mode, planner or not), so the trainer has one code path: the mode (`mopa_jax.action_modes`) carries what differs.
+`ALGORITHMS` lists the paper's systems (Sec. 3 and the baselines of Sec. 4.2); each is an `Algorithm` (agent, action mode factory, and
+the two settings of the original's scripts that differ between MoPA and the baselines), so the trainer has one code
+path: the mode (`mopa_jax.action_modes`) carries what differs, whether it uses the planner included.
 """
 
 from __future__ import annotations
@@ -22,14 +23,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import types
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Mapping
 
-from mopa_jax.action_modes import ActionMode, DirectJoint, DiscreteJoint, EndEffector, LargeJoint, MopaJoint
+from mopa_jax.action_modes import (ActionMode, DirectJoint, DiscreteJoint, EndEffector, LargeJoint, ModeOptions,
+                                   MopaEndEffector, MopaJoint)
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.config import TASK_PRESETS, TaskPreset
 
+# The SAC baselines' reward scale in the original's scripts (clvrai/mopa-rl, `scripts/2d/baseline.sh` and
+# `scripts/3d/*/baseline*.sh`: `reward_scale=10.`); the MoPA scripts use the task's.
+BASELINE_REWARD_SCALE = 10.0
 
 
 @dataclass(frozen=True)
@@ -38,25 +44,34 @@ class Algorithm:
 
     Attributes:
       agent: "sac" or "td3" (`agents.AGENTS`).
-      mode: the action mode's class (`action_modes`); `mode.build(env, config)` makes the mode of a run.
-      planner: MoPA (decisions may go to the motion planner, a planner pool runs) or a plain RL baseline; the
-        built mode's `uses_planner` agrees.
+      mode: the action mode's class, its factory: `mode.build(env, options)` makes the mode of a run; its class
+        attributes (`uses_planner`, `THRESHOLD_ROUTING`, `SPLITS_LARGE`) are the built mode's.
+      reward_scale: the critic target's reward scale; None = the task preset's (`TaskPreset.reward_scale`).
+      eval_deterministic: evaluate the deterministic policy (the baselines and TD3); the MoPA-SAC scripts set
+        `stochastic_eval` (clvrai/mopa-rl, `scripts/2d/mopa.sh`).
     """
 
     agent: str
     mode: type[ActionMode]
-    planner: bool
+    reward_scale: float | None = None
+    eval_deterministic: bool = False
 
 
-ALGORITHMS: dict[str, Algorithm] = {
-    "mopa_sac": Algorithm("sac", MopaJoint, planner=True),
-    "sac": Algorithm("sac", DirectJoint, planner=False),
-    "sac_large": Algorithm("sac", LargeJoint, planner=False),
-    "mopa_td3": Algorithm("td3", MopaJoint, planner=True),
-    "mopa_sac_discrete": Algorithm("sac", DiscreteJoint, planner=True),
-    "sac_ik": Algorithm("sac", EndEffector, planner=False),
-    "mopa_sac_ik": Algorithm("sac", EndEffector, planner=True),
-}
+def _baseline(mode: type[ActionMode]) -> Algorithm:
+    return Algorithm("sac", mode, reward_scale=BASELINE_REWARD_SCALE, eval_deterministic=True)
+
+
+# Read-only: every --algo is one entry, and everything the trainer asks about an algorithm is answered here or
+# by its mode.
+ALGORITHMS: Mapping[str, Algorithm] = types.MappingProxyType({
+    "mopa_sac": Algorithm("sac", MopaJoint),
+    "sac": _baseline(DirectJoint),
+    "sac_large": _baseline(LargeJoint),
+    "mopa_td3": Algorithm("td3", MopaJoint, eval_deterministic=True),
+    "mopa_sac_discrete": Algorithm("sac", DiscreteJoint),
+    "sac_ik": _baseline(EndEffector),
+    "mopa_sac_ik": Algorithm("sac", MopaEndEffector),
+})
 ALGOS = tuple(ALGORITHMS)
 INVALID_TARGETS = ("backoff", "naive")
 PLANNER_ALGORITHMS = ("rrt_connect", "rrt_star")
@@ -132,7 +147,7 @@ class PlannerSettings:
       workers: planner processes (0 = one per CPU core).
       algorithm: "rrt_connect" or "rrt_star" (the paper's planner ablation).
       simplify: shortcut RRT paths (the paper, default); `--no-planner-simplify` uses the raw RRT-Connect paths
-        as the original code did (TASKS.md section 4).
+        as the original code did by default (clvrai/mopa-rl, `config/motion_planner.py`: `--is_simplified`).
       invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (an invalid goal fails and the
         robot stays in place, the paper's ablation).
     """
@@ -180,8 +195,8 @@ class TrainConfig:
         q + f(u), f as configured; the paper's "w/o direct action execution" ablation).
       obstacles: `--no-obstacles` builds the uncluttered task (Lift without the bin walls, Assembly without
         the other legs; sawyer_lift and sawyer_assembly only).
-      sac_large_h1: sac_large stores H = 1 for a split action, as the original did (TASKS.md section 6
-        quirk); by default it stores the true number of sub-steps H (discount gamma^H).
+      sac_large_h1: sac_large stores H = 1 for a split action, as the original did (clvrai/mopa-rl,
+        `rl/rollouts.py`); by default it stores the true number of sub-steps H (discount gamma^H).
       eval_interval: env steps between evaluations.
       eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
@@ -251,10 +266,10 @@ class TrainConfig:
             if not isinstance(getattr(self, name), cls):
                 raise TypeError(f"TrainConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
         algo = ALGORITHMS[self.algo]
-        if not self.direct and not (algo.planner and algo.mode.THRESHOLD_ROUTING):
-            routed = ", ".join(n for n, a in ALGORITHMS.items() if a.planner and a.mode.THRESHOLD_ROUTING)
+        if not self.direct and not (algo.mode.uses_planner and algo.mode.THRESHOLD_ROUTING):
+            routed = ", ".join(n for n, a in ALGORITHMS.items() if a.mode.uses_planner and a.mode.THRESHOLD_ROUTING)
             raise ValueError(f"--no-direct needs a MoPA algo with threshold routing ({routed}), not {self.algo}")
-        if self.planner.invalid_target != "backoff" and not algo.planner:
+        if self.planner.invalid_target != "backoff" and not algo.mode.uses_planner:
             raise ValueError(f"--invalid-target {self.planner.invalid_target} needs a MoPA algo, not {self.algo}")
         if not self.obstacles and self.env not in UNCLUTTERED_TASKS:
             raise ValueError(f"--no-obstacles: {self.env} has no uncluttered variant; valid: "
@@ -292,6 +307,12 @@ class TrainConfig:
     def algorithm(self) -> Algorithm:
         """The `Algorithm` of `algo`."""
         return ALGORITHMS[self.algo]
+
+    @property
+    def mode_options(self) -> ModeOptions:
+        """What the algorithm's mode factory (`Algorithm.mode.build`) reads of this config."""
+        return ModeOptions(task=self.env, direct=self.direct, store_h1=self.sac_large_h1,
+                           ik_action_range=self.ik.action_range)
 
     @property
     def path_buffer_len(self) -> int:
@@ -421,9 +442,9 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     preset = TASK_PRESETS[env]().replace(**preset_over)
     sac_over = {f.name: args.pop(f.name) for f in _SAC_FIELDS if f.name in args}
     algo = args.get("algo", "mopa_sac")
-    # Reward scale: the preset's for the MoPA systems; the SAC baselines used 10 (TASKS.md section 7).
-    is_mopa = algo in ALGORITHMS and ALGORITHMS[algo].planner
-    reward_scale = preset.reward_scale if is_mopa or "reward_scale" in preset_over else 10.0
+    # Reward scale: the algorithm's (`Algorithm.reward_scale`, the baselines' 10) unless the flag gives one.
+    table_scale = ALGORITHMS[algo].reward_scale if algo in ALGORITHMS else None
+    reward_scale = preset.reward_scale if table_scale is None or "reward_scale" in preset_over else table_scale
     sac = SACConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in sac_over.items()},
                     reward_scale=reward_scale)
     groups = {group: cls(**{f.name: args.pop(_flag_of(cls, f.name)) for f in dataclasses.fields(cls)

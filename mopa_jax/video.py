@@ -36,15 +36,16 @@ class EpisodeRecorder:
         self.done = False
         self.success = False
 
-    def __call__(self, rs_before, out, rs_after) -> None:
-        """Hook of `Evaluator.run`: the rollout state before and after one `advance`, and its `StepOutput`."""
+    def __call__(self, rs_before, episodes, rs_after) -> None:
+        """Hook of `Evaluator.run`: the rollout state before and after one `advance`, and the episodes that ended
+        in it (`rollout.EpisodeStats`)."""
         if self.done:
             return
         i = self.index
         mode, from_planner, path_len, goal_path, q_before, q_after, ended, success = jax.device_get((
             rs_before.mode[i], rs_before.from_planner[i], rs_before.path_len[i], rs_before.path[i],
-            rs_before.env.mjx_data.qpos[i], rs_after.env.mjx_data.qpos[i], out.episodes.mask[i],
-            out.episodes.success[i]))
+            rs_before.env.mjx_data.qpos[i], rs_after.env.mjx_data.qpos[i], episodes.mask[i],
+            episodes.success[i]))
         if not self.qpos:
             self.qpos.append(np.asarray(q_before, np.float64))
             self.ghosts.append(None)

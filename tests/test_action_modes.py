@@ -11,8 +11,8 @@ import pytest
 from flax import struct
 
 from mopa_jax import envs, rollout
-from mopa_jax.action_modes import (DISCRETE_SIZE, DirectJoint, DiscreteJoint, EndEffector, LargeJoint, MopaJoint,
-                                   Routing, joint_space)
+from mopa_jax.action_modes import (DISCRETE_SIZE, DirectJoint, DiscreteJoint, EndEffector, LargeJoint,
+                                   MopaEndEffector, MopaJoint, Routing, joint_space)
 from mopa_jax.action_space import ActionSpace
 from mopa_jax.config import TaskPreset
 from mopa_jax.ik import IKSpace, make_ik_space
@@ -120,7 +120,7 @@ def test_discrete_reused_segments_are_labelled_planner_actions():
                                                       (True, False, [True, True, False])])
 def test_end_effector_routes_the_ik_target(planner, direct, expected):
     ik = IKSpace(pos_dims=2, rot_dims=0, gripper_dim=1, action_range=0.1, box_lo=(-1.0, -1.0), box_hi=(1.0, 1.0))
-    mode = EndEffector(SPACE, ik=ik, planner=planner, direct=direct)
+    mode = (MopaEndEffector if planner else EndEffector)(SPACE, ik=ik, direct=direct)
     q_ik = Q + jnp.array([[0.05, -0.1], [0.5, 0.0], [2.0, 0.0]])  # e0 within dq_step, e1 beyond, e2 not acting
     r = mode.route_target(ENV, q_ik, U, ACTING, Q)
     _assert_routing(r, expected, [[0.05, -0.1], [0.4, 0.0], [0.3, 0.1]], [[0.05, -0.1], [0.8, 0.0], [1.0, 0.1]],
@@ -140,18 +140,26 @@ def test_algorithms_build_their_modes_on_push2d(push2d):
     expected = {
         "mopa_sac": MopaJoint(space), "mopa_td3": MopaJoint(space), "sac": DirectJoint(space),
         "sac_large": LargeJoint(linear), "mopa_sac_discrete": DiscreteJoint(linear),
-        "sac_ik": EndEffector(space, ik=make_ik_space(push2d, 0.01, rot_weight=2.0), planner=False),
-        "mopa_sac_ik": EndEffector(space, ik=make_ik_space(push2d, 0.1, rot_weight=1.0), planner=True),
+        "sac_ik": EndEffector(space, ik=make_ik_space(push2d, 0.01, rot_weight=2.0)),
+        "mopa_sac_ik": MopaEndEffector(space, ik=make_ik_space(push2d, 0.1, rot_weight=1.0)),
     }
     assert set(expected) == set(ALGORITHMS)
     for algo, mode in expected.items():
         config = resolve_config(["--env", "push2d", "--algo", algo])
-        built = ALGORITHMS[algo].mode.build(push2d, config)
+        built = ALGORITHMS[algo].mode.build(push2d, config.mode_options)
         assert built == mode and hash(built) == hash(mode), algo
-        assert built.uses_planner == ALGORITHMS[algo].planner, algo
-    assert MopaJoint.build(push2d, resolve_config(["--no-direct"])) == MopaJoint(space, direct=False)
+        # The MoPA systems plan (a pool runs, reuse applies), the SAC baselines never; the built mode answers.
+        assert built.uses_planner == algo.startswith("mopa_"), algo
+        # The baselines' scripts: reward scale 10 and deterministic evaluation; MoPA-SAC: the task's scale,
+        # stochastic evaluation; MoPA-TD3 evaluates its deterministic policy.
+        table = ALGORITHMS[algo]
+        assert config.sac.reward_scale == (0.2 if algo.startswith("mopa_") else 10.0), algo
+        assert table.eval_deterministic == (not algo.startswith("mopa_") or algo == "mopa_td3"), algo
+    assert MopaJoint.build(push2d, resolve_config(["--no-direct"]).mode_options) == MopaJoint(space, direct=False)
     h1 = resolve_config(["--algo", "sac_large", "--sac-large-h1"])
-    assert LargeJoint.build(push2d, h1) == LargeJoint(linear, store_h1=True)
+    assert LargeJoint.build(push2d, h1.mode_options) == LargeJoint(linear, store_h1=True)
+    with pytest.raises(TypeError):  # the table is closed
+        ALGORITHMS["ppo"] = ALGORITHMS["sac"]
 
 
 @struct.dataclass

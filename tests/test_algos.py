@@ -13,13 +13,16 @@ import numpy as np
 import pytest
 
 from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax import collect
 from mopa_jax import replay as replay_lib
 from mopa_jax import train
+from mopa_jax.metrics import Counters
+from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane
 from mopa_jax.action_modes import split_large as _split_large
 from mopa_jax.envs import TASK_NAMES
 from mopa_jax.train_config import ALGORITHMS, resolve_config
 
-from test_train import TINY, placed_like_the_trainer  # tests/ is on sys.path under pytest (rootdir-less modules)
+from test_train import TINY, advance, placed_like_the_trainer  # tests/ is on sys.path under pytest (rootdir-less modules)
 
 
 def _rows(log_dir: Path) -> list[dict]:
@@ -42,7 +45,8 @@ def _stored_in(log_dir: Path, argv: list[str]) -> replay_lib.Transition:
     """The transitions in the final checkpoint of the run in `log_dir` (rows [0, size) of the replay)."""
     trainer = train.Trainer(resolve_config(argv + ["--log-dir", "unused"]), planner_pool=False)
     try:
-        template = {"agent": trainer._init_agent(jax.random.PRNGKey(0)), "replay": replay_lib.init(trainer.buffer),
+        template = {"agent": trainer.steps.init_agent(jax.random.PRNGKey(0)),
+                    "replay": replay_lib.init(trainer.steps.buffer),
                     "key": jax.random.PRNGKey(0)}
     finally:
         trainer.close()
@@ -88,30 +92,34 @@ def test_every_system_traces_on_every_task(task):
     small = ["--env", task, "--num-envs", "2", "--replay-capacity", "64", "--batch-size", "8", "--update-chunk", "2",
              "--start-steps", "8", "--log-dir", "unused"]
     for algo in ALGORITHMS:
-        trainer = train.Trainer(resolve_config(small + ["--algo", algo]), planner_pool=False)
-        agent = jax.eval_shape(trainer._init_agent, key)
-        rs = jax.eval_shape(trainer._init_rollout, key)
-        replay = jax.eval_shape(trainer._init_replay)
-        # `decide` = sample (per sampling mode) -> route: the route's shapes follow u's, traced once (under
-        # eval_shape a stochastic sample's u would make it trace again: 8 s per IK system and task).
-        for flags in ({"random_actions": True}, {}, {"deterministic": True}):
-            u = jax.eval_shape(functools.partial(trainer._sample_actions, **flags), rs.env.obs, agent.policy_params,
-                               key)
-            assert u.shape == (2, trainer.spec.action_size) and u.dtype == jnp.float32
-        rs2, requests = jax.eval_shape(trainer._route, rs, u)
-        assert rs2.option_action.shape == (2, trainer.spec.action_size)
-        assert requests.goal.shape == (2, trainer.env.dof)
-        target, stepping, q_ref = jax.eval_shape(trainer._step_targets, rs)
-        assert target.shape == (2, trainer.env.dof + trainer.env.gripper_dim)
-        assert stepping.shape == (2,) and q_ref.shape == (2, trainer.env.dof)
+        steps = train.Trainer(resolve_config(small + ["--algo", algo]), planner_pool=False).steps
+        agent = jax.eval_shape(steps.init_agent, key)
+        rs = jax.eval_shape(steps.init_rollout, key)
+        replay = jax.eval_shape(steps.init_replay)
+        stats = jax.eval_shape(lambda: steps.init_stats(Counters(), 8, 1.0))
+        # `decide` = sample (per sampling mode; the warm-up flag is data) -> route: the route's shapes follow u's,
+        # traced once (under eval_shape a stochastic sample's u would make it trace again: 8 s per IK system).
+        for flags in ({}, {"deterministic": True}):
+            u = jax.eval_shape(functools.partial(steps.sample_actions, **flags), rs.env.obs, agent.policy_params,
+                               key, stats.warmup)
+            assert u.shape == (2, steps.spec.action_size) and u.dtype == jnp.float32
+        rs2, requests = jax.eval_shape(steps.route, rs, u)
+        assert rs2.option_action.shape == (2, steps.spec.action_size)
+        assert requests.goal.shape == (2, steps.env.dof)
+        target, stepping, q_ref = jax.eval_shape(steps.step_targets, rs)
+        assert target.shape == (2, steps.env.dof + steps.env.gripper_dim)
+        assert stepping.shape == (2,) and q_ref.shape == (2, steps.env.dof)
         # `step_envs` returns the batch state and the step's results (the same fields, mjx_data dropped).
         env_state, stepped = rs.env, rs.env.replace(mjx_data=None)
-        rs3, replay3, out = jax.eval_shape(trainer._finish_and_store, rs, replay, env_state, stepped, key, True)
-        assert out.option.action.shape == (2, trainer.spec.action_size)
-        assert out.reused_mask.shape == (2 * trainer.spec.reuse_m,)
-        assert _signature(rs3) == _signature(rs)
-        new_agent, _ = jax.eval_shape(trainer._update, agent, replay3, key)
-        assert _signature(new_agent) == _signature(agent)
+        rs3, replay3, stats3, out = jax.eval_shape(steps.finish_and_store, rs, replay, stats, env_state, stepped, key)
+        assert out.option.action.shape == (2, steps.spec.action_size)
+        assert out.reused_mask.shape == (2 * steps.spec.reused_per_path,)
+        assert steps.spec.reused_per_path == (steps.spec.reuse_m if steps.spec.mode.uses_planner else 0)
+        assert _signature(rs3) == _signature(rs) and _signature(stats3) == _signature(stats)
+        rs4, episodes = jax.eval_shape(steps.finish_episodes, rs, env_state, stepped, key)
+        assert _signature(rs4) == _signature(rs) and episodes.mask.shape == (2,)
+        new_agent, stats4 = jax.eval_shape(steps.pay_debt, agent, replay3, stats3, key)
+        assert _signature(new_agent) == _signature(agent) and _signature(stats4) == _signature(stats)
 
 
 def _signature(tree) -> tuple:
@@ -122,10 +130,10 @@ def test_no_obstacles_builds_the_uncluttered_task():
     cluttered = train.Trainer(resolve_config(["--env", "sawyer_assembly", "--algo", "sac", "--log-dir", "x"]))
     clean = train.Trainer(resolve_config(["--env", "sawyer_assembly", "--algo", "sac", "--no-obstacles",
                                           "--log-dir", "x"]))
-    assert clean.env.mj_model.nbody < cluttered.env.mj_model.nbody
-    assert clean.env.obs_size == cluttered.env.obs_size
-    names = {m.env.mj_model.body(i).name for m in (cluttered,) for i in range(m.env.mj_model.nbody)}
-    clean_names = {clean.env.mj_model.body(i).name for i in range(clean.env.mj_model.nbody)}
+    assert clean.steps.env.mj_model.nbody < cluttered.steps.env.mj_model.nbody
+    assert clean.steps.env.obs_size == cluttered.steps.env.obs_size
+    names = {m.steps.env.mj_model.body(i).name for m in (cluttered,) for i in range(m.steps.env.mj_model.nbody)}
+    clean_names = {clean.steps.env.mj_model.body(i).name for i in range(clean.steps.env.mj_model.nbody)}
     assert {"0_part0", "1_part1", "2_part2"} <= names and not {"0_part0", "1_part1", "2_part2"} & clean_names
 
 
@@ -196,8 +204,8 @@ def test_sac_large_never_plans_and_stores_multi_step_options(tmp_path):
 
 def test_sac_large_h1_flag_reaches_the_collector():
     t = train.Trainer(resolve_config(TINY + ["--algo", "sac_large", "--sac-large-h1", "--log-dir", "x"]))
-    assert t.spec.mode.store_h1 and t.spec.mode.SPLITS_LARGE and not t.spec.mode.uses_planner
-    np.testing.assert_allclose(float(t.spec.space.omega), 0.1)  # linear u * dq_mp
+    assert t.steps.spec.mode.store_h1 and t.steps.spec.mode.SPLITS_LARGE and not t.steps.spec.mode.uses_planner
+    np.testing.assert_allclose(float(t.steps.spec.space.omega), 0.1)  # linear u * dq_mp
 
 
 # ---- MoPA-TD3 ------------------------------------------------------------------------------------
@@ -276,7 +284,7 @@ SAWYER_SYSTEMS = {
                                   for a in SAWYER_SYSTEMS])
 def test_every_system_runs_on_sawyer_lift(algo, tmp_path):
     """A tiny end-to-end run per system on Sawyer Lift (gripper, grasp-aware planning, 7-DoF IK with
-    rotation); the physics step is compiled once for all of them (`Trainer._step_envs`)."""
+    rotation); the physics step is compiled once for all of them (`DeviceSteps.step_envs`)."""
     extra, planner, action_size = SAWYER_SYSTEMS[algo]
     log_dir = tmp_path / algo
     # Random warm-up of 8 transitions, then the policy; updates in chunks of 4.
@@ -337,7 +345,7 @@ def _lift_hold(t, rs, gripper):
     from mopa_jax.rollout import FOLLOW
 
     n = N_LIFT
-    q = rs.env.mjx_data.qpos[:, t.env.robot_qpos_ids]
+    q = rs.env.mjx_data.qpos[:, t.steps.env.robot_qpos_ids]
     rs = rs.replace(mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
                     path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
                     from_planner=jnp.zeros((n,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
@@ -353,23 +361,23 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
 
     t = lift_trainer
     key = jax.random.PRNGKey(21)
-    rs = _lift_hold(t, t._init_rollout(key), [1.0] * N_LIFT)
+    rs = _lift_hold(t, t.steps.init_rollout(key), [1.0] * N_LIFT)
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True),
                     option_action=rs.option_action.at[0].set(jnp.array([0.9, 0, 0, 0, 0, 0, 0, 1.0])))
     q0 = np.asarray(rs.path[0, 0])
-    n_way, length = 6, t.spec.max_path_len
+    n_way, length = 6, t.steps.spec.max_path_len
     path = np.zeros((N_LIFT, length + 1, 7), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.27, 0, 0, 0, 0, 0, 0])
     ids = np.full(N_LIFT, N_LIFT)  # one result (env 0); the other rows are padding (`pack_plans`)
     ids[0] = 0
-    rs = t._receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
-    replay = replay_lib.init(t.buffer)
+    rs = t.steps.receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
+    replay = replay_lib.init(t.steps.buffer)
     for k in range(n_way):
-        rs, replay, out = t._advance(rs, replay, jax.random.fold_in(key, k), False)
+        rs, replay, out = advance(t, rs, replay, jax.random.fold_in(key, k))
     assert bool(out.option_mask[0]) and float(out.option.steps[0]) == n_way
     fingers = np.asarray(out.option.next_obs[0, 14:16])
     assert np.all(fingers > 0.015), f"the closing command was executed along the path: {fingers}"
-    m = t.spec.reuse_m
+    m = t.steps.spec.reused_per_path
     mask = np.asarray(out.reused_mask).reshape(N_LIFT, m)[0]
     action = np.asarray(out.reused.action).reshape(N_LIFT, m, 8)[0][mask]
     steps = np.asarray(out.reused.steps).reshape(N_LIFT, m)[0][mask]
@@ -378,26 +386,26 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
     # The joint part is f^-1 of the planned displacement (0.045 rad per waypoint on joint 0).
     for a, h in zip(action, steps):
         delta = np.concatenate([[0.045 * h], np.zeros(6), [1.0]])
-        np.testing.assert_allclose(a, inverse_rescale_action(delta, t.spec.space), atol=1e-4)
+        np.testing.assert_allclose(a, inverse_rescale_action(delta, t.steps.spec.space), atol=1e-4)
 
 
 def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
-    """A failed plan delivered by `Trainer._deliver` with the decision's gripper command 1.0: one env step in
+    """A failed plan delivered by the trainer's `PlannerLink.deliver` with the decision's gripper command 1.0: one env step in
     which the fingers stay put (the original simulated nothing), stored as H = 1 with the policy's u."""
     from mopa_jax.planner.planner import failed_result
     from mopa_jax.rollout import WAIT
 
     t = lift_trainer
     key = jax.random.PRNGKey(22)
-    rs = _lift_hold(t, t._init_rollout(key), [1.0] * N_LIFT)
+    rs = _lift_hold(t, t.steps.init_rollout(key), [1.0] * N_LIFT)
     u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 1.0]] + [[0.0] * 8] * (N_LIFT - 1))
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True), option_action=u)
     obs0 = np.asarray(rs.env.obs[0])
     q0 = obs0[:7]
     waiting = {(0, -1)}
-    t._stash[(0, -1)] = failed_result(q0, q0 + 0.45, "no exact solution (test)")
-    rs = t._deliver(rs, waiting, train.Counters(), block=False)
-    rs, _, out = t._advance(rs, replay_lib.init(t.buffer), key, False)
+    t.link.stash[(0, -1)] = failed_result(q0, q0 + 0.45, "no exact solution (test)")
+    rs = t.link.deliver(Lane(TRAIN_ID_OFFSET, waiting), rs, Counters(), block=False)
+    rs, _, out = advance(t, rs, replay_lib.init(t.steps.buffer), key)
     assert bool(out.option_mask[0]) and float(out.option.steps[0]) == 1.0
     np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
     after = np.asarray(out.option.next_obs)
@@ -431,14 +439,14 @@ def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     planner request must not attach the can (it lies in the bin, far from the new episode's gripper). Env 1
     holds it on the bin floor: still grasped, so its request attaches the can. Envs 2 and 3 repeat 0 and 1."""
     t = lift_trainer
-    env = t.env
+    env = t.steps.env
     key = jax.random.PRNGKey(23)
-    rs = t._init_rollout(key)
+    rs = t.steps.init_rollout(key)
     qpos = np.stack([_grasped_can_qpos(env, 1.25), _grasped_can_qpos(env, 0.8603)] * 2).astype(np.float32)
     data = rs.env.mjx_data.replace(qpos=jnp.asarray(qpos), qvel=jnp.zeros_like(rs.env.mjx_data.qvel))
     rs = rs.replace(env=rs.env.replace(mjx_data=data))
     rs = _lift_hold(t, rs, [1.0] * N_LIFT)
-    rs, _, out = t._advance(rs, replay_lib.init(t.buffer), key, False)
+    rs, _, out = advance(t, rs, replay_lib.init(t.steps.buffer), key)
     for e in (0, 2):
         assert bool(out.episodes.success[e]) and bool(out.option.done[e]), f"env {e} succeeded: a new episode began"
         assert not bool(out.episodes.mask[e + 1])
@@ -446,6 +454,6 @@ def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     assert grasped.tolist() == [0.0, 1.0] * 2
     assert np.asarray(rs.env.step_count).tolist() == [0, 1] * 2
     u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * N_LIFT)  # joint 0 beyond omega: every env calls the planner
-    rs, requests = t._route(rs, jax.device_put(u, rs.option_action.sharding))
+    rs, requests = t.steps.route(rs, jax.device_put(u, rs.option_action.sharding))
     assert np.asarray(requests.mask).tolist() == [True] * N_LIFT
     assert np.asarray(requests.attach).tolist() == [False, True] * 2

@@ -17,13 +17,12 @@ EVAL = {"success_rate": 0.5, "return": 1.5, "contact_force": 0.25, "episode_leng
 def test_eval_row_from_counters_window_and_timing(tmp_path):
     counters = Counters(env_steps=1000, transitions=300, planner_transitions=40, reused_transitions=100,
                         updates=64, plan_status=Counter(planned=30, failed=10, direct=2), plans_too_long=3,
-                        contact_overflow_steps=5, path_len_sum=420)
+                        contact_overflow_steps=5, path_len_sum=420, episodes=14, successes=9)
     assert counters.decisions == 200 and counters.plans == 42
-    window = Window(clock=100.0, env_steps=600, decisions=120)
+    window = Window(clock=100.0, env_steps=600, decisions=120, episodes=10, successes=7)  # 2 of 4 since
     losses = SimpleNamespace(critic_loss=np.float32(2.0), actor_loss=-1.0, alpha=0.5, entropy=-3.0)
     row = eval_row(counters, EVAL, now=110.0, start_wall=50.0, window=window,
-                   timing={"decide": 1.0, "env_step": 3.0}, train_success=[True, False, False, True],
-                   last_metrics=losses)
+                   timing={"decide": 1.0, "env_step": 3.0}, last_metrics=losses)
     assert set(row) == set(METRIC_FIELDS)
     assert row["wall_s"] == 60.0 and row["steps_per_s"] == 40.0 and row["decisions_per_s"] == 8.0
     assert row["plans"] == 42 and row["mean_path_len"] == 10.0
@@ -34,7 +33,7 @@ def test_eval_row_from_counters_window_and_timing(tmp_path):
     assert {k: row[k] for k in EVAL} == EVAL
     # Before any update and without finished training episodes: nan; no plans: a mean length of 0.
     empty = eval_row(Counters(), EVAL, now=1.0, start_wall=0.0, window=Window(0.0, 0, 0), timing={},
-                     train_success=[], last_metrics=SimpleNamespace(critic_loss=1.0, actor_loss=1.0))
+                     last_metrics=SimpleNamespace(critic_loss=1.0, actor_loss=1.0))
     assert math.isnan(empty["train_success_rate"]) and math.isnan(empty["alpha"])  # TD3: no alpha
     assert empty["mean_path_len"] == 0.0 and empty["time_decide"] == 0.0
     append_csv(tmp_path / "m.csv", row)

@@ -101,17 +101,17 @@ def test_tiny_mopa_sac_run_on_4_devices(tmp_path):
                    "--start-steps", "100", "--log-dir", str(log_dir)]
     out = _run_on_4_devices(f"""
         import csv
-        from mopa_jax import train
+        from mopa_jax import run_dir, train
         from mopa_jax.train_config import resolve_config
 
-        config = train.prepare_log_dir(resolve_config({argv!r}))
+        config = run_dir.prepare_log_dir(resolve_config({argv!r}))
         trainer = train.Trainer(config)
         try:
             trainer.run()
-            rs = trainer._init_rollout(jax.random.PRNGKey(0))
+            rs = trainer.steps.init_rollout(jax.random.PRNGKey(0))
         finally:
             trainer.close()
-        assert trainer.mesh.size == 4
+        assert trainer.steps.mesh.size == 4
         assert len(rs.env.obs.sharding.device_set) == 4 and not rs.env.obs.sharding.is_fully_replicated
         rows = list(csv.DictReader(open({str(log_dir / "metrics.csv")!r})))
         last = rows[-1]

@@ -16,9 +16,13 @@ import numpy as np
 import pytest
 
 from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax import collect
 from mopa_jax import evaluate
 from mopa_jax import replay as replay_lib
+from mopa_jax import run_dir
 from mopa_jax import train
+from mopa_jax.metrics import Counters
+from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, pack_plans
 from mopa_jax.train_config import resolve_config
 
 # Small and fast: 4 envs, 60-step episodes, a short warm-up, one planner worker.
@@ -29,6 +33,28 @@ TINY = ["--env", "push2d", "--num-envs", "4", "--horizon", "60", "--start-steps"
 
 def _rows(log_dir: Path) -> list[dict]:
     return list(csv.DictReader((log_dir / "metrics.csv").open()))
+
+
+def fresh_stats(trainer, transitions: int = 0):
+    """The device `RunStats` of a run that has stored `transitions` (warm-up of 0 steps, one update each)."""
+    return trainer.steps.init_stats(Counters(transitions=transitions), 0, 1.0)
+
+
+def advance(trainer, rs, replay, key):
+    """Training's advance (`collect.advance_and_store`) from fresh statistics: (rs, replay, step output)."""
+    rs, replay, _, out = collect.advance_and_store(trainer.steps, rs, replay, fresh_stats(trainer), key)
+    return rs, replay, out
+
+
+def load_run(trainer, ckpt_dir: Path):
+    """(agent, replay, meta) of the checkpoint in `ckpt_dir`, in the structure of `trainer`'s steps."""
+    import jax
+
+    steps = trainer.steps
+    template = {train.AGENT_KEY: jax.eval_shape(steps.init_agent, jax.random.PRNGKey(0)),
+                "replay": jax.eval_shape(steps.init_replay), "key": jax.random.PRNGKey(0)}
+    restored = ckpt_lib.load(ckpt_dir, template)
+    return restored["tree"][train.AGENT_KEY], restored["tree"]["replay"], restored["meta"]
 
 
 @pytest.fixture(scope="module")
@@ -45,11 +71,11 @@ def test_trainers_of_the_same_shapes_share_their_compiled_steps(trainer):
     host_only = ["--seed", "7", "--start-steps", "10", "--eval-episodes", "8", "--planner-workers", "3"]
     other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", *host_only, "--log-dir", "x"]),
                           planner_pool=False)
-    assert other.steps is trainer.steps and other._update is trainer._update
+    assert other.steps is trainer.steps and other.steps.update is trainer.steps.update
     wider = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--update-chunk", "8", "--log-dir", "x"]),
                           planner_pool=False)
-    assert wider.steps is not trainer.steps and wider._update is not trainer._update
-    assert wider.env is trainer.env and wider._step_envs is trainer._step_envs
+    assert wider.steps is not trainer.steps and wider.steps.update is not trainer.steps.update
+    assert wider.steps.env is trainer.steps.env and wider.steps.step_envs is trainer.steps.step_envs
     # ... and the same compiled reset (`rollout.compile_reset`) under its rollout zeros.
     assert wider.steps.init_rollout.args[0] is trainer.steps.init_rollout.args[0]
 
@@ -61,13 +87,13 @@ def test_init_rollout_is_the_compiled_reset_and_the_rollout_zeros(trainer):
     from mopa_jax.rollout import init_rollout
 
     key = jax.random.PRNGKey(5)
-    rs = trainer._init_rollout(key)
+    rs = trainer.steps.init_rollout(key)
     rs_key, reset_key = jax.random.split(key)
     reset = trainer.steps.init_rollout.args[0]
     np.testing.assert_array_equal(rs.key, rs_key)
     np.testing.assert_array_equal(rs.env.obs, reset(jax.random.split(reset_key, 4)).obs)
-    assert not np.allclose(rs.env.obs, trainer._init_rollout(jax.random.PRNGKey(6)).env.obs)
-    ref = jax.eval_shape(lambda k: init_rollout(trainer.env, trainer.spec, k, 4), key)
+    assert not np.allclose(rs.env.obs, trainer.steps.init_rollout(jax.random.PRNGKey(6)).env.obs)
+    ref = jax.eval_shape(lambda k: init_rollout(trainer.steps.env, trainer.steps.spec, k, 4), key)
     assert jax.tree.structure(rs) == jax.tree.structure(ref)
     assert [(a.shape, a.dtype) for a in jax.tree.leaves(rs)] == [(a.shape, a.dtype) for a in jax.tree.leaves(ref)]
     assert (np.asarray(rs.mode) == 0).all() and (np.asarray(rs.path_len) == 1).all()
@@ -98,24 +124,24 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     from mopa_jax.action_space import inverse_rescale_action
     from mopa_jax.rollout import FOLLOW, WAIT
 
-    env, gamma = trainer.env, trainer.spec.gamma
+    env, gamma = trainer.steps.env, trainer.steps.spec.gamma
     key = jax.random.PRNGKey(3)
-    rs = trainer._init_rollout(key)
-    params = trainer.networks.init_policy(key)
+    rs = trainer.steps.init_rollout(key)
+    params = trainer.steps.networks.init_policy(key)
     # Force env 0 to the planner branch with a large action, the others direct.
-    rs, req = trainer._decide(rs, params, key, random_actions=True)
+    rs, req = collect.decide(trainer.steps, rs, params, key, random_actions=True)
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True),
                     option_action=rs.option_action.at[0].set(jnp.full((4,), 0.9)))
     q0 = np.asarray(rs.path[0, 0])
     n_way = 6
-    path = np.zeros((4, trainer.spec.max_path_len + 1, 4), np.float32)
+    path = np.zeros((4, trainer.steps.spec.max_path_len + 1, 4), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.0, 0.0, 0.0, 0.5])
-    rs = trainer._receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path), jnp.array([n_way, 1, 1, 1]))
+    rs = trainer.steps.receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path), jnp.array([n_way, 1, 1, 1]))
     assert int(rs.mode[0]) == FOLLOW
-    replay = replay_lib.init(trainer.buffer)
+    replay = replay_lib.init(trainer.steps.buffer)
     outs, own_rewards, own_obs = [], [], [np.asarray(rs.env.obs[0])]
     for k in range(n_way):
-        rs, replay, out = trainer._advance(rs, replay, jax.random.fold_in(key, k), False)
+        rs, replay, out = advance(trainer, rs, replay, jax.random.fold_in(key, k))
         outs.append(out)
         data = _env0(rs.env.mjx_data)  # no episode ends in these 6 steps: the state after the step
         own_rewards.append(float(env._reward(data)[0]))
@@ -133,7 +159,7 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     # 0.01 rad of the path's end after 6 steps of 0.083 rad (below the actuators' ~0.099 rad/step).
     np.testing.assert_allclose(_joints(own_obs[-1]), path[0, n_way], atol=0.01)
     # Reused sub-segments come only from env 0 (the planner path), each with 1 <= H <= 6.
-    m = trainer.spec.reuse_m
+    m = trainer.steps.spec.reused_per_path
     mask = np.asarray(last.reused_mask).reshape(4, m)
     assert mask[0].any() and not mask[1:].any()
     reused = jax.tree.map(lambda x: np.asarray(x).reshape((4, m) + x.shape[1:])[0][mask[0]], last.reused)
@@ -145,9 +171,11 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
         assert 0 <= n < k <= n_way and steps == k - n
         np.testing.assert_allclose(_joints(obs), path[0, n], atol=0.01)  # the arm was at waypoint n
         np.testing.assert_allclose(reward, sum(gamma ** (i - n) * own_rewards[i] for i in range(n, k)), rtol=1e-5)
-        np.testing.assert_allclose(action, inverse_rescale_action(path[0, k] - path[0, n], trainer.spec.space),
+        np.testing.assert_allclose(action, inverse_rescale_action(path[0, k] - path[0, n], trainer.steps.spec.space),
                                    atol=1e-5)
-    assert int(replay.size) == 0, "store=False must not write to the replay"
+    # The replay holds what the steps stored (`advance` stores into the replay it is given; each call counted
+    # its own transitions from fresh statistics): every option and reused segment of the 6 steps.
+    assert int(replay.size) == sum(int(np.sum(o.option_mask)) + int(np.sum(o.reused_mask)) for o in outs) > 0
 
 
 def _alive(pid: int) -> bool:
@@ -167,7 +195,7 @@ def placed_like_the_trainer(trainer, rs):
     again for other input shardings (the physics step is the costly one)."""
     import jax
 
-    ref = trainer._init_rollout(jax.random.PRNGKey(0))
+    ref = trainer.steps.init_rollout(jax.random.PRNGKey(0))
     return jax.device_put(rs, jax.tree.map(lambda x: x.sharding, ref))
 
 
@@ -178,7 +206,7 @@ def _all_holding(trainer, rs, step_count=None):
     from mopa_jax.rollout import FOLLOW
 
     n = rs.mode.shape[0]
-    q = rs.env.mjx_data.qpos[:, trainer.env.robot_qpos_ids]
+    q = rs.env.mjx_data.qpos[:, trainer.steps.env.robot_qpos_ids]
     env = rs.env if step_count is None else rs.env.replace(step_count=jnp.full((n,), step_count, jnp.int32))
     rs = rs.replace(env=env, mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
                     path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
@@ -197,14 +225,17 @@ def test_contact_budget_overflows_are_counted_for_stepping_envs_only(trainer):
     from mopa_jax.rollout import WAIT
 
     key = jax.random.PRNGKey(6)
-    rs = _all_holding(trainer, trainer._init_rollout(key))
+    rs = _all_holding(trainer, trainer.steps.init_rollout(key))
     rs = placed_like_the_trainer(trainer, rs.replace(mode=rs.mode.at[3].set(WAIT)))  # env 3 waits for a plan
-    target, stepping, q_ref = trainer._step_targets(rs)
+    target, stepping, q_ref = trainer.steps.step_targets(rs)
     assert np.asarray(stepping).tolist() == [True, True, True, False]
-    env_state, stepped = trainer._step_envs(rs.env, target, stepping, q_ref)
+    env_state, stepped = trainer.steps.step_envs(rs.env, target, stepping, q_ref)
     stepped = stepped.replace(contact_overflow=jnp.array([True, False, True, True]))
-    _, _, out = trainer._finish_and_store(rs, replay_lib.init(trainer.buffer), env_state, stepped, key, False)
+    _, _, stats, out = trainer.steps.finish_and_store(rs, replay_lib.init(trainer.steps.buffer), fresh_stats(trainer),
+                                                      env_state, stepped, key)
     assert int(out.contact_overflow) == 2
+    # ... and the device statistics count them with the step's env steps.
+    assert int(stats.contact_overflow_steps) == 2 and int(stats.env_steps) == 3
 
 
 def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
@@ -220,12 +251,13 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
     from mopa_jax.rollout import finish_step
 
     key = jax.random.PRNGKey(5)
-    rs = _all_holding(trainer, trainer._init_rollout(key), step_count=trainer.env.horizon - 1)
-    target, stepping, q_ref = trainer._step_targets(rs)
-    env_state, stepped = trainer._step_envs(rs.env, target, stepping, q_ref)
+    rs = _all_holding(trainer, trainer.steps.init_rollout(key), step_count=trainer.steps.env.horizon - 1)
+    target, stepping, q_ref = trainer.steps.step_targets(rs)
+    env_state, stepped = trainer.steps.step_envs(rs.env, target, stepping, q_ref)
     assert np.all(np.asarray(stepped.done)) and np.all(np.asarray(stepped.truncated))
     assert not np.any(np.asarray(stepped.success))
-    _, _, out = trainer._finish_and_store(rs, replay_lib.init(trainer.buffer), env_state, stepped, key, False)
+    _, _, _, out = trainer.steps.finish_and_store(rs, replay_lib.init(trainer.steps.buffer), fresh_stats(trainer),
+                                                  env_state, stepped, key)
     assert np.all(np.asarray(out.option_mask)) and np.all(np.asarray(out.episodes.mask))
     np.testing.assert_array_equal(np.asarray(out.option.done), 0.0)
     np.testing.assert_array_equal(np.asarray(out.option.steps), 1.0)
@@ -235,17 +267,17 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
     np.testing.assert_allclose(np.asarray(y), 0.5 * np.asarray(out.option.reward) + 0.99 * 2.0, rtol=1e-6)
 
     terminal = train.Trainer(resolve_config(TINY + ["--timeout-terminal", "--log-dir", "unused"]), planner_pool=False)
-    assert terminal.spec.timeout_terminal
+    assert terminal.steps.spec.timeout_terminal
     # The same bookkeeping with the flag (reuse off: a smaller program to compile; no planner path here).
-    spec = dataclasses.replace(trainer.spec, timeout_terminal=terminal.spec.timeout_terminal, reuse_m=0)
-    _, out_t = jax.jit(functools.partial(finish_step, trainer.env, spec))(rs, env_state, stepped, key)
+    spec = dataclasses.replace(trainer.steps.spec, timeout_terminal=terminal.steps.spec.timeout_terminal, reuse_m=0)
+    _, out_t = jax.jit(functools.partial(finish_step, trainer.steps.env, spec))(rs, env_state, stepped, key)
     np.testing.assert_array_equal(np.asarray(out_t.option.done), 1.0)
     np.testing.assert_allclose(np.asarray(out_t.option.reward), np.asarray(out.option.reward))
 
 
 def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     """A failed plan (a real planner answer) and a plan longer than the path buffer, delivered by
-    `Trainer._deliver`: the failure is stored as one H = 1 transition of the policy's u that held the arm,
+    the trainer's `PlannerLink.deliver`: the failure is stored as one H = 1 transition of the policy's u that held the arm,
     with the env's own reward; the long plan runs (the buffer is the horizon: the time limit would end it
     first) and is counted. With a buffer shorter than the horizon it fails instead (`pack_plans`)."""
     import jax
@@ -256,9 +288,9 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     from mopa_jax.planner.planner import PlanResult, PlanStatus
     from mopa_jax.rollout import FOLLOW, WAIT
 
-    env = trainer.env
+    env = trainer.steps.env
     key = jax.random.PRNGKey(8)
-    rs = trainer._init_rollout(key)
+    rs = trainer.steps.init_rollout(key)
     u = jnp.array([[0.95, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, -0.9]] + [[0.0] * 4] * 2)
     rs = _all_holding(trainer, rs).replace(
         mode=jnp.array([WAIT, WAIT, FOLLOW, FOLLOW]), from_planner=jnp.array([True, True, False, False]),
@@ -269,19 +301,19 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     failed = MotionPlanner(env.planner_spec(), invalid_target="naive").plan(qpos[0], q[0] + [0.8, 0, 0, 0])
     assert failed.status is PlanStatus.FAILED
     # Env 1: a (made-up) plan of more waypoints than the buffer (= the 60-step horizon) holds.
-    length = trainer.spec.max_path_len
+    length = trainer.steps.spec.max_path_len
     assert length == env.horizon == 60
     long_path = q[1] + np.linspace(0.0, 1.0, length + 3)[:, None] * np.array([0.0, 0.0, 0.0, -0.3])
     too_long = PlanResult(path=long_path, status=PlanStatus.PLANNED, goal=long_path[-1])
     waiting = {(0, -1), (1, -2)}
-    trainer._stash.update({(0, -1): failed, (1, -2): too_long})
-    counters = train.Counters()
-    rs = trainer._deliver(rs, waiting, counters, block=False)
-    assert not waiting and not trainer._stash
+    trainer.link.stash.update({(0, -1): failed, (1, -2): too_long})
+    counters = Counters()
+    rs = trainer.link.deliver(Lane(TRAIN_ID_OFFSET, waiting), rs, counters, block=False)
+    assert not waiting and not trainer.link.stash
     assert counters.plan_status == {"failed": 1, "planned": 1} and counters.plans_too_long == 1
     assert np.asarray(rs.mode).tolist() == [FOLLOW] * 4 and np.asarray(rs.path_len).tolist() == [1, length, 1, 1]
     np.testing.assert_allclose(np.asarray(rs.path[1]), long_path[: length + 1], atol=1e-6)
-    rs1, _, out = trainer._advance(rs, replay_lib.init(trainer.buffer), key, False)
+    rs1, _, out = advance(trainer, rs, replay_lib.init(trainer.steps.buffer), key)
     assert np.asarray(out.option_mask).tolist() == [True, False, True, True]
     assert not np.any(np.asarray(out.reused_mask))
     assert float(out.option.steps[0]) == 1.0 and int(out.stored_planner) == 1
@@ -294,7 +326,7 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     assert float(out.option.done[0]) == 0.0
 
     # A buffer of 8 waypoints in 60-step episodes would cut the plan inside the episode: it fails (the hold).
-    ids, paths, lens, statuses, n_long = train.pack_plans([(1, too_long), (0, failed)], 4, 8, 60, env.dof)
+    ids, paths, lens, statuses, n_long = pack_plans([(1, too_long), (0, failed)], 4, 8, 60, env.dof)
     assert ids.tolist() == [1, 0, 4, 4] and lens.tolist() == [0, 0, 1, 1]
     assert statuses == {"failed": 2} and n_long == 1
     np.testing.assert_allclose(paths[0, :2], long_path[[0, 0]], atol=1e-6)
@@ -314,7 +346,7 @@ def mopa_run(tmp_path_factory, trainer):
     compiled steps); both parts' stdout is kept. Returns what the tests below check.
     """
     log_dir = tmp_path_factory.mktemp("mopa") / "run"
-    config = train.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "800",
                                                           "--start-steps", "100", "--status-interval-s", "0.001",
                                                           "--log-dir", str(log_dir)]))
     before = _children()  # the module's `trainer` fixture's worker
@@ -349,7 +381,7 @@ def mopa_run(tmp_path_factory, trainer):
         stop.set()
         watcher.join()
         part1.close()
-    sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
+    sac, replay, meta = load_run(trainer, log_dir / "checkpoint")
     interrupted = {"events": events, "stderr": err.getvalue(), "left_behind": _children() - before,
                    "alive": {pid for pid in seen if _alive(pid)}, "metrics": (log_dir / "metrics.csv").read_text(),
                    "meta": meta, "replay_size": int(replay.size), "agent_step": int(sac.step),
@@ -357,7 +389,7 @@ def mopa_run(tmp_path_factory, trainer):
     err, out = io.StringIO(), io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
         rc = train.main(["--log-dir", str(log_dir), "--resume"])
-    sac, replay, meta = evaluate.load_agent(trainer, log_dir / "checkpoint")
+    sac, replay, meta = load_run(trainer, log_dir / "checkpoint")
     resumed = {"rc": rc, "stderr": err.getvalue(), "left_behind": _children() - before, "meta": meta,
                "replay_size": int(replay.size), "agent_step": int(sac.step), "stdout": out.getvalue()}
     return log_dir, interrupted, resumed
@@ -443,6 +475,50 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
     assert config["total_steps"] == 800 and config["resume"] is False and config["num_envs"] == 4
 
 
+@pytest.mark.parametrize("algo, reads_per_iteration", [("mopa_sac", 1), ("sac", 0)])
+def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(algo, reads_per_iteration, tmp_path,
+                                                                             monkeypatch):
+    """Device-to-host transfers over 12 loop iterations (`Trainer.iterate`, warm-up, stores and update chunks
+    included): implicit ones are refused (`jax.transfer_guard_device_to_host("disallow")`: no `bool`, `int` or
+    `np.asarray` of a device array), explicit ones counted (`jax.device_get`). A MoPA-SAC iteration reads once,
+    the planner requests (the "finite" flag rides along), a SAC iteration never; the device statistics read
+    afterwards hold the iterations' env steps (the host's own count), stores and updates."""
+    import jax
+
+    config = resolve_config(TINY + ["--algo", algo, "--start-steps", "8", "--log-dir", str(tmp_path / "run")])
+    trainer = train.Trainer(config)
+    reads = []
+    device_get = jax.device_get
+
+    def counted_device_get(tree):
+        reads.append(len(jax.tree.leaves(tree)))
+        return device_get(tree)
+
+    try:
+        ckpt_dir = tmp_path / "run" / "checkpoint"
+        state, log = trainer.start(ckpt_dir)
+        stepped = 0
+        monkeypatch.setattr(jax, "device_get", counted_device_get)
+        with jax.transfer_guard_device_to_host("disallow"):
+            for _ in range(12):
+                state, n = trainer.iterate(state, log, ckpt_dir)
+                stepped += n
+            jax.block_until_ready(state)
+        monkeypatch.setattr(jax, "device_get", device_get)
+        assert len(reads) == 12 * reads_per_iteration, reads
+        trainer.read(ckpt_dir, state, log)
+    finally:
+        trainer.close()
+    c = log.counters
+    assert c.env_steps == stepped and bool(log.finite)
+    if algo == "sac":  # 4 one-step options an iteration; debt from the 2nd (8 stored): 44 = one chunk of 32 + 12
+        assert (stepped, c.transitions, c.updates, c.update_debt) == (48, 48, 32, 12.0)
+        assert c.plans == 0
+    else:  # envs waiting for a plan do not step; plans came back (the upload) and were installed
+        assert 0 < stepped < 48 and c.plans > 0 and c.updates % 32 == 0
+        assert c.updates + c.update_debt <= c.transitions
+
+
 def test_sac_baseline_never_plans(tmp_path, capsys):
     log_dir = tmp_path / "sac"
     rc = train.main(TINY + ["--algo", "sac", "--total-steps", "400", "--log-dir", str(log_dir)])
@@ -505,9 +581,9 @@ def _saved_run(tmp_path, *flags, steps=None) -> Path:
     """A log dir as a TINY MoPA-SAC run leaves it (config.json, and a checkpoint at env step `steps`), built
     without compiling anything: the checkpoint's arrays are a stand-in."""
     log_dir = tmp_path / "run"
-    config = train.prepare_log_dir(resolve_config(TINY + ["--total-steps", "800", "--log-dir", str(log_dir), *flags]))
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--total-steps", "800", "--log-dir", str(log_dir), *flags]))
     if steps is not None:
-        meta = {"counters": train.Counters(env_steps=steps).to_dict(), "config": json.loads(config.to_json())}
+        meta = {"counters": Counters(env_steps=steps).to_dict(), "config": json.loads(config.to_json())}
         ckpt_lib.save(log_dir / "checkpoint", {"x": np.zeros(2)}, meta=meta)
     return log_dir
 
@@ -558,7 +634,7 @@ def test_resume_mismatches_are_one_line_errors(tmp_path, capsys):
     assert "has no env step count" in refused()
     (log_dir / "checkpoint" / "meta.json").write_text("{not json")
     assert "cannot read" in refused()
-    meta = {"counters": train.Counters(env_steps=800).to_dict(), "config": json.loads((log_dir / "config.json").read_text())}
+    meta = {"counters": Counters(env_steps=800).to_dict(), "config": json.loads((log_dir / "config.json").read_text())}
     ckpt_lib.save(log_dir / "checkpoint", {"x": np.zeros(2)}, meta=meta)
     assert f"the run in {log_dir} is done (800 of 800 env steps); pass a larger --total-steps" in refused()
     meta["config"]["num_envs"] = 8  # another run's checkpoint, or config.json edited by hand

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from mopa_jax import evaluate, train
+from mopa_jax import evaluate, programs, run_dir, train
 from mopa_jax.agents import AGENTS, TD3
 from mopa_jax.agents.td3 import TD3Config
 from mopa_jax.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, PlannerSettings, TD3Settings,
@@ -55,7 +55,7 @@ def test_cli_reports_a_bad_group_value_in_one_line(tmp_path, capsys):
 
 def test_nested_config_json_round_trips_through_resume(tmp_path):
     log_dir = tmp_path / "run"
-    saved = train.prepare_log_dir(resolve_config(TINY + GROUP_FLAGS[:-2] + ["--log-dir", str(log_dir)]))
+    saved = run_dir.prepare_log_dir(resolve_config(TINY + GROUP_FLAGS[:-2] + ["--log-dir", str(log_dir)]))
     raw = json.loads((log_dir / "config.json").read_text())
     assert raw["td3"] == {"target_noise": 0.3, "noise_clip": 0.4, "action_noise": 0.2, "policy_delay": 3}
     assert raw["ik"] == {"action_range": 0.05}
@@ -73,7 +73,7 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
 
 def test_an_old_flat_config_json_is_a_one_line_error(tmp_path, capsys):
     log_dir = tmp_path / "run"
-    train.prepare_log_dir(resolve_config(TINY + ["--log-dir", str(log_dir)]))
+    run_dir.prepare_log_dir(resolve_config(TINY + ["--log-dir", str(log_dir)]))
     raw = json.loads((log_dir / "config.json").read_text())
     flat = {k: v for k, v in raw.items() if k not in ("td3", "ik", "planner")}
     flat.update(td3_target_noise=0.2, td3_noise_clip=0.5, td3_action_noise=0.1, td3_policy_delay=2,
@@ -91,19 +91,19 @@ def test_an_old_flat_config_json_is_a_one_line_error(tmp_path, capsys):
 def test_fixed_and_host_only_paths_name_config_fields():
     # Every leaf of a TrainConfig: the flags' paths plus the three fields that have no flag.
     leaves = set(FLAG_PATHS.values()) | {"preset.total_steps", "sac.reward_scale", "sac.discrete_actions"}
-    keyed = {path for path, _ in train.device_key(resolve_config(TINY))}
-    assert set(FIXED_ON_RESUME) <= keyed and set(train.HOST_ONLY_FIELDS) <= leaves
-    assert keyed | set(train.HOST_ONLY_FIELDS) == leaves and not keyed & set(train.HOST_ONLY_FIELDS)
+    keyed = {path for path, _ in programs.device_key(resolve_config(TINY))}
+    assert set(FIXED_ON_RESUME) <= keyed and set(programs.HOST_ONLY_FIELDS) <= leaves
+    assert keyed | set(programs.HOST_ONLY_FIELDS) == leaves and not keyed & set(programs.HOST_ONLY_FIELDS)
 
 
 def test_device_key_leaves_out_the_host_only_planner_settings():
     base = resolve_config(TINY)
     host = resolve_config(TINY + ["--planner-workers", "3", "--planner-algorithm", "rrt_star", "--invalid-target",
                                   "naive", "--no-planner-simplify", "--seed", "4"])
-    assert train.device_key(host) == train.device_key(base)
+    assert programs.device_key(host) == programs.device_key(base)
     for flags in (["--td3-policy-delay", "3"], ["--ik-action-range", "0.05"], ["--batch-size", "32"],
                   ["--max-path-len", "30"]):
-        assert train.device_key(resolve_config(TINY + flags)) != train.device_key(base), flags
+        assert programs.device_key(resolve_config(TINY + flags)) != programs.device_key(base), flags
 
 
 def test_every_algo_has_a_registered_agent_and_td3_reads_its_group():
