@@ -12,7 +12,8 @@ Training counts on the device (paper Alg. 1's counters: env steps, stored transi
 debt (one gradient update per stored transition after the warm-up, as clvrai/mopa-rl, `rl/trainer.py`), and
 `pay_debt` runs every update chunk the debt allows in one compiled call (a `lax.while_loop` of `lax.scan` chunks),
 keeping "every loss finite so far" on the device. The host reads `RunStats` only when it writes a metrics or status
-row or a checkpoint.
+row or a checkpoint. Without a planner nothing in an iteration needs the host, so `run_iterations` runs K whole
+iterations (decide -> advance -> store -> updates) of a `TrainState` in one compiled `lax.scan`.
 """
 
 from __future__ import annotations
@@ -33,16 +34,17 @@ from mopa_jax import replay as replay_lib
 from mopa_jax.agents import AGENTS
 from mopa_jax.metrics import Counters
 from mopa_jax.rollout import (EpisodeStats, RolloutSpec, StepOutput, compile_reset, compile_step_envs, finish_step,
-                              receive_plans, rollout_of, route_decisions, sample_actions, step_targets)
+                              receive_plans, rollout_of, route_decisions, sample_actions, step_envs, step_targets)
 from mopa_jax.train_config import TrainConfig
 
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
 # two configs that differ in these alone build the same device programs (`device_steps`). `start_steps` and
-# `updates_per_transition` reach the device as data (`RunStats.start_steps`, `.updates_per_transition`).
+# `updates_per_transition` reach the device as data (`RunStats.start_steps`, `.updates_per_transition`),
+# `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner.workers", "planner.algorithm", "planner.invalid_target",
                     "planner.simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
                     "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every",
-                    "status_interval_s")
+                    "status_interval_s", "iterations_per_call")
 
 
 @struct.dataclass
@@ -141,6 +143,38 @@ def pay_debt(update_many: Callable[..., tuple[Any, Any]], chunk: int, agent, rep
     return agent, stats
 
 
+@struct.dataclass
+class TrainState:
+    """The device state of a training run between loop iterations."""
+
+    agent: Any  # the agent state (SACState / TD3State)
+    replay: Any
+    rs: Any  # the training RolloutState
+    stats: RunStats
+    key: jax.Array
+
+
+def run_iterations(env, spec: RolloutSpec, networks, update_many: Callable[..., tuple[Any, Any]], chunk: int,
+                   state: TrainState, num_iterations: int) -> TrainState:
+    """`num_iterations` training iterations of a mode without the planner in one `lax.scan`: decide (the warm-up
+    flag of `state.stats`) -> advance -> store and count -> `pay_debt`, as the trainer's loop does them one by one."""
+    if spec.mode.uses_planner:
+        raise ValueError(f"{type(spec.mode).__name__} plans on the host: its iterations cannot run on the device alone")
+
+    def one_iteration(state: TrainState, _) -> tuple[TrainState, None]:
+        key, k_decide, k_advance, k_update = jax.random.split(state.key, 4)
+        u = sample_actions(spec, networks, state.rs.env.obs, state.agent.policy_params, k_decide, state.stats.warmup)
+        rs, _ = route_decisions(env, spec, state.rs, u)
+        target, stepping, q_ref = step_targets(env, spec, rs)
+        env_state, stepped = step_envs(env, rs.env, target, stepping, q_ref)
+        rs, replay, stats, _ = finish_and_store(env, spec, rs, state.replay, state.stats, env_state, stepped,
+                                                k_advance)
+        agent, stats = pay_debt(update_many, chunk, state.agent, replay, stats, k_update)
+        return TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key), None
+
+    return jax.lax.scan(one_iteration, state, None, length=num_iterations)[0]
+
+
 @dataclass(frozen=True)
 class DeviceSteps:
     """The env, agent and replay layout of a config, and its jitted device steps (`device_steps`).
@@ -148,7 +182,8 @@ class DeviceSteps:
     `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is `rollout.decide`;
     `step_targets` -> `step_envs` -> `finish_and_store` (training: the replay insert and `RunStats`) or
     `finish_episodes` (evaluation: no replay) is `rollout.advance`; `receive` installs planner paths;
-    `pay_debt` runs the update chunks the debt allows.
+    `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (static K) runs K
+    whole iterations of a mode without the planner in one call.
     """
 
     env: envs.Env
@@ -173,6 +208,7 @@ class DeviceSteps:
     init_replay: Callable[[], Any]
     update: Callable[..., Any]
     pay_debt: Callable[..., Any]
+    run_iterations: Callable[..., Any]
 
     def init_stats(self, counters: Counters, start_steps: int, updates_per_transition: float) -> RunStats:
         """The device `RunStats` of a run at `counters` (replicated over the mesh)."""
@@ -260,7 +296,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         # evaluation's without either.
         step_targets=jax.jit(functools.partial(step_targets, env, spec), out_shardings=(env_split,) * 3),
         step_envs=compile_step_envs(env, mesh),
-        finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1, 2),
+        finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
                                  out_shardings=(rs_sharding, replay_sharding, replicated, None)),
         finish_episodes=jax.jit(functools.partial(finish_episodes, env, spec), out_shardings=(rs_sharding, None)),
         # `init_rollout` as the task's compiled reset (`compile_reset`: one program per task and batch, shared by
@@ -270,8 +306,11 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
             config.num_envs),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
         update=jax.jit(update_many, out_shardings=(replicated, None)),
-        pay_debt=jax.jit(functools.partial(pay_debt, update_many, config.update_chunk), donate_argnums=(0, 2),
+        pay_debt=jax.jit(functools.partial(pay_debt, update_many, config.update_chunk),
                          out_shardings=(replicated, replicated)),
+        run_iterations=jax.jit(functools.partial(run_iterations, env, spec, networks, update_many,
+                                                 config.update_chunk),
+                               static_argnames=("num_iterations",)),
     )
 
 

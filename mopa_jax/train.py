@@ -50,7 +50,6 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import jax
-from flax import struct
 
 import mopa_jax
 from mopa_jax import checkpoint as ckpt_lib
@@ -60,22 +59,11 @@ from mopa_jax import status as status_lib
 from mopa_jax.evaluator import Evaluator
 from mopa_jax.metrics import Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv, eval_row
 from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, PlannerLink, start_pool
-from mopa_jax.programs import RunStats, device_steps
+from mopa_jax.programs import TrainState, device_steps
 from mopa_jax.run_dir import TrainingError, prepare_log_dir
 from mopa_jax.train_config import TrainConfig, resolve_config
 
 AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
-
-
-@struct.dataclass
-class TrainState:
-    """The device state of a run between loop iterations."""
-
-    agent: Any  # the agent state (SACState / TD3State)
-    replay: Any
-    rs: Any  # the training RolloutState
-    stats: RunStats
-    key: jax.Array
 
 
 @dataclass
@@ -134,7 +122,7 @@ class Trainer:
                 if time.time() >= log.deadline:
                     out_of_time = True
                     break
-                state, stepped = self.iterate(state, log, ckpt_dir)  # decide -> plan -> advance -> store -> update
+                state, stepped = self._step(state, log, ckpt_dir)  # decide -> plan -> advance -> store -> update
                 bar.update(_bar_steps(bar, stepped, cfg.steps))
                 if self._eval_due(log):
                     state = self._log_eval(state, log, ckpt_dir, writer, bar)
@@ -200,6 +188,19 @@ class Trainer:
         log.counters.env_steps += stepped
         return TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key), stepped
 
+    def _step(self, state: TrainState, log: RunLog, ckpt_dir: Path) -> tuple[TrainState, int]:
+        """`iterations_per_call` iterations in one compiled call (no planner) if no row, checkpoint or end falls
+        inside them, else one `iterate`; returns the new state and the env steps taken."""
+        cfg, c = self.config, log.counters
+        k = cfg.iterations_per_call
+        if self.link is None and k > 1 and min(c.next_eval, c.next_ckpt, cfg.steps) - c.env_steps >= k * cfg.num_envs:
+            self.timer.start()
+            state = self.steps.run_iterations(state, num_iterations=k)
+            self._profile_lap("env_step", state)
+            c.env_steps += k * cfg.num_envs  # every env steps in every iteration without a planner
+            return state, k * cfg.num_envs
+        return self.iterate(state, log, ckpt_dir)
+
     def _profile_lap(self, phase: str, result: Any) -> None:
         """Lap `phase`; with `--profile` after waiting for `result` (no read), so the split is exact."""
         if self.config.profile:
@@ -230,7 +231,7 @@ class Trainer:
         """Start the metrics row's window, the `max_minutes` clock and the status line's window: now."""
         log.window = Window.now(log.counters)
         log.deadline = time.time() + 60 * self.config.max_minutes if self.config.max_minutes else math.inf
-        log.status_prev = self._snapshot(log)
+        log.status_prev = _snapshot(log, self.timer)
 
     def _eval_due(self, log: RunLog) -> bool:
         """An eval row is due every `eval_interval` env steps, at the end and when the time budget is spent."""
@@ -256,16 +257,10 @@ class Trainer:
         log.counters.next_eval += self.config.eval_interval
         return state.replace(key=key)
 
-    def _snapshot(self, log: RunLog) -> status_lib.Snapshot:
-        c = log.counters
-        return status_lib.Snapshot(clock=time.perf_counter(), env_steps=c.env_steps, updates=c.updates,
-                                   decisions=c.decisions, planner_decisions=c.planner_transitions, plans=c.plans,
-                                   episodes=c.episodes, successes=c.successes, phase_s=dict(self.timer.total))
-
     def _status(self, state: TrainState, log: RunLog, ckpt_dir: Path, bar) -> None:
         """Print the status line of the window since the last one."""
         self.read(ckpt_dir, state, log)
-        now = self._snapshot(log)
+        now = _snapshot(log, self.timer)
         _print_status(bar, self.config.progress, status_lib.status_line(
             log.status_prev, now, elapsed_s=time.time() - log.start_wall, total_steps=self.config.steps,
             planner=self.steps.spec.mode.uses_planner))
@@ -283,6 +278,14 @@ class Trainer:
             self.pool.close()
             self.pool = None
             self.link = None
+
+
+def _snapshot(log: RunLog, timer: PhaseTimer) -> status_lib.Snapshot:
+    """The status line's snapshot of the run's counters (as last read) and `timer`'s phase totals."""
+    c = log.counters
+    return status_lib.Snapshot(clock=time.perf_counter(), env_steps=c.env_steps, updates=c.updates,
+                               decisions=c.decisions, planner_decisions=c.planner_transitions, plans=c.plans,
+                               episodes=c.episodes, successes=c.successes, phase_s=dict(timer.total))
 
 
 @contextlib.contextmanager

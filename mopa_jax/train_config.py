@@ -203,6 +203,8 @@ class TrainConfig:
       start_steps: random-action transitions stored before the first update (the original's 10,000).
       updates_per_transition: gradient updates per stored transition (the original: 1).
       update_chunk: updates run per jitted `lax.scan` call.
+      iterations_per_call: loop iterations (decide, advance, store, updates) per compiled call, for an algo
+        without the planner (`programs.run_iterations`; the host reads nothing in between); 1 = one by one.
       replay_capacity: replay size in transitions.
       max_path_len: the path buffer in waypoints; 0 (default) = the task's horizon, which no env can execute
         past, so no plan is cut where it matters (a longer one runs until the time limit, as the original).
@@ -242,6 +244,7 @@ class TrainConfig:
     start_steps: int = 10_000
     updates_per_transition: float = 1.0
     update_chunk: int = 64
+    iterations_per_call: int = 1
     replay_capacity: int = 1_000_000
     max_path_len: int = 0
     timeout_terminal: bool = False
@@ -290,8 +293,10 @@ class TrainConfig:
         for name in ("total_steps", "start_steps", "video_every", "max_path_len"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.iterations_per_call > 1 and algo.mode.uses_planner:
+            raise ValueError(f"iterations_per_call > 1 needs an algo without the planner, not {self.algo}")
         for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "update_chunk",
-                     "replay_capacity"):
+                     "replay_capacity", "iterations_per_call"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.replay_capacity < max(self.sac.batch_size, self.start_steps):

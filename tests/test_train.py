@@ -475,17 +475,19 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
     assert config["total_steps"] == 800 and config["resume"] is False and config["num_envs"] == 4
 
 
-@pytest.mark.parametrize("algo, reads_per_iteration", [("mopa_sac", 1), ("sac", 0)])
-def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(algo, reads_per_iteration, tmp_path,
-                                                                             monkeypatch):
-    """Device-to-host transfers over 12 loop iterations (`Trainer.iterate`, warm-up, stores and update chunks
-    included): implicit ones are refused (`jax.transfer_guard_device_to_host("disallow")`: no `bool`, `int` or
-    `np.asarray` of a device array), explicit ones counted (`jax.device_get`). A MoPA-SAC iteration reads once,
-    the planner requests (the "finite" flag rides along), a SAC iteration never; the device statistics read
-    afterwards hold the iterations' env steps (the host's own count), stores and updates."""
+@pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
+def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(algo, per_call, reads_per_iteration,
+                                                                             tmp_path, monkeypatch):
+    """Device-to-host transfers over 12 loop iterations (the loop's `Trainer._step`: warm-up, stores and update
+    chunks included; SAC also as 3 calls of 4 iterations, `--iterations-per-call 4`): implicit ones are refused
+    (`jax.transfer_guard_device_to_host("disallow")`: no `bool`, `int` or `np.asarray` of a device array),
+    explicit ones counted (`jax.device_get`). A MoPA-SAC iteration reads once, the planner requests (the
+    "finite" flag rides along), a SAC iteration never; the device statistics read afterwards hold the
+    iterations' env steps (the host's own count), stores and updates, the same in one call as one by one."""
     import jax
 
-    config = resolve_config(TINY + ["--algo", algo, "--start-steps", "8", "--log-dir", str(tmp_path / "run")])
+    config = resolve_config(TINY + ["--algo", algo, "--start-steps", "8", "--iterations-per-call", str(per_call),
+                                    "--log-dir", str(tmp_path / "run")])
     trainer = train.Trainer(config)
     reads = []
     device_get = jax.device_get
@@ -500,8 +502,8 @@ def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(alg
         stepped = 0
         monkeypatch.setattr(jax, "device_get", counted_device_get)
         with jax.transfer_guard_device_to_host("disallow"):
-            for _ in range(12):
-                state, n = trainer.iterate(state, log, ckpt_dir)
+            for _ in range(12 // per_call):
+                state, n = trainer._step(state, log, ckpt_dir)
                 stepped += n
             jax.block_until_ready(state)
         monkeypatch.setattr(jax, "device_get", device_get)
