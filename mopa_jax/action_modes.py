@@ -24,7 +24,7 @@ The systems (one class each; `build(env, options)` makes the mode of a run from 
   applied) becomes a device path of ceil(max_j |dq_j| / dq_step) equal sub-steps executed directly (no
   planner, collisions possible), one SMDP transition with its true H (`store_h1` keeps the original's H = 1:
   clvrai/mopa-rl, `rl/rollouts.py`, which stores every split action as one step).
-- `DiscreteJoint` (MoPA-SAC Discrete, paper Sec. 5.1 "MoPA-SAC Discrete"): u ⊕ one_hot(k); k = 1 plans to q + f(u) with the linear
+- `DiscreteJoint` (MoPA-SAC Discrete, paper Sec. 4.2): u ⊕ one_hot(k); k = 1 plans to q + f(u) with the linear
   map u * dq_mp (the original's `normal`; its Push script used `piecewise` with omega = 0), k = 0 executes
   dq_step * u directly. Reused segments get k = 1 and are kept when the displacement exceeds dq_step (the
   original compared with omega = 1, so no segment ever passed: a quirk).

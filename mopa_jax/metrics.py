@@ -1,10 +1,10 @@
 """The training run's numbers: host counters, phase timing, the metrics.csv / TensorBoard rows, eval videos.
 
 `Counters` are the run's running totals as the host holds them (saved in checkpoints; the device counts them in
-`programs.RunStats`, which the host reads into them when it writes a row or a checkpoint); `PhaseTimer` splits the loop's host time
-into `status.PHASES`; `eval_row` turns the counters, the window since the last row and an evaluation into
-one metrics.csv row (a pure function); `append_csv` / `TensorBoard` write it; `EvalVideos` records every
-`video_every`-th evaluation's first episode of env 0 and writes it as an MP4.
+`programs.RunStats`, which the host reads into them when it writes a row or a checkpoint); `PhaseTimer` splits
+the loop's host time into `status.PHASES`; `eval_row` turns the counters, the window since the last row and an
+evaluation into one metrics.csv row (a pure function); `append_csv` / `TensorBoard` write it; `EvalVideos`
+records every `video_every`-th evaluation's first episode of env 0 and writes it as an MP4.
 """
 
 from __future__ import annotations

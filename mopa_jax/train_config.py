@@ -13,9 +13,10 @@ the groups nested. Task-preset fields (`--omega`,
 only what they name, and the fields of `FIXED_ON_RESUME` (array shapes, the task, the algorithm) are
 refused there.
 
-`ALGORITHMS` lists the paper's systems (Sec. 3 and the baselines of Sec. 4.2); each is an `Algorithm` (agent, action mode factory, and
-the two settings of the original's scripts that differ between MoPA and the baselines), so the trainer has one code
-path: the mode (`mopa_jax.action_modes`) carries what differs, whether it uses the planner included.
+`ALGORITHMS` lists the paper's systems (Sec. 3 and the baselines of Sec. 4.2); each is an `Algorithm` (agent,
+action mode factory, and the two settings of the original's scripts that differ between MoPA and the baselines),
+so the trainer has one code path: the mode (`mopa_jax.action_modes`) carries what differs, whether it uses the
+planner included.
 """
 
 from __future__ import annotations

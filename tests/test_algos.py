@@ -390,8 +390,8 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
 
 
 def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
-    """A failed plan delivered by the trainer's `PlannerLink.deliver` with the decision's gripper command 1.0: one env step in
-    which the fingers stay put (the original simulated nothing), stored as H = 1 with the policy's u."""
+    """A failed plan delivered by the trainer's `PlannerLink.deliver` with the decision's gripper command 1.0: one env
+    step in which the fingers stay put (the original simulated nothing), stored as H = 1 with the policy's u."""
     from mopa_jax.planner.planner import failed_result
     from mopa_jax.rollout import WAIT
 

@@ -287,10 +287,10 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
 
 
 def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
-    """A failed plan (a real planner answer) and a plan longer than the path buffer, delivered by
-    the trainer's `PlannerLink.deliver`: the failure is stored as one H = 1 transition of the policy's u that held the arm,
-    with the env's own reward; the long plan runs (the buffer is the horizon: the time limit would end it
-    first) and is counted. With a buffer shorter than the horizon it fails instead (`pack_plans`)."""
+    """A failed plan (a real planner answer) and a plan longer than the path buffer, delivered by the
+    trainer's `PlannerLink.deliver`: the failure is stored as one H = 1 transition of the policy's u that held
+    the arm, with the env's own reward; the long plan runs (the buffer is the horizon: the time limit would end
+    it first) and is counted. With a buffer shorter than the horizon it fails instead (`pack_plans`)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
