@@ -222,7 +222,7 @@ def decide(env: Env, spec: RolloutSpec, networks: SACNetworks, rs: RolloutState,
 
     `random_actions` draws the mode's warm-up action (u ~ U[-1, 1]); `deterministic` uses tanh(mean).
     The composition `sample_actions` -> `route_decisions` (the trainer jits them apart, so that the
-    routing, with the IK of the end-effector systems, compiles once for the three sampling modes).
+    routing, with the IK of the end-effector systems, compiles once for both sampling modes).
     """
     u = sample_actions(spec, networks, rs.env.obs, policy_params, key, random_actions, deterministic)
     return route_decisions(env, spec, rs, u)

@@ -104,3 +104,28 @@ def test_a_relative_log_dir_is_recorded_absolute_and_the_run_plots_from_relative
         assert plot.main(["run", "--out", "curves/success.png"]) == 0
     assert capsys.readouterr().out.strip() == str(tiny_run.parent / "curves" / "success.png")
     assert (tiny_run.parent / "curves" / "success.png").stat().st_size > 1000
+
+
+def test_load_agent_reads_the_agent_alone(tiny_run):
+    """`evaluate.load_agent` restores the agent without the replay: a config whose replay has another capacity
+    (another shape of every replay array) loads the run's agent, the same arrays as the full checkpoint's."""
+    import jax
+    import numpy as np
+
+    from mopa_jax import checkpoint as ckpt_lib
+    from mopa_jax.train_config import resolve_config
+
+    ckpt_dir = tiny_run / "checkpoint"
+    other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--replay-capacity", "30000",
+                                                 "--log-dir", "unused"]), planner_pool=False).steps
+    agent, meta = evaluate.load_agent(other, ckpt_dir)
+    assert meta["counters"]["env_steps"] >= 400
+    with pytest.raises(ckpt_lib.CheckpointError, match="replay"):  # the whole tree of this config does not fit
+        ckpt_lib.load(ckpt_dir, {train.AGENT_KEY: jax.eval_shape(other.init_agent, jax.random.PRNGKey(0)),
+                                 "replay": jax.eval_shape(other.init_replay), "key": jax.random.PRNGKey(0)})
+    same = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--log-dir", "unused"]), planner_pool=False).steps
+    template = {train.AGENT_KEY: jax.eval_shape(same.init_agent, jax.random.PRNGKey(0)),
+                "replay": jax.eval_shape(same.init_replay), "key": jax.random.PRNGKey(0)}
+    want = ckpt_lib.load(ckpt_dir, template)["tree"][train.AGENT_KEY]
+    for a, b in zip(jax.tree.leaves(agent), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
