@@ -7,7 +7,7 @@ none of those. The steps split the collector's pure functions (`rollout.decide` 
 `route_decisions`, `rollout.advance` = `step_targets` -> `step_envs` -> `finish_step`) so that the physics
 (`rollout.compile_step_envs`) and the reset compile once per task and batch, whatever the algorithm.
 
-Training counts on the device (paper Alg. 1's counters: env steps, stored transitions by kind, episodes, updates):
+Training counts on the device (env steps, stored transitions by kind, episodes, successes, contact overflows, updates):
 `finish_and_store` inserts an advance's transitions and adds them to `RunStats`, which also keeps the update
 debt (one gradient update per stored transition after the warm-up, as clvrai/mopa-rl, `rl/trainer.py`), and
 `pay_debt` runs every update chunk the debt allows in one compiled call (a `lax.while_loop` of `lax.scan` chunks),
