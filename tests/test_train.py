@@ -493,36 +493,53 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
 @pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
 def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(algo, per_call, reads_per_iteration,
                                                                              tmp_path, monkeypatch):
-    """Device-to-host transfers over 12 loop iterations (the loop's `Trainer._step`: warm-up, stores and update
-    chunks included; SAC also as 3 calls of 4 iterations, `--iterations-per-call 4`): implicit ones are refused
-    (`jax.transfer_guard_device_to_host("disallow")`: no `bool`, `int` or `np.asarray` of a device array),
-    explicit ones counted (`jax.device_get`). A MoPA-SAC iteration reads once, the planner requests (the
-    "finite" flag rides along), a SAC iteration never; the device statistics read afterwards hold the
-    iterations' env steps (the host's own count), stores and updates, the same in one call as one by one."""
+    """Device-to-host reads over 12 loop iterations (the loop's `Trainer._step`: warm-up, stores and update
+    chunks included; SAC also as 3 calls of 4 iterations, `--iterations-per-call 4`). Explicit reads
+    (`jax.device_get`) are counted, and so are implicit ones: every fetch of a device array's value outside them
+    (`bool`, `int`, `float`, `.item()`, `.tolist()` of a `jax.Array` go through `ArrayImpl._value`; on an
+    accelerator `jax.transfer_guard_device_to_host("disallow")` also refuses them, on the CPU it sees none). A
+    MoPA-SAC iteration reads once, the planner requests (the "finite" flag rides along), a SAC iteration never
+    (after a first call that traces the steps);
+    the device statistics read afterwards hold the iterations' env steps (the host's own count), stores and
+    updates, the same in one call as one by one."""
     import jax
+    from jax._src import array as jax_array
 
     config = resolve_config(TINY + ["--algo", algo, "--start-steps", "8", "--iterations-per-call", str(per_call),
                                     "--log-dir", str(tmp_path / "run")])
     trainer = train.Trainer(config)
-    reads = []
-    device_get = jax.device_get
+    explicit, implicit, inside = [], [], []
+    device_get, value = jax.device_get, jax_array.ArrayImpl._value
 
     def counted_device_get(tree):
-        reads.append(len(jax.tree.leaves(tree)))
-        return device_get(tree)
+        explicit.append(len(jax.tree.leaves(tree)))
+        inside.append(True)
+        try:
+            return device_get(tree)
+        finally:
+            inside.pop()
+
+    def counted_value(array):
+        if not inside and array._npy_value is None:  # a fetch from the device, not the cached copy
+            implicit.append(array.shape)
+        return value.fget(array)
 
     try:
         ckpt_dir = tmp_path / "run" / "checkpoint"
+        # One call on a state of its own first: tracing reads the constants the steps close over (the MJX model).
+        trainer._step(*trainer.start(ckpt_dir), ckpt_dir)
         state, log = trainer.start(ckpt_dir)
         stepped = 0
         monkeypatch.setattr(jax, "device_get", counted_device_get)
+        monkeypatch.setattr(jax_array.ArrayImpl, "_value", property(counted_value))
         with jax.transfer_guard_device_to_host("disallow"):
             for _ in range(12 // per_call):
                 state, n = trainer._step(state, log, ckpt_dir)
                 stepped += n
             jax.block_until_ready(state)
-        monkeypatch.setattr(jax, "device_get", device_get)
-        assert len(reads) == 12 * reads_per_iteration, reads
+        monkeypatch.undo()
+        assert not implicit, implicit
+        assert len(explicit) == 12 * reads_per_iteration, explicit
         trainer.read(ckpt_dir, state, log)
     finally:
         trainer.close()
