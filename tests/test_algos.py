@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from mopa_jax import checkpoint as ckpt_lib
-from mopa_jax import collect
 from mopa_jax import replay as replay_lib
 from mopa_jax import train
 from mopa_jax.metrics import Counters

@@ -17,7 +17,6 @@ import pytest
 
 from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import collect
-from mopa_jax import evaluate
 from mopa_jax import replay as replay_lib
 from mopa_jax import run_dir
 from mopa_jax import train
