@@ -182,8 +182,8 @@ class DeviceSteps:
     `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is `rollout.decide`;
     `step_targets` -> `step_envs` -> `finish_and_store` (training: the replay insert and `RunStats`) or
     `finish_episodes` (evaluation: no replay) is `rollout.advance`; `receive` installs planner paths;
-    `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (static K) runs K
-    whole iterations of a mode without the planner in one call.
+    `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (K static and
+    positional) runs K whole iterations of a mode without the planner in one call.
     """
 
     env: envs.Env
@@ -278,6 +278,8 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     replay_sharding = parallel.replay_shardings(mesh, jax.eval_shape(init_replay_fn))
     replicated = parallel.replicated(mesh)
     env_split = parallel.split_leading(mesh)
+    state_sharding = TrainState(agent=replicated, replay=replay_sharding, rs=rs_sharding, stats=replicated,
+                                key=replicated)
     update_many = functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                     batch_sharding=env_split)
     return DeviceSteps(
@@ -308,9 +310,11 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         update=jax.jit(update_many, out_shardings=(replicated, None)),
         pay_debt=jax.jit(functools.partial(pay_debt, update_many, config.update_chunk),
                          out_shardings=(replicated, replicated)),
+        # Explicit shardings: a state from `Trainer.start` and one from this call share one program.
         run_iterations=jax.jit(functools.partial(run_iterations, env, spec, networks, update_many,
                                                  config.update_chunk),
-                               static_argnames=("num_iterations",)),
+                               static_argnums=(1,), in_shardings=(state_sharding,),
+                               out_shardings=state_sharding),
     )
 
 

@@ -195,7 +195,7 @@ class Trainer:
         k = cfg.iterations_per_call
         if self.link is None and k > 1 and min(c.next_eval, c.next_ckpt, cfg.steps) - c.env_steps >= k * cfg.num_envs:
             self.timer.start()
-            state = self.steps.run_iterations(state, num_iterations=k)
+            state = self.steps.run_iterations(state, k)
             self._profile_lap("env_step", state)
             c.env_steps += k * cfg.num_envs  # every env steps in every iteration without a planner
             return state, k * cfg.num_envs
