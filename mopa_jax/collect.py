@@ -4,8 +4,8 @@ and evaluation: decide (device) -> planner round trip (host, `planner_link`) -> 
 Training's advance stores its transitions in the replay and counts them in the device `programs.RunStats`
 (`advance_and_store`); evaluation's keeps only the ended episodes (`advance_episodes`). The planner round trip
 (`plan`) is the iteration's one blocking device-to-host read, the planner requests, and its one upload, the
-finished plans; an iteration without a planner link reads nothing. `rollout.decide` / `rollout.advance` are the
-pure functions these compiled steps split up.
+finished plans; an iteration without a planner link reads nothing. Decide is `rollout.sample_actions` ->
+`rollout.route_decisions`, advance `rollout.step_targets` -> `step_envs` -> `finish_step`, each compiled apart.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 def decide(steps: "DeviceSteps", rs: "RolloutState", policy_params: Any, key: jax.Array,
            random_actions: jax.Array | bool = False, deterministic: bool = False
            ) -> tuple["RolloutState", "PlanRequests"]:
-    """`rollout.decide` on the device: (rollout state, planner requests). `random_actions` may be a device flag
+    """Decide on the device (`sample_actions` -> `route`): (rollout state, planner requests). `random_actions` may be a device flag
     (`RunStats.warmup`): nothing is read back."""
     u = steps.sample_actions(rs.env.obs, policy_params, key, random_actions, deterministic=deterministic)
     return steps.route(rs, u)
@@ -51,7 +51,7 @@ def plan(link: "PlannerLink | None", lane: "Lane | None", rs: "RolloutState", re
 
 def advance_and_store(steps: "DeviceSteps", rs: "RolloutState", replay: Any, stats: "RunStats", key: jax.Array
                       ) -> tuple["RolloutState", Any, "RunStats", "StepOutput"]:
-    """Training's `rollout.advance` on the device: its transitions into `replay`, its counts into `stats`.
+    """Training's advance on the device: its transitions into `replay`, its counts into `stats`.
     Returns (rollout state, replay, stats, step output)."""
     target, stepping, q_ref = steps.step_targets(rs)
     env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)
@@ -60,7 +60,7 @@ def advance_and_store(steps: "DeviceSteps", rs: "RolloutState", replay: Any, sta
 
 def advance_episodes(steps: "DeviceSteps", rs: "RolloutState", key: jax.Array
                      ) -> tuple["RolloutState", "EpisodeStats"]:
-    """Evaluation's `rollout.advance` on the device: no replay, no reuse. Returns (rollout state, the episodes that
+    """Evaluation's advance on the device: no replay, no reuse. Returns (rollout state, the episodes that
     ended)."""
     target, stepping, q_ref = steps.step_targets(rs)
     env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)

@@ -3,8 +3,8 @@ plus the run statistics the training steps count on the device (`RunStats`).
 
 `device_steps(config)` builds them once per process for each set of device-relevant settings (`device_key`).
 The collector (`collect`), the evaluator (`evaluator`) and the trainer (`train`) call them; this module imports
-none of those. The steps split the collector's pure functions (`rollout.decide` = `sample_actions` ->
-`route_decisions`, `rollout.advance` = `step_targets` -> `step_envs` -> `finish_step`) so that the physics
+none of those. The steps are the collector's pure functions compiled apart (decide = `sample_actions` ->
+`route_decisions`, advance = `step_targets` -> `step_envs` -> `finish_step`, all in `rollout`) so that the physics
 (`rollout.compile_step_envs`) and the reset compile once per task and batch, whatever the algorithm.
 
 Training counts on the device (env steps, stored transitions by kind, episodes, successes, contact overflows, updates):
@@ -41,10 +41,10 @@ from mopa_jax.train_config import TrainConfig
 # two configs that differ in these alone build the same device programs (`device_steps`). `start_steps` and
 # `updates_per_transition` reach the device as data (`RunStats.start_steps`, `.updates_per_transition`),
 # `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
-HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "planner.workers", "planner.algorithm", "planner.invalid_target",
-                    "planner.simplify", "eval_interval", "eval_episodes", "ckpt_interval", "start_steps",
-                    "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every",
-                    "status_interval_s", "iterations_per_call")
+HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
+                    "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes",
+                    "ckpt_interval", "start_steps", "updates_per_transition", "max_minutes", "resume", "progress",
+                    "profile", "video_every", "status_interval_s", "iterations_per_call")
 
 
 @struct.dataclass
@@ -179,9 +179,9 @@ def run_iterations(env, spec: RolloutSpec, networks, update_many: Callable[..., 
 class DeviceSteps:
     """The env, agent and replay layout of a config, and its jitted device steps (`device_steps`).
 
-    `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is `rollout.decide`;
+    `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is decide;
     `step_targets` -> `step_envs` -> `finish_and_store` (training: the replay insert and `RunStats`) or
-    `finish_episodes` (evaluation: no replay) is `rollout.advance`; `receive` installs planner paths;
+    `finish_episodes` (evaluation: no replay) is advance; `receive` installs planner paths;
     `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (K static and
     positional) runs K whole iterations of a mode without the planner in one call.
     """

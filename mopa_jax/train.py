@@ -103,7 +103,7 @@ class Trainer:
         if steps.spec.mode.uses_planner and planner_pool:
             self.pool = start_pool(config, steps.env)
             self.link = PlannerLink(self.pool, steps.receive, steps.spec.max_path_len, steps.env.horizon,
-                                    steps.env.dof, wait_s=5.0 * config.preset.planner_time_limit + 5.0)
+                                    steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0)
         self.evaluator = Evaluator(steps, self.link, config.num_envs, config.eval_episodes)
 
     def run(self) -> Path:

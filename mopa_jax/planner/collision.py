@@ -1,14 +1,16 @@
-"""State validity for the motion planner: CPU MuJoCo collision checks (paper Sec. 3.5, TASKS.md section 4).
+"""State validity for the motion planner: CPU MuJoCo collision checks (paper Sec. 3.5).
 
-A `CollisionChecker` owns its own `MjModel`/`MjData` built from the task's MJCF (no JAX). A full qpos
+The rule is the original's (clvrai/mopa-rl, `motion_planners/src/mujoco_ompl_interface.cpp`,
+`MujocoStateValidityChecker::isValid`). A `CollisionChecker` owns its own `MjModel`/`MjData` built from the task's MJCF (no JAX); a full qpos
 is valid iff its limited robot joints are inside their ranges and, after `mj_kinematics` +
 `mj_collision` (not `mj_forward`: the planner needs positions only), no contact has
 `dist <= contact_threshold` except the task's ignored pairs (a manipulated object against static
 scenery). Ignored pairs are resolved once into an (ngeom, ngeom) boolean matrix.
 
-Grasp-aware checking (the paper's "the object is considered part of the robot once it holds it";
-the original code has the mechanism but never enables it, TASKS.md section 4): `attach(qpos)` records
-the attached object's pose in the gripper body's frame; while attached, every check moves the object's
+Grasp-aware checking (the paper's "the object is considered part of the robot once it holds it", Sec. 3.5;
+the original code has the mechanism, `GlueTransformation` in the same file, but never enables it: its planner
+is built with the default `glue_bodies=[]` of `motion_planners/sampling_based_planner.py`, by
+`rl/planner_agent.py`): `attach(qpos)` records the attached object's pose in the gripper body's frame; while attached, every check moves the object's
 free joint rigidly with the gripper, ignores object-vs-gripper-subtree contacts (the fingers hold it) and
 no longer ignores object-vs-static contacts (the carried object must not pass through the scenery).
 """
@@ -18,6 +20,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from mopa_jax.names import name_id
 from mopa_jax.planner.spec import PlannerSpec
 
 _LIMIT_TOL = 1e-9
@@ -25,13 +28,6 @@ _LIMIT_TOL = 1e-9
 
 def _geom_name(model: mujoco.MjModel, geom_id: int) -> str:
     return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom_id) or f"geom{geom_id}"
-
-
-def _lookup(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
-    idx = mujoco.mj_name2id(model, kind, name)
-    if idx < 0:
-        raise ValueError(f"{kind.name.removeprefix('mjOBJ_').lower()} {name!r} not found in the planner model")
-    return idx
 
 
 def _body_geoms(model: mujoco.MjModel, body_id: int) -> np.ndarray:
@@ -90,8 +86,8 @@ class CollisionChecker:
         self._robot_index = slice(int(ids[0]), int(ids[0]) + len(ids)) if contiguous else ids
         self.num_checks = 0
 
-        body = lambda name: _lookup(plain, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
-        geom = lambda name: _lookup(plain, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
+        body = lambda name: name_id(plain, mujoco.mjtObj.mjOBJ_BODY, name)  # noqa: E731
+        geom = lambda name: name_id(plain, mujoco.mjtObj.mjOBJ_GEOM, name)  # noqa: E731
         ngeom = plain.ngeom
         self._ignore_detached = np.zeros((ngeom, ngeom), bool)
         for g1, g2 in spec.ignored_geom_pairs:
@@ -121,8 +117,8 @@ class CollisionChecker:
 
     def _setup_attachment(self, m: mujoco.MjModel, body_pairs) -> tuple:
         att = self.spec.attached
-        self._object_body = _lookup(m, mujoco.mjtObj.mjOBJ_BODY, att.object_body)
-        self._gripper_body = _lookup(m, mujoco.mjtObj.mjOBJ_BODY, att.gripper_body)
+        self._object_body = name_id(m, mujoco.mjtObj.mjOBJ_BODY, att.object_body)
+        self._gripper_body = name_id(m, mujoco.mjtObj.mjOBJ_BODY, att.gripper_body)
         jnt = m.body_jntadr[self._object_body]
         if m.body_jntnum[self._object_body] != 1 or m.jnt_type[jnt] != mujoco.mjtJoint.mjJNT_FREE:
             raise ValueError(f"attached object body {att.object_body!r} must have exactly one free joint")
