@@ -24,8 +24,8 @@ if TYPE_CHECKING:
 def decide(steps: "DeviceSteps", rs: "RolloutState", policy_params: Any, key: jax.Array,
            random_actions: jax.Array | bool = False, deterministic: bool = False
            ) -> tuple["RolloutState", "PlanRequests"]:
-    """Decide on the device (`sample_actions` -> `route`): (rollout state, planner requests). `random_actions` may be a device flag
-    (`RunStats.warmup`): nothing is read back."""
+    """Decide on the device (`sample_actions` -> `route`): (rollout state, planner requests). `random_actions` may
+    be a device flag (`RunStats.warmup`): nothing is read back."""
     u = steps.sample_actions(rs.env.obs, policy_params, key, random_actions, deterministic=deterministic)
     return steps.route(rs, u)
 
