@@ -498,7 +498,7 @@ def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(alg
     (`bool`, `int`, `float`, `.item()`, `.tolist()` of a `jax.Array` go through `ArrayImpl._value`; on an
     accelerator `jax.transfer_guard_device_to_host("disallow")` also refuses them, on the CPU it sees none). A
     MoPA-SAC iteration reads once, the planner requests (the "finite" flag rides along), a SAC iteration never
-    (after a first call that traces the steps);
+    (after two calls that trace the steps);
     the device statistics read afterwards hold the iterations' env steps (the host's own count), stores and
     updates, the same in one call as one by one."""
     import jax
@@ -525,8 +525,11 @@ def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(alg
 
     try:
         ckpt_dir = tmp_path / "run" / "checkpoint"
-        # One call on a state of its own first: tracing reads the constants the steps close over (the MJX model).
-        trainer._step(*trainer.start(ckpt_dir), ckpt_dir)
+        # Two calls on a state of their own first: tracing reads the constants the steps close over (the MJX model),
+        # and a fresh state's types differ from a stepped one's (the second call traces again).
+        warm, warm_log = trainer.start(ckpt_dir)
+        for _ in range(2):
+            warm, _ = trainer._step(warm, warm_log, ckpt_dir)
         state, log = trainer.start(ckpt_dir)
         stepped = 0
         monkeypatch.setattr(jax, "device_get", counted_device_get)
