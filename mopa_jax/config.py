@@ -101,8 +101,18 @@ def sawyer_assembly_preset() -> TaskPreset:
                       total_steps=1_500_000)
 
 
+def reach2d_preset() -> TaskPreset:
+    """2D Reach behind a wall (our task, not the paper's): 2D Push's ratio dq_mp / dq_step = 10 with twice its
+    steps (shorter paths: fewer env steps per episode), omega 0.7, M 15, horizon 60."""
+    return TaskPreset(
+        dq_step=0.2, dq_mp=1.2, omega=0.5, reuse_m=15, reward_scale=10.0, horizon=60, total_steps=20_000,
+        planner_time_limit=0.5, planner_range=0.3, ith_step_size=0.05, contact_threshold=-0.005, joint_margin=0.0,
+    )
+
+
 TASK_PRESETS = {
     "push2d": push2d_preset,
+    "reach2d": reach2d_preset,
     "sawyer_push": sawyer_push_preset,
     "sawyer_lift": sawyer_lift_preset,
     "sawyer_assembly": sawyer_assembly_preset,

@@ -113,6 +113,7 @@ IK_ACTION_RANGES = {
     ("push2d", False): 0.01, ("sawyer_push", False): 0.001, ("sawyer_lift", False): 0.001,
     ("sawyer_assembly", False): 0.001,
     ("push2d", True): 0.1, ("sawyer_push", True): 0.1, ("sawyer_lift", True): 0.2, ("sawyer_assembly", True): 0.2,
+    ("reach2d", False): 0.01, ("reach2d", True): 0.1,  # our task (no original script): 2D Push's
 }
 
 

@@ -1,7 +1,10 @@
-"""Success-rate curves: `python -m mopa_jax.plot LOGDIR [LOGDIR ...] --out curve.png`.
+"""Success-rate curves: `python -m mopa_jax.plot LOGDIR [LOGDIR ...] --out curve.png [--mean] [--csv curve.csv]`.
 
-Each LOGDIR is a training run's folder (it holds `metrics.csv` and `config.json`); several runs go
-on one figure, labelled `algo (env, seed)` unless `--labels` is given. Like the paper's Figure 4.
+Each LOGDIR is a training run's folder (it holds `metrics.csv` and `config.json`); several runs go on one figure,
+labelled `algo (env, seed)` unless `--labels` is given. With `--mean` the runs of one method (the same label
+without the seed, `algo (env)`, or the same `--labels` entry) are drawn as one curve: the mean over seeds with the
+band between the lowest and the highest seed, as in the paper's Figure 4 (mean and spread over seeds). `--csv`
+writes the drawn values (per method and env-step count: mean, min, max and each seed's value).
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ import csv
 import json
 import sys
 from pathlib import Path
+
+import numpy as np
 
 
 def read_metrics(log_dir: str | Path) -> dict[str, list[float]]:
@@ -22,27 +27,74 @@ def read_metrics(log_dir: str | Path) -> dict[str, list[float]]:
     return {k: [float(r[k]) if r[k] not in ("", None) else float("nan") for r in rows] for k in (rows[0] if rows else {})}
 
 
-def _label(log_dir: Path) -> str:
+def _config(log_dir: Path) -> dict | None:
     cfg_path = log_dir / "config.json"
-    if cfg_path.exists():
-        cfg = json.loads(cfg_path.read_text())
-        return f"{cfg['algo']} ({cfg['env']}, seed {cfg['seed']})"
-    return log_dir.name
+    return json.loads(cfg_path.read_text()) if cfg_path.exists() else None
+
+
+def _label(log_dir: Path, with_seed: bool = True) -> str:
+    cfg = _config(log_dir)
+    if cfg is None:
+        return log_dir.name
+    return f"{cfg['algo']} ({cfg['env']}, seed {cfg['seed']})" if with_seed else f"{cfg['algo']} ({cfg['env']})"
+
+
+def group_runs(log_dirs: list[str | Path], labels: list[str] | None = None) -> dict[str, list[Path]]:
+    """Runs by method: `labels[i]` or `algo (env)` of each run's config.json, in first-seen order."""
+    groups: dict[str, list[Path]] = {}
+    for i, d in enumerate(log_dirs):
+        groups.setdefault(labels[i] if labels else _label(Path(d), with_seed=False), []).append(Path(d))
+    return groups
+
+
+def seed_curves(runs: list[Path], metric: str = "success_rate") -> tuple[np.ndarray, np.ndarray]:
+    """(env steps (n,), values (seeds, n)) of `metric` of `runs`, on the env-step grid of the first run.
+
+    The evaluations of runs of one method fall at nearly the same env steps (the interval rounded up to whole
+    batch steps); each run is interpolated linearly onto the first run's steps (held flat up to half an
+    evaluation interval beyond its first or last row, NaN further out, so a shorter run does not count where it
+    has no data).
+    """
+    first = read_metrics(runs[0])
+    steps = np.asarray(first["env_steps"], float)
+    slack = 0.5 * float(np.median(np.diff(steps))) if len(steps) > 1 else 0.0
+    values = []
+    for run in runs:
+        m = read_metrics(run)
+        x, y = np.asarray(m["env_steps"], float), np.asarray(m[metric], float)
+        v = np.interp(steps, x, y)
+        values.append(np.where((steps >= x.min() - slack) & (steps <= x.max() + slack), v, np.nan))
+    return steps, np.asarray(values)
 
 
 def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | None = None,
-              metric: str = "success_rate", title: str | None = None) -> Path:
-    """Draw `metric` vs env steps for each run into the PNG `out`."""
+              metric: str = "success_rate", title: str | None = None, mean: bool = False,
+              csv_out: str | Path | None = None) -> Path:
+    """Draw `metric` vs env steps for each run (or, with `mean`, each method over its seeds) into the PNG `out`;
+    `csv_out`: also write the drawn values there."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for i, d in enumerate(log_dirs):
-        m = read_metrics(d)
-        label = labels[i] if labels else _label(Path(d))
-        ax.plot(m["env_steps"], m[metric], label=label, marker="o", markersize=3)
+    rows = []
+    if mean:
+        for name, runs in group_runs(log_dirs, labels).items():
+            steps, values = seed_curves(runs, metric)
+            with np.errstate(all="ignore"):
+                mid, lo, hi = np.nanmean(values, 0), np.nanmin(values, 0), np.nanmax(values, 0)
+            line, = ax.plot(steps, mid, label=f"{name}, {len(runs)} seed{'s' * (len(runs) > 1)}", marker="o",
+                            markersize=3)
+            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+            for k, s in enumerate(steps):
+                rows.append([name, int(s), mid[k], lo[k], hi[k], *values[:, k]])
+    else:
+        for i, d in enumerate(log_dirs):
+            m = read_metrics(d)
+            label = labels[i] if labels else _label(Path(d))
+            ax.plot(m["env_steps"], m[metric], label=label, marker="o", markersize=3)
+            rows += [[label, int(s), v, v, v, v] for s, v in zip(m["env_steps"], m[metric])]
     ax.set_xlabel("environment steps")
     ax.set_ylabel(metric.replace("_", " "))
     if metric == "success_rate":
@@ -56,6 +108,14 @@ def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | N
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
+    if csv_out is not None:
+        seeds = max(len(r) for r in rows) - 5 if rows else 0
+        with Path(csv_out).open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["method", "env_steps", f"{metric}_mean", f"{metric}_min", f"{metric}_max",
+                        *[f"seed_{k}" for k in range(seeds)]])
+            for r in rows:
+                w.writerow([r[0], r[1], *[f"{v:.4g}" for v in r[2:]]])
     return out
 
 
@@ -66,11 +126,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--labels", nargs="+")
     parser.add_argument("--metric", default="success_rate")
     parser.add_argument("--title")
+    parser.add_argument("--mean", action="store_true",
+                        help="one curve per method: mean over its seeds, band from the lowest to the highest")
+    parser.add_argument("--csv", help="also write the drawn values to this CSV file")
     args = parser.parse_args(argv)
     if args.labels and len(args.labels) != len(args.log_dirs):
         parser.error("--labels needs one label per log dir")
     try:
-        out = plot_runs(args.log_dirs, args.out, args.labels, args.metric, args.title)
+        out = plot_runs(args.log_dirs, args.out, args.labels, args.metric, args.title, args.mean, args.csv)
     except (FileNotFoundError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -24,6 +24,7 @@ from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset, batch
 # name -> "module:builder"; builders take (preset, **task_options) and are imported lazily.
 _REGISTRY: dict[str, str] = {
     "push2d": "mopa_jax.envs.push2d:make_push2d",
+    "reach2d": "mopa_jax.envs.reach2d:make_reach2d",
     "sawyer_push": "mopa_jax.envs.sawyer_push:make_sawyer_push",
     "sawyer_lift": "mopa_jax.envs.sawyer_lift:make_sawyer_lift",
     "sawyer_assembly": "mopa_jax.envs.sawyer_assembly:make_sawyer_assembly",

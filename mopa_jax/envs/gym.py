@@ -1,14 +1,14 @@
 """Gymnasium front ends: `make_gym(name)` over the CPU MuJoCo twin, `make_gym_vec(name, n)` over batched MJX.
 
-Importing this module registers the four tasks with Gymnasium:
+Importing this module registers the tasks with Gymnasium:
 
-    mopa_jax/Push2D-v0  mopa_jax/SawyerPush-v0  mopa_jax/SawyerLift-v0  mopa_jax/SawyerAssembly-v0
+    mopa_jax/Push2D-v0  mopa_jax/Reach2D-v0  mopa_jax/SawyerPush-v0  mopa_jax/SawyerLift-v0  mopa_jax/SawyerAssembly-v0
 
 (`gymnasium.make("mopa_jax.envs.gym:mopa_jax/Push2D-v0")` imports it for you). Every env takes the
 task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
 
 - `MopaEnv` (a `gymnasium.Env`) runs one episode on the task's CPU `mujoco.MjData` twin with the task's
-  own controller (`sawyer.cpu_step`, `push2d.cpu_step`); observation and reward come from the task's own
+  own controller (`sawyer.cpu_step`, `push2d.cpu_step`, `reach2d.cpu_step`); observation and reward come from the task's own
   `_observe` / `_reward` (jitted once per task), so they equal the MJX env's. The action is the policy
   output u in [-1, 1]^action_size, mapped by the trainer's action modes (`mopa_jax.action_modes`): joint
   entries become MoPA's direct step `clip(f(u), -dq_step, dq_step)` of Eq. (1) (paper Sec. 3.3, `MopaJoint`),
@@ -48,6 +48,7 @@ from mopa_jax.planner_link import fit_path
 # registry name -> Gymnasium id
 GYM_IDS: dict[str, str] = {
     "push2d": "mopa_jax/Push2D-v0",
+    "reach2d": "mopa_jax/Reach2D-v0",
     "sawyer_push": "mopa_jax/SawyerPush-v0",
     "sawyer_lift": "mopa_jax/SawyerLift-v0",
     "sawyer_assembly": "mopa_jax/SawyerAssembly-v0",
@@ -384,7 +385,7 @@ def make_gym(name: str, use_planner: bool = False, render_mode: str | None = Non
     """A Gymnasium env of task `name` (registry name or Gymnasium id) on the CPU twin.
 
     Args:
-      name: "push2d", "sawyer_push", "sawyer_lift", "sawyer_assembly" or their `GYM_IDS`.
+      name: "push2d", "reach2d", "sawyer_push", "sawyer_lift", "sawyer_assembly" or their `GYM_IDS`.
       use_planner: wrap it in `MotionPlannerWrapper` (MoPA's routing of large actions to the planner).
       render_mode: None or "rgb_array".
       planner_kwargs: arguments of `MotionPlannerWrapper`.

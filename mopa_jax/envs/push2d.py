@@ -32,7 +32,7 @@ produced the paper's curves; see TASKS.md section 8):
   never reaches 1e-8 and would always run the maximum; the contacts here are light planar pushes).
 - Lean model (`lean_push2d_xml`, what `make("push2d")` simulates; the planner and `physics="full"` use the
   asset): implicitfast at 0.02 s (50 substeps), Newton 8 / line search 6, explicit pairs without the 10
-  link-obstacle pairs beyond the link's reach (`_unreachable`), `max_contact_points` 8 (peak touching
+  link-obstacle pairs beyond the link's reach (`planar.unreachable_pairs`), `max_contact_points` 8 (peak touching
   contacts over 100 random steps: 3-4): 62 pairs, 8 slots / 32 rows instead of 72 / 149 / 596. CPU MuJoCo,
   100 random direct steps from 4 reset states, same absolute targets: joints within 0.005 rad of the full
   model (tests/envs/test_lean.py re-checks 0.02 rad).
@@ -55,8 +55,8 @@ import numpy as np
 from mujoco import mjx
 
 from mopa_jax.config import TaskPreset, push2d_preset
-from mopa_jax.envs.base import Env
-from mopa_jax.envs.lean import LeanPhysics, geom_kinds, lean_xml, resolve_physics
+from mopa_jax.envs.lean import LeanPhysics, resolve_physics
+from mopa_jax.envs.planar import PlanarArmEnv, arm_joints, lean_planar_xml
 from mopa_jax.planner.spec import PlannerSpec
 
 ASSET = Path(__file__).parent / "assets" / "push2d.xml"
@@ -72,18 +72,13 @@ OBSTACLE_GEOMS = tuple(f"obstacle{i}_geom" for i in range(1, 8))
 
 
 @dataclass(frozen=True, eq=False)
-class Push2D(Env):
+class Push2D(PlanarArmEnv):
     """The 2D Push task; build it with `make_push2d` or `mopa_jax.envs.make("push2d")`."""
 
     PLAN_INCREMENT_CLIP = False  # the original's 2D env adds w_k - q to the previous desired state unclipped
-    RENDER_CAMERA = "top"
-    IK_BOX = ((-0.41, -0.41), (0.41, 0.41))  # x, y of the fingertip; no orientation
-    IK_ROT_DIMS = 0
 
     box_body: int = -1
     target_body: int = -1
-    fingertip_site: int = -1
-    fingertip_body: int = -1
     box_qpos: tuple[int, int] = (6, 7)
     target_qpos: tuple[int, int] = (4, 5)
 
@@ -147,10 +142,6 @@ class Push2D(Env):
             joint_margin=self.preset.joint_margin,
         )
 
-    @property
-    def ik_site_id(self) -> int:
-        return self.fingertip_site
-
     def twin_step(self, d, target, ctrl_state, q_ref=None):
         return cpu_step(self, d, target, ctrl_state, q_ref=q_ref)
 
@@ -170,31 +161,11 @@ class Push2D(Env):
 
 
 LEAN_PHYSICS = LeanPhysics(timestep=0.02, iterations=8, ls_iterations=6, tolerance=1e-6, max_contact_points=8)
-# Largest distance from the base axis each robot geom can reach (m): link i ends 0.1 (i + 1) out, the pusher's
-# prongs sqrt(0.41^2 + 0.03^2) + 0.03 out, plus the 0.01 capsule radius.
-_REACH = {"link0": 0.11, "link1": 0.21, "link2": 0.31, "link3": 0.41}
-
-
-def _unreachable(m: mujoco.MjModel) -> set[tuple[str, str]]:
-    """(robot geom, obstacle) name pairs the arm can never bring into contact (obstacle beyond the reach)."""
-    out = set()
-    for obs in OBSTACLE_GEOMS:
-        g = m.geom(obs)
-        centre, half = m.geom_pos[g.id][:2], m.geom_size[g.id][:2]
-        nearest = float(np.linalg.norm(np.maximum(np.abs(centre) - half, 0.0)))
-        out |= {(link, obs) for link, reach in _REACH.items() if nearest > reach}
-    return out
 
 
 def lean_push2d_xml(physics: LeanPhysics = LEAN_PHYSICS) -> str:
     """The lean simulation MJCF of 2D Push (module docstring)."""
-    full = ASSET.read_text()
-    far = _unreachable(mujoco.MjModel.from_xml_string(full))
-
-    def rule(a, b):
-        return [] if (a.name, b.name) in far or (b.name, a.name) in far else [(a.name, b.name, max(a.condim, b.condim))]
-
-    return lean_xml(full, rule, physics, kinds=lambda m: geom_kinds(m, "body0", ("box",)))
+    return lean_planar_xml(ASSET.read_text(), OBSTACLE_GEOMS, physics, objects=("box",))
 
 
 def make_push2d(preset: TaskPreset | None = None, physics: str | LeanPhysics | dict = "lean") -> Push2D:
@@ -209,13 +180,7 @@ def make_push2d(preset: TaskPreset | None = None, physics: str | LeanPhysics | d
     xml = full_xml if lean is None else lean_push2d_xml(lean)
     mj_model = mujoco.MjModel.from_xml_string(xml)
     n_substeps = 100 if lean is None else int(round(1.0 / lean.timestep))
-    joints = ("joint0", "joint1", "joint2", "joint3")
-    jids = [mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in joints]
-    qpos_ids = np.array([mj_model.jnt_qposadr[j] for j in jids])
-    qvel_ids = np.array([mj_model.jnt_dofadr[j] for j in jids])
-    limits = np.array([
-        mj_model.jnt_range[j] if mj_model.jnt_limited[j] else (-np.inf, np.inf) for j in jids
-    ], np.float32)
+    qpos_ids, qvel_ids, limits = arm_joints(mj_model)
     geom_ids = np.array([mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ROBOT_GEOMS])
 
     def qadr(name):

@@ -1,11 +1,12 @@
-"""Scripted sanity solutions of the Sawyer tasks (host side, CPU twin): IK poses, planner paths, replay.
+"""Scripted sanity solutions of the Sawyer tasks and 2D Reach (host side, CPU twin): IK poses, planner paths, replay.
 
 `scripted_solution(env, qpos)` builds a joint-space solution the way a MoPA policy could produce one: a
 motion-planner path (the project's `MotionPlanner`) from the start to a pre-contact pose found by IK on the
 CPU twin, then direct steps of at most dq_step (or dq_step / 2) per joint for the contact-rich part:
 - Sawyer Push: claws 35 deg down along +x, sweep the right claw tip from x 0.85 to 1.01 through the tunnel;
 - Sawyer Lift: fingers down above the can, open, descend, close, lift the can 40 cm;
-- Sawyer Assembly: peg vertical 10 cm above the hole, then down to 2 cm below the hole mouth.
+- Sawyer Assembly: peg vertical 10 cm above the hole, then down to 2 cm below the hole mouth;
+- 2D Reach: the fingertip on the goal (IK), reached by one planner path round the wall's end.
 `run_cpu` replays the targets on the CPU twin (same controller as the MJX env) and evaluates the env's own
 reward; the tests use it to show each task can be solved, and replay the same targets through MJX (slow).
 """
@@ -211,6 +212,10 @@ def contact_poses(env: SawyerEnv, qpos: np.ndarray) -> tuple[np.ndarray, list[np
         # Above the can, down to it, then up in 5-cm steps (each IK seeded by the last keeps the path short).
         points = [can + [0, 0, h] for h in (0.12, 0.06, 0.005) + tuple(np.arange(0.05, 0.401, 0.05))]
         poses = _sweep(env, qpos, "grip_site", points, LIFT_AXES)
+    elif env.name == "reach2d":
+        # The fingertip on the goal: one pose above the wall, reached by the planner (no contact phase).
+        goal = np.array([*qpos[list(env.target_qpos)], d.site_xpos[env.fingertip_site][2]])
+        return solve_ik_free(env, qpos, "fingertip", goal).q, []
     elif env.name == "sawyer_assembly":
         hole = d.site_xpos[env.hole]
         points = [hole + [0, 0, h] for h in (0.10, 0.06, 0.03, 0.0, -0.02)]
@@ -231,6 +236,8 @@ def scripted_phases(env: SawyerEnv, qpos: np.ndarray, approach_path: np.ndarray)
                 Phase("descend", _direct([mid, grasp], approach, 0.5 * step), -1.0),
                 Phase("open_wait", _hold(grasp, 3), -1.0), Phase("close", _hold(grasp, 3), 1.0),
                 Phase("lift", _direct(lift, grasp, step), 1.0), Phase("hold", _hold(lift[-1], 3), 1.0)]
+    if not rest:
+        return [Phase("approach", approach_path[1:]), Phase("hold", _hold(approach, 2))]
     return [Phase("approach", approach_path[1:]), Phase("settle", _hold(approach, 3)),
             Phase("contact", _direct(rest, approach, 0.5 * step)), Phase("hold", _hold(rest[-1], 4))]
 
@@ -250,7 +257,10 @@ def scripted_solution(env: SawyerEnv, qpos: np.ndarray, seed: int = 0, time_limi
 
 def run_cpu(env: SawyerEnv, qpos: np.ndarray, targets: np.ndarray) -> tuple[mujoco.MjData, list[dict]]:
     """Replay (steps, action_size) `targets` on the CPU twin from `qpos`; per step reward, success, terms."""
-    from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
+    if env.name == "reach2d":
+        from mopa_jax.envs.reach2d import cpu_reset, cpu_reward, cpu_step
+    else:
+        from mopa_jax.envs.sawyer import cpu_reset, cpu_reward, cpu_step
 
     d = cpu_reset(env, qpos)
     log = []

@@ -9,8 +9,8 @@ import pytest
 
 from mopa_jax.envs import TASK_NAMES, make
 
-OBS_SIZES = {"push2d": 20, "sawyer_push": 40, "sawyer_lift": 35, "sawyer_assembly": 38}
-ACTION_SIZES = {"push2d": 4, "sawyer_push": 7, "sawyer_lift": 8, "sawyer_assembly": 7}
+OBS_SIZES = {"push2d": 20, "reach2d": 18, "sawyer_push": 40, "sawyer_lift": 35, "sawyer_assembly": 38}
+ACTION_SIZES = {"push2d": 4, "reach2d": 4, "sawyer_push": 7, "sawyer_lift": 8, "sawyer_assembly": 7}
 
 
 @pytest.mark.parametrize("name", TASK_NAMES)
