@@ -102,10 +102,12 @@ def sawyer_assembly_preset() -> TaskPreset:
 
 
 def reach2d_preset() -> TaskPreset:
-    """2D Reach behind a wall (our task, not the paper's): 2D Push's ratio dq_mp / dq_step = 10 with twice its
-    steps (shorter paths: fewer env steps per episode), omega 0.7, M 15, horizon 60."""
+    """2D Reach behind a wall (our task, not the paper's; `mopa_jax.envs.reach2d`): dq_step 0.2, dq_mp 1.2 (the goal
+    poses above the wall lie within 1.2 rad per joint of the start), omega 0.5, M 15, horizon 60, reward scale 10
+    (the SAC baseline's), contact threshold -5 mm. The budget, 12,500 env steps, is the README quick start's:
+    there MoPA-SAC's eval success was 1.0 on seeds 0-2 (results/README.md)."""
     return TaskPreset(
-        dq_step=0.2, dq_mp=1.2, omega=0.5, reuse_m=15, reward_scale=10.0, horizon=60, total_steps=20_000,
+        dq_step=0.2, dq_mp=1.2, omega=0.5, reuse_m=15, reward_scale=10.0, horizon=60, total_steps=12_500,
         planner_time_limit=0.5, planner_range=0.3, ith_step_size=0.05, contact_threshold=-0.005, joint_margin=0.0,
     )
 

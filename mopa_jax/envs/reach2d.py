@@ -10,18 +10,24 @@ out again. The shaped reward pulls the fingertip straight up into the wall's und
 policy stalls (folding first moves it away from the goal); one planner action to a joint goal above the wall
 (paper Alg. 1) takes the detour.
 
-- Reward: `-0.1 d` per env step, d the fingertip-goal distance (m), `+ SUCCESS_REWARD` and termination when
-  d < SUCCESS_DISTANCE. Observation (18): cos q, sin q, qdot (4 each), fingertip xy, goal xy, goal - fingertip.
-- Reset: joints U(+-0.02) around the stretched pose, goal uniform in [0.20, 0.30] x [0.16, 0.22] m.
-- Control: position servos with velocity feedback in the actuator (`kp 8`, `kv 1.3` on ~0.06 kg m^2 of joint
-  inertia: about critically damped, 11 rad/s), ctrl = the step's joint target, 0.5 s per env step. The damping
+- Reward: `-0.1 d` per env step, d the fingertip-goal distance (m), `+ SUCCESS_REWARD` (10) and termination
+  when d < SUCCESS_DISTANCE (0.05 m, the drawn disc). Observation (18): cos q, sin q, qdot (4 each), fingertip xy,
+  goal xy, goal - fingertip. The preset's reward scale 10 (the SAC baseline's fixed one, README) makes the bonus
+  100 in the critic target, as 2D Push's 150 x 0.2 = 30 dominates its entropy term.
+- Reset: joints U(+-0.02) around the stretched pose, goal uniform in [0.23, 0.27] x [0.17, 0.21] m (a small
+  region: the task is a quick demonstration, not a generalisation test).
+- Control: position servos with velocity feedback in the actuator (`kp 2`, `kv 0.6` on 0.05-0.06 kg m^2 of joint
+  inertia, mostly armature: ~6 rad/s, damping ratio ~0.9), ctrl = the step's joint target, 0.5 s per env step
+  (a 0.2 rad step is ~87% done after one env step and settled after two). The damping
   is the actuator's own velocity term, which implicitfast integrates implicitly, so the servo does not ring at
   large timesteps (2D Push's controller adds `-20 qdot` explicitly to the ctrl, which does). No controller memory
   (`EnvState.ctrl_state` stays zero).
 - Physics: the asset (the planner's model and `physics="full"`) is Euler at 0.002 s, 250 substeps. The lean model
-  (`make("reach2d")`) is implicitfast at 0.05 s (10 substeps), Newton 4 / line search 4, and has 10 explicit
-  pairs: the wall against links 1-3 and the fingertip (link0 cannot reach it) and the arm's 6 self pairs.
-- Planner (`planner_spec`): RRT-Connect on the full model, every joint limited.
+  (`make("reach2d")`) is implicitfast at 0.05 s (10 substeps), Newton 4 / line search 4, and has 9 explicit
+  pairs: the wall against links 1-3 and the fingertip (link0 cannot reach it) and the full model's 5 self pairs.
+- Planner (`planner_spec`): RRT-Connect on the full model, every joint limited; contact threshold -5 mm
+  (`reach2d_preset`): the servo presses a blocked arm up to ~1.5 mm into the wall, and a start state the planner
+  calls invalid fails the plan, which would leave a policy pinned under the wall unable to plan its way out.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 <!-- 2D Reach behind a wall: a task of mopa_jax (not in MoPA-RL), written for it with primitive geoms only.
      The arm is 2D Push's 4-link planar arm (0.1 m capsule links; MoPA-RL's pusher scene) with a sphere fingertip
      instead of the U-shaped pusher, every joint limited to +-3.0 rad (so it cannot swing round the far side of
-     the wall), light armature and position servos with velocity feedback (stable under implicitfast, see
+     the wall), light armature and position servos with velocity feedback (kp 2, kv 0.6) (stable under implicitfast, see
      mopa_jax/envs/reach2d.py). One wall lies between the arm's straight start pose and the goal region.
      qpos layout (nq = 6): [0:4] joint0..3, [4:6] target_x/y. The target slide joints carry ref = body offset,
      so their qpos equal world x, y. -->
