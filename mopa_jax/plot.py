@@ -17,10 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
+from mopa_jax.paths import absolute
+
 
 def read_metrics(log_dir: str | Path) -> dict[str, list[float]]:
     """Columns of `log_dir/metrics.csv` as float lists."""
-    path = Path(log_dir) / "metrics.csv"
+    path = absolute(log_dir) / "metrics.csv"
     if not path.exists():
         raise FileNotFoundError(f"no metrics.csv in {log_dir}")
     rows = list(csv.DictReader(path.open()))
@@ -43,7 +45,7 @@ def group_runs(log_dirs: list[str | Path], labels: list[str] | None = None) -> d
     """Runs by method: `labels[i]` or `algo (env)` of each run's config.json, in first-seen order."""
     groups: dict[str, list[Path]] = {}
     for i, d in enumerate(log_dirs):
-        groups.setdefault(labels[i] if labels else _label(Path(d), with_seed=False), []).append(Path(d))
+        groups.setdefault(labels[i] if labels else _label(absolute(d), with_seed=False), []).append(absolute(d))
     return groups
 
 
@@ -92,7 +94,7 @@ def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | N
     else:
         for i, d in enumerate(log_dirs):
             m = read_metrics(d)
-            label = labels[i] if labels else _label(Path(d))
+            label = labels[i] if labels else _label(absolute(d))
             ax.plot(m["env_steps"], m[metric], label=label, marker="o", markersize=3)
             rows += [[label, int(s), v, v, v, v] for s, v in zip(m["env_steps"], m[metric])]
     ax.set_xlabel("environment steps")
@@ -104,13 +106,13 @@ def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | N
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    out = Path(out)
+    out = absolute(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     if csv_out is not None:
         seeds = max(len(r) for r in rows) - 5 if rows else 0
-        with Path(csv_out).open("w", newline="") as f:
+        with absolute(csv_out).open("w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["method", "env_steps", f"{metric}_mean", f"{metric}_min", f"{metric}_max",
                         *[f"seed_{k}" for k in range(seeds)]])
