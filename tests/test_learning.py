@@ -1,8 +1,12 @@
 """Learning regression: MoPA-SAC learns 2D Reach behind a wall (real MJX, real OMPL pool, CPU, seeded).
 
-The threshold comes from measured seeds (README, results/README.md): with these settings MoPA-SAC's eval success
-at STEPS env steps was MEASURED on seeds 0-2, while SAC (direct actions only) stayed at 0. A broken planner routing,
-SMDP discount or SAC update drops it below the threshold (checked by breaking each once).
+The README quick start's settings (`mopa_jax/envs/reach2d.py`, results/README.md), stopped at STEPS env steps.
+Measured on seeds 0-2 (8 eval episodes): MoPA-SAC's eval success at 10,000 / 12,500 env steps was 0.875 / 1.0,
+1.0 / 1.0 and 1.0 / 1.0 (the quick start run: 0.0 / 1.0), while SAC (direct actions only) stayed at 0.0 to
+20,000. A deterministic policy from the near-fixed start solves either every eval episode or none, and a seed may
+dip at one evaluation, so the test takes the better of the evaluations at 10,000 and 12,500 env steps. With the
+planner routing broken (no action planned) or the actor never updated, success was 0.0. A broken SMDP discount
+(gamma instead of gamma^H) still learns this task and passed: tests/agents/test_sac.py checks gamma^H by hand.
 """
 
 from __future__ import annotations
@@ -14,10 +18,11 @@ import pytest
 from mopa_jax import train
 from mopa_jax.train_config import resolve_config
 
-# The README quick start's settings, stopped at STEPS env steps with one evaluation (16 episodes) at the end.
+# The README quick start's settings, stopped at STEPS env steps, with evaluations (16 episodes) at 5,000, 10,000
+# and STEPS.
 STEPS = 12_500
 LEARN = ["--env", "reach2d", "--num-envs", "8", "--start-steps", "1000", "--updates-per-transition", "2",
-         "--hidden", "128", "128", "--batch-size", "128", "--total-steps", str(STEPS), "--eval-interval", str(STEPS),
+         "--hidden", "128", "128", "--batch-size", "128", "--total-steps", str(STEPS), "--eval-interval", "5000",
          "--eval-episodes", "16", "--no-progress", "--status-interval-s", "0"]
 THRESHOLD = 0.5
 
@@ -30,6 +35,6 @@ def test_mopa_sac_learns_reach2d(tmp_path):
     finally:
         trainer.close()
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
-    last = rows[-1]
-    assert int(last["env_steps"]) >= STEPS
-    assert float(last["success_rate"]) >= THRESHOLD, [(r["env_steps"], r["success_rate"]) for r in rows]
+    assert [int(r["env_steps"]) // 100 for r in rows] == [50, 100, 125]
+    best = max(float(r["success_rate"]) for r in rows[-2:])
+    assert best >= THRESHOLD, [(r["env_steps"], r["success_rate"]) for r in rows]
