@@ -138,11 +138,18 @@ def dense_path(path: np.ndarray, resolution: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def plan_to(env: SawyerEnv, qpos: np.ndarray, goal: np.ndarray, seed: int = 0, time_limit: float = 5.0):
-    """The project's MotionPlanner answer (a `PlanResult`) from `qpos` (nq,) to the arm goal (7,)."""
+def plan_to(env: SawyerEnv, qpos: np.ndarray, goal: np.ndarray, seed: int = 0, time_limit: float = 5.0,
+            contact_threshold: float | None = None):
+    """The project's MotionPlanner answer (a `PlanResult`) from `qpos` (nq,) to the arm goal (dof,); `contact_threshold`
+    replaces the task's (a positive one keeps that clearance)."""
+    import dataclasses
+
     from mopa_jax.planner import MotionPlanner
 
-    return MotionPlanner(env.planner_spec(), time_limit=time_limit, seed=seed).plan(qpos, goal)
+    spec = env.planner_spec()
+    if contact_threshold is not None:
+        spec = dataclasses.replace(spec, contact_threshold=contact_threshold)
+    return MotionPlanner(spec, time_limit=time_limit, seed=seed).plan(qpos, goal)
 
 
 @dataclass(frozen=True)
@@ -195,6 +202,7 @@ PUSH_AXES = (("clawGripper", [1, 0, 0], [np.cos(PUSH_TILT), 0.0, -np.sin(PUSH_TI
 LIFT_AXES = (("right_gripper_base", [0, 0, 1], [0.0, 0.0, -1.0]),
              ("right_gripper_base", [0, 1, 0], [np.cos(CAN_YAW), np.sin(CAN_YAW), 0.0]))
 ASSEMBLY_AXES = (("peg", [0, 0, 1], [0.0, 0.0, 1.0]),)
+REACH2D_IK_SEED = np.array([0.9, 0.7, -0.9, -1.0])
 
 
 def contact_poses(env: SawyerEnv, qpos: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -214,8 +222,11 @@ def contact_poses(env: SawyerEnv, qpos: np.ndarray) -> tuple[np.ndarray, list[np
         poses = _sweep(env, qpos, "grip_site", points, LIFT_AXES)
     elif env.name == "reach2d":
         # The fingertip on the goal: one pose above the wall, reached by the planner (no contact phase).
+        # Seeded from a pose above the wall with the arm bent back to the goal (~1 rad per joint from the start).
         goal = np.array([*qpos[list(env.target_qpos)], d.site_xpos[env.fingertip_site][2]])
-        return solve_ik_free(env, qpos, "fingertip", goal).q, []
+        seeded = np.array(qpos, np.float64)
+        seeded[env.robot_qpos_ids] = REACH2D_IK_SEED
+        return solve_ik_free(env, seeded, "fingertip", goal).q, []
     elif env.name == "sawyer_assembly":
         hole = d.site_xpos[env.hole]
         points = [hole + [0, 0, h] for h in (0.10, 0.06, 0.03, 0.0, -0.02)]
@@ -237,7 +248,7 @@ def scripted_phases(env: SawyerEnv, qpos: np.ndarray, approach_path: np.ndarray)
                 Phase("open_wait", _hold(grasp, 3), -1.0), Phase("close", _hold(grasp, 3), 1.0),
                 Phase("lift", _direct(lift, grasp, step), 1.0), Phase("hold", _hold(lift[-1], 3), 1.0)]
     if not rest:
-        return [Phase("approach", approach_path[1:]), Phase("hold", _hold(approach, 2))]
+        return [Phase("approach", approach_path[1:]), Phase("hold", _hold(approach, 4))]
     return [Phase("approach", approach_path[1:]), Phase("settle", _hold(approach, 3)),
             Phase("contact", _direct(rest, approach, 0.5 * step)), Phase("hold", _hold(rest[-1], 4))]
 
@@ -249,7 +260,9 @@ def scripted_solution(env: SawyerEnv, qpos: np.ndarray, seed: int = 0, time_limi
       RuntimeError: the planner found no path to the approach pose.
     """
     approach, _ = contact_poses(env, qpos)
-    plan = plan_to(env, qpos, approach, seed=seed, time_limit=time_limit)
+    # 2D Reach: 1 cm of clearance, so that the servo's lag behind the path does not catch the arm on the wall.
+    plan = plan_to(env, qpos, approach, seed=seed, time_limit=time_limit,
+                   contact_threshold=0.01 if env.name == "reach2d" else None)
     if not plan.success:
         raise RuntimeError(f"{env.name}: no approach path ({plan.status}: {plan.reason})")
     return targets_of(env, scripted_phases(env, qpos, plan.path)), plan

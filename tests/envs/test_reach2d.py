@@ -85,10 +85,10 @@ def test_reset_state_and_reward(get_compiled):
     obs = np.asarray(s.obs)
     np.testing.assert_allclose(obs[:, 12:14], tip, atol=1e-6)
     np.testing.assert_allclose(obs[:, 16:18], goal - tip, atol=1e-6)
-    # One held step: reward is minus the distance (no success from the start pose).
+    # One held step: reward is -0.1 times the distance (no success from the start pose).
     s1 = c.step(s, jnp.asarray(qpos[:, c.env.robot_qpos_ids]))
     d = np.asarray(s1.reward_terms["dist_fingertip_goal"])
-    np.testing.assert_allclose(np.asarray(s1.reward), -d, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(s1.reward), -reach2d.DISTANCE_WEIGHT * d, rtol=1e-6)
     assert np.all(d > 0.15) and not np.any(np.asarray(s1.success))
     for i in range(c.batch):
         data = reach2d.cpu_reset(c.env, np.asarray(s1.mjx_data.qpos[i], np.float64))

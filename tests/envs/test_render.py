@@ -13,7 +13,7 @@ from mopa_jax.envs.render import RenderUnavailable, render
 def test_render_initial_state(name):
     env = make(name)
     qpos = env.mj_model.qpos0.copy()
-    if name != "push2d":
+    if name not in ("push2d", "reach2d"):
         qpos[env.robot_qpos_ids] = env.init_arm_qpos
     try:
         image = render(env, qpos, width=160, height=120)
