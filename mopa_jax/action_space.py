@@ -1,6 +1,6 @@
 """MoPA action space: piecewise rescaling f(u), its inverse, and direct-vs-planner routing.
 
-Implements the action-space rescaling of paper Sec. 3.3, Eq. (1) (TASKS.md Sec. 2): the policy
+Implements the action-space rescaling of paper Sec. 3.3, Eq. (1): the policy
 output ``u in [-1, 1]^d`` maps per joint to a displacement
 
     f(u) = (dq_step / omega) * u                                           if |u| < omega
@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 
+from mopa_jax.config import check_joint_steps
+
 
 @dataclass(frozen=True)
 class ActionSpace:
@@ -51,12 +53,7 @@ class ActionSpace:
             raise ValueError(f"joint_dim must be >= 1, got {self.joint_dim}")
         if self.gripper_dim not in (0, 1):
             raise ValueError(f"gripper_dim must be 0 or 1, got {self.gripper_dim}")
-        if not self.dq_step > 0:
-            raise ValueError(f"dq_step must be > 0, got {self.dq_step}")
-        if not self.dq_mp > self.dq_step:
-            raise ValueError(f"dq_mp must be > dq_step ({self.dq_step}), got {self.dq_mp}")
-        if not 0.0 <= self.omega < 1.0:
-            raise ValueError(f"omega must be in [0, 1), got {self.omega}")
+        check_joint_steps(self.dq_step, self.dq_mp, self.omega)
 
     @property
     def action_dim(self) -> int:
@@ -133,8 +130,9 @@ def direct_joint_delta(u: jax.Array, space: ActionSpace) -> jax.Array:
     """Joint displacement for direct execution: ``clip(f(u), -dq_step, dq_step)`` on joints.
 
     For ``|u| <= omega`` this is ``(dq_step / omega) * u``, matching the Sawyer env's
-    ``clip(s * u / omega, -s, s)`` (TASKS.md Sec. 1.1); the clip only matters for inputs that
-    would have routed to the planner.
+    ``clip(s * u / omega, -s, s)`` (clvrai/mopa-rl: `rl/mopa_rollouts.py` divides u by omega, the task env's `_step`,
+    e.g. `env/sawyer/sawyer_push_obstacle.py`, scales by `_ac_scale` = s and clips); the clip only matters for
+    inputs that would have routed to the planner.
 
     Args:
       u: ``(..., action_dim)`` policy output.

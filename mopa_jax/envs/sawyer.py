@@ -55,6 +55,7 @@ from mopa_jax.config import TaskPreset
 from mopa_jax.envs.base import Env
 from mopa_jax.envs.lean import LeanPhysics, geom_kinds
 from mopa_jax.envs.sawyer_mjcf import ARM_JOINTS
+from mopa_jax.names import name_id
 from mopa_jax.planner.spec import AttachedObject, PlannerSpec
 
 CONTROL_DT = 0.15  # s per env step
@@ -120,12 +121,12 @@ class SawyerEnv(Env):
 
     def make_planner_spec(self, ignored_body_pairs: tuple[tuple[str, str], ...],
                           attached: AttachedObject | None = None) -> PlannerSpec:
-        p = self.preset
+        p = self.preset.planner
         return PlannerSpec(
             mjcf_xml=self.full_xml, robot_qpos_ids=tuple(int(i) for i in self.robot_qpos_ids),
-            joint_limits=np.asarray(self.joint_limits), dq_step=p.dq_step,
+            joint_limits=np.asarray(self.joint_limits), dq_step=self.preset.dq_step,
             contact_threshold=p.contact_threshold, ignored_body_pairs=ignored_body_pairs,
-            attached=attached, time_limit=p.planner_time_limit, planner_range=p.planner_range,
+            attached=attached, time_limit=p.time_limit, planner_range=p.range,
             ith_step_size=p.ith_step_size, ith_trials=p.ith_trials, joint_margin=p.joint_margin,
         )
 
@@ -174,14 +175,6 @@ def cpu_reward(env: SawyerEnv, d: mujoco.MjData) -> dict:
     return {"reward": float(reward), "success": bool(success), **{k: float(v) for k, v in terms.items()}}
 
 
-def name_id(m: mujoco.MjModel, obj: mujoco.mjtObj, name: str) -> int:
-    """Id of the named object; raises a ValueError naming what is missing."""
-    idx = mujoco.mj_name2id(m, obj, name)
-    if idx < 0:
-        raise ValueError(f"no {obj.name[6:].lower()} named {name!r} in the Sawyer model")
-    return int(idx)
-
-
 def cpu_reset(env: SawyerEnv, qpos: np.ndarray | None = None) -> mujoco.MjData:
     """A CPU twin MjData at `qpos` (default: the noise-free initial state), zero velocity, kinematics run."""
     d = mujoco.MjData(env.mj_model)
@@ -212,7 +205,7 @@ def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPrese
         raise ValueError(f"timestep {physics.timestep} does not divide the {CONTROL_DT} s control step")
 
     def jid(n):
-        return mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
+        return name_id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, n)
 
     arm = [jid(j) for j in ARM_JOINTS]
     fingers = [jid(j) for j in FINGER_JOINTS]
@@ -227,7 +220,7 @@ def build_sawyer(cls: type[SawyerEnv], *, name: str, xml: str, preset: TaskPrese
         init_arm_qpos=np.asarray(init_arm_qpos, np.float32),
         finger_qpos_ids=np.array([mj_model.jnt_qposadr[j] for j in fingers]),
         finger_qvel_ids=np.array([mj_model.jnt_dofadr[j] for j in fingers]),
-        grip_site=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "grip_site"),
-        ee_body=mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "right_ee_attchment"),
+        grip_site=name_id(mj_model, mujoco.mjtObj.mjOBJ_SITE, "grip_site"),
+        ee_body=name_id(mj_model, mujoco.mjtObj.mjOBJ_BODY, "right_ee_attchment"),
         n_ctrl=n_ctrl, **task_ids(mj_model),
     )
