@@ -2,8 +2,8 @@
 
 The README quick start's settings (`mopa_jax/envs/reach2d.py`, results/README.md), stopped at STEPS env steps.
 Measured on seeds 0-2 (8 eval episodes): MoPA-SAC's eval success at 10,000 / 12,500 env steps was 0.875 / 1.0,
-1.0 / 1.0 and 1.0 / 1.0 (the quick start run: 0.0 / 1.0), while SAC (direct actions only) stayed at 0.0 to
-20,000. A deterministic policy from the near-fixed start solves either every eval episode or none, and a seed may
+1.0 / 1.0 and 1.0 / 1.0 (quick start runs: 0.0 / 1.0, 0.125 / 0.0, 1.0 / 1.0, 0.875 / 0.875), while SAC (direct
+actions only) stayed at 0.0 to 20,000. A deterministic policy from the near-fixed start solves either every eval episode or none, and a seed may
 dip at one evaluation, so the test takes the better of the evaluations at 10,000 and 12,500 env steps. With the
 planner routing broken (no action planned) or the actor never updated, success was 0.0. A broken SMDP discount
 (gamma instead of gamma^H) still learns this task and passed: tests/agents/test_sac.py checks gamma^H by hand.
