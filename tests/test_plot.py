@@ -47,7 +47,8 @@ def test_mean_over_seeds_and_csv(tmp_path):
 
 
 def test_cli_per_run_curves(tmp_path):
-    runs = [_run(tmp_path, "a", "mopa_sac", 0, [10, 20], [0.0, 1.0]), _run(tmp_path, "b", "sac", 0, [10, 20], [0.0, None])]
+    runs = [_run(tmp_path, "a", "mopa_sac", 0, [10, 20], [0.0, 1.0]),
+            _run(tmp_path, "b", "sac", 0, [10, 20], [0.0, None])]
     assert plot.main([str(r) for r in runs] + ["--out", str(tmp_path / "c.png"), "--labels", "A", "B"]) == 0
     assert (tmp_path / "c.png").exists()
     assert plot.main([str(tmp_path / "missing"), "--out", str(tmp_path / "d.png")]) == 2

@@ -175,4 +175,5 @@ def cpu_reward(env: Reach2D, d: mujoco.MjData) -> dict:
     """Reward, success and fingertip-goal distance of the CPU state `d` (after kinematics), as `Reach2D._reward`."""
     dist = float(np.linalg.norm(d.qpos[list(env.target_qpos)] - d.site_xpos[env.fingertip_site, :2]))
     success = dist < SUCCESS_DISTANCE
-    return {"reward": -DISTANCE_WEIGHT * dist + (SUCCESS_REWARD if success else 0.0), "success": success, "dist_fingertip_goal": dist}
+    reward = -DISTANCE_WEIGHT * dist + (SUCCESS_REWARD if success else 0.0)
+    return {"reward": reward, "success": success, "dist_fingertip_goal": dist}
