@@ -1,4 +1,4 @@
-"""Task registry: `make(name, **overrides)` builds one of the paper's four tasks.
+"""Task registry: `make(name, **overrides)` builds one of the paper's four tasks or our `reach2d` (the quick start's).
 
 Overrides are either `TaskPreset` fields (`dq_step`, `dq_mp`, `omega`, `reuse_m`, `reward_scale`,
 `horizon`, `planner` (a `PlannerConfig`), ...) or options of the task's builder (e.g. `obstacles=False` where a
@@ -53,7 +53,7 @@ def default_preset(name: str) -> TaskPreset:
 
 
 def make(name: str, **overrides: Any) -> Env:
-    """Build task `name` ("push2d", "sawyer_push", "sawyer_lift", "sawyer_assembly").
+    """Build task `name` ("push2d", "reach2d", "sawyer_push", "sawyer_lift", "sawyer_assembly").
 
     Args:
       name: registry name.
