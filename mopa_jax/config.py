@@ -191,8 +191,21 @@ def sawyer_assembly_preset() -> TaskPreset:
                       total_steps=1_500_000)
 
 
+def reach2d_preset() -> TaskPreset:
+    """2D Reach behind a wall (our task, not the paper's; `mopa_jax.envs.reach2d`): dq_step 0.2, dq_mp 1.2 (the goal
+    poses above the wall lie within 1.2 rad per joint of the start), omega 0.5, M 15, horizon 60, reward scale 10
+    (the SAC baseline's), contact threshold -5 mm. The budget, 12,500 env steps, is the README quick start's:
+    there MoPA-SAC's eval success was 1.0 on seeds 0-2 (results/README.md)."""
+    return TaskPreset(
+        dq_step=0.2, dq_mp=1.2, omega=0.5, reuse_m=15, reward_scale=10.0, horizon=60, total_steps=12_500,
+        planner=PlannerConfig(time_limit=0.5, range=0.3, ith_step_size=0.05, contact_threshold=-0.005,
+                              joint_margin=0.0),
+    )
+
+
 TASK_PRESETS = {
     "push2d": push2d_preset,
+    "reach2d": reach2d_preset,
     "sawyer_push": sawyer_push_preset,
     "sawyer_lift": sawyer_lift_preset,
     "sawyer_assembly": sawyer_assembly_preset,

@@ -1,4 +1,4 @@
-"""Task registry: `make(name, **overrides)` builds one of the paper's four tasks.
+"""Task registry: `make(name, **overrides)` builds one of the paper's four tasks or our `reach2d` (the quick start's).
 
 Overrides are either `TaskPreset` fields (`dq_step`, `dq_mp`, `omega`, `reuse_m`, `reward_scale`,
 `horizon`, `planner` (a `PlannerConfig`), ...) or options of the task's builder (e.g. `obstacles=False` where a
@@ -24,6 +24,7 @@ from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset, batch
 # name -> "module:builder"; builders take (preset, **task_options) and are imported lazily.
 _REGISTRY: dict[str, str] = {
     "push2d": "mopa_jax.envs.push2d:make_push2d",
+    "reach2d": "mopa_jax.envs.reach2d:make_reach2d",
     "sawyer_push": "mopa_jax.envs.sawyer_push:make_sawyer_push",
     "sawyer_lift": "mopa_jax.envs.sawyer_lift:make_sawyer_lift",
     "sawyer_assembly": "mopa_jax.envs.sawyer_assembly:make_sawyer_assembly",
@@ -52,7 +53,7 @@ def default_preset(name: str) -> TaskPreset:
 
 
 def make(name: str, **overrides: Any) -> Env:
-    """Build task `name` ("push2d", "sawyer_push", "sawyer_lift", "sawyer_assembly").
+    """Build task `name` ("push2d", "reach2d", "sawyer_push", "sawyer_lift", "sawyer_assembly").
 
     Args:
       name: registry name.
