@@ -103,12 +103,6 @@ def _build(name: str, preset: TaskPreset, options: tuple) -> Env:
     return _builder(name)(preset=preset, **dict(options))
 
 
-def render(env: Env, qpos, **kwargs):
-    """RGB image (H, W, 3) of `env` at `qpos`; see `mopa_jax.envs.render.render`."""
-    from mopa_jax.envs.render import render as _render
-
-    return _render(env, qpos, **kwargs)
-
 
 __all__ = ["Env", "EnvState", "TASK_NAMES", "autoreset_step", "batch_reset", "batch_step",
-           "default_preset", "make", "render"]
+           "default_preset", "make"]
