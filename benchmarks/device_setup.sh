@@ -1,6 +1,6 @@
 #!/bin/bash
 # Source this on the GPU device machine (no package registry there): installs the carried wheels in .whl/
-# (made here with ../shared/tools/device_wheels.sh) into .site/ and puts it and the repo on PYTHONPATH.
+# (downloaded here with `python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 -d .whl ...`) into .site/ and puts it and the repo on PYTHONPATH.
 #   . benchmarks/device_setup.sh
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target .site .whl/*.whl \
   2>&1 | grep -v "WARNING" || true

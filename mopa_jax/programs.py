@@ -248,11 +248,22 @@ def device_key(config: TrainConfig) -> tuple:
     return tuple((path, value) for path, value in leaves(config, "") if path not in HOST_ONLY_FIELDS)
 
 
+def _env_preset(preset: Any) -> Any:
+    """`preset` with its host-only planner settings (`HOST_ONLY_FIELDS`: workers, algorithm, ...) at their defaults:
+    the Env of a `DeviceSteps` must not depend on them, or two configs with the same device key would build two
+    Env objects (and trace the env's programs twice); the pool reads them from the config (`start_pool`)."""
+    names = [path.rpartition(".")[2] for path in HOST_ONLY_FIELDS if path.startswith("preset.planner.")]
+    default = type(preset.planner)()
+    return preset.replace(planner=dataclasses.replace(preset.planner, **{n: getattr(default, n) for n in names}))
+
+
 def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     preset = config.preset
     algo = config.algorithm
     task_options = ({} if config.obstacles else {"obstacles": False}) | {"physics": config.physics}
-    env = envs.make(config.env, **{k: getattr(preset, k) for k in preset.__dataclass_fields__}, **task_options)
+    env_preset = _env_preset(preset)
+    env = envs.make(config.env, **{k: getattr(env_preset, k) for k in env_preset.__dataclass_fields__},
+                    **task_options)
     mode = algo.mode.build(env, config.mode_options)
     spec = RolloutSpec(mode=mode, gamma=config.sac.gamma, max_path_len=config.path_buffer_len,
                        reuse_m=preset.reuse_m, timeout_terminal=config.timeout_terminal)

@@ -270,7 +270,9 @@ SAWYER_SYSTEMS = {
     # Options of up to 10 steps: few transitions, so a longer run (60 env steps stored ~5, no update chunk).
     "sac_large": (["--start-steps", "2", "--total-steps", "120"], False, 8),
     "sac_ik": ([], False, 7),
-    "mopa_sac_ik": (["--ik-action-range", "0.05"], True, 7),
+    # Plans of several steps each: a 2-transition warm-up, so that 60 env steps store enough for an update chunk
+    # (with the default 8 a run stored too few to update once in one run out of several).
+    "mopa_sac_ik": (["--ik-action-range", "0.05", "--start-steps", "2"], True, 7),
     "mopa_sac_discrete": ([], True, 8 + 2),
     "mopa_td3": ([], True, 8),
 }
@@ -361,11 +363,11 @@ def test_lift_collector_follows_a_planned_path_with_the_lag_compensation(lift_tr
     from mopa_jax.rollout import FOLLOW
 
     t = lift_trainer
-    rs = t._init_rollout(jax.random.PRNGKey(23))
+    rs = t.steps.init_rollout(jax.random.PRNGKey(23))
     n, n_way = N_LIFT, 8
-    q0 = np.asarray(rs.env.mjx_data.qpos[:, t.env.robot_qpos_ids])
+    q0 = np.asarray(rs.env.mjx_data.qpos[:, t.steps.env.robot_qpos_ids])
     delta = np.array([0.2, 0, 0, 0.25, 0, 0.2, 0])
-    path = np.repeat(q0[:, None], t.spec.max_path_len + 1, 1)
+    path = np.repeat(q0[:, None], t.steps.spec.max_path_len + 1, 1)
     path[:, : n_way + 1] = q0[:, None] + np.linspace(0, 1, n_way + 1)[None, :, None] * delta
     path[:, n_way + 1:] = path[:, n_way: n_way + 1]
     rs = rs.replace(mode=jnp.full((n,), FOLLOW, jnp.int32), path=jnp.asarray(path, jnp.float32),
@@ -374,9 +376,9 @@ def test_lift_collector_follows_a_planned_path_with_the_lag_compensation(lift_tr
                     q_des=jnp.asarray(q0, jnp.float32), option_obs=rs.env.obs,
                     option_action=jnp.zeros_like(rs.option_action))
     rs = placed_like_the_trainer(t, rs)
-    replay = replay_lib.init(t.buffer)
+    replay = replay_lib.init(t.steps.buffer)
     for k in range(n_way):
-        rs, replay, out = t._advance(rs, replay, jax.random.fold_in(jax.random.PRNGKey(23), k), False)
+        rs, replay, out = advance(t, rs, replay, jax.random.fold_in(jax.random.PRNGKey(23), k))
     assert bool(out.option_mask[0]) and float(out.option.steps[0]) == n_way
     error = np.abs(np.asarray(out.option.next_obs[:2, :7]) - path[:2, n_way])  # (2, 7): planner, direct
     print(f"end error planner {error[0].round(4)}, direct {error[1].round(4)}")

@@ -3,8 +3,8 @@
 The README quick start's settings (`mopa_jax/envs/reach2d.py`, results/README.md), stopped at STEPS env steps.
 Measured on seeds 0-2 (8 eval episodes): MoPA-SAC's eval success at 10,000 / 12,500 env steps was 0.875 / 1.0,
 1.0 / 1.0 and 1.0 / 1.0 (quick start runs: 0.0 / 1.0, 0.125 / 0.0, 1.0 / 1.0, 0.875 / 0.875), while SAC (direct
-actions only) stayed at 0.0 to 20,000. A deterministic policy from the near-fixed start solves either every eval
-episode or none, and a seed may dip at any evaluation (one quick start run ended at 0.0 after 0.75 at 5,000
+actions only) stayed at 0.0 to 20,000. From the near-fixed start an evaluation's episodes mostly succeed or fail
+together, and a seed may dip at any evaluation (one quick start run ended at 0.0 after 0.75 at 5,000
 steps), so the test takes the best of its evaluations at 5,000, 10,000 and 12,500 env steps: >= 0.75 in all 8
 measured runs of these settings. With the planner routing broken (no action planned) the evaluations gave
 0.0 / 0.0 / 0.0, with the actor never updated 0.06 / 0.19 / 0.0. A broken SMDP discount (gamma instead of
@@ -14,6 +14,8 @@ gamma^H) still learns this task and passed: tests/agents/test_sac.py checks gamm
 from __future__ import annotations
 
 import csv
+
+import pytest
 
 from mopa_jax import train
 from mopa_jax.train_config import resolve_config
@@ -27,6 +29,9 @@ LEARN = ["--env", "reach2d", "--num-envs", "8", "--start-steps", "1000", "--upda
 THRESHOLD = 0.5
 
 
+# `slow`: CI runs the same training as the README quick start (the preset's 12,500 env steps, eval every 2,500) and
+# fails unless its best evaluation reaches THRESHOLD (.ci/run), so the default suite does not train it twice.
+@pytest.mark.slow
 def test_mopa_sac_learns_reach2d(tmp_path):
     cfg = resolve_config(LEARN + ["--seed", "0", "--log-dir", str(tmp_path)])
     trainer = train.Trainer(cfg)

@@ -17,6 +17,7 @@ import pytest
 
 from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import collect
+from mopa_jax import programs
 from mopa_jax import replay as replay_lib
 from mopa_jax import run_dir
 from mopa_jax import train
@@ -86,6 +87,10 @@ def test_trainers_of_the_same_shapes_share_their_compiled_steps(trainer):
                           planner_pool=False)
     assert wider.steps is not trainer.steps and wider.steps.update is not trainer.steps.update
     assert wider.steps.env is trainer.steps.env and wider.steps.step_envs is trainer.steps.step_envs
+    # Built first by a config whose host-only planner settings differ, the shared steps hold the same Env (a
+    # preset's planner workers used to key the Env, so the order of the Trainers decided which one it was).
+    assert programs._env_preset(other.config.preset) == programs._env_preset(trainer.config.preset)
+    assert other.config.preset != trainer.config.preset
     # ... and the same compiled reset (`rollout.compile_reset`) under its rollout zeros.
     assert wider.steps.init_rollout.args[0] is trainer.steps.init_rollout.args[0]
 
