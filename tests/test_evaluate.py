@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
@@ -10,7 +9,7 @@ import shutil
 import pytest
 
 from mopa_jax import evaluate, plot, train
-from tests.test_train import TINY
+from tests.test_train import TINY, _cwd
 
 # imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
@@ -25,17 +24,6 @@ def tiny_run(tmp_path_factory):
         rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "400", "--log-dir", "run", "--video-every", "1"])
     assert rc == 0
     return base / "run"
-
-
-@contextlib.contextmanager
-def _cwd(path):
-    """Run the block in working directory `path` (what a user's relative paths are relative to)."""
-    old = os.getcwd()
-    os.chdir(path)
-    try:
-        yield
-    finally:
-        os.chdir(old)
 
 
 def _skip_without_gl(text: str) -> None:
