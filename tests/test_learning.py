@@ -1,23 +1,36 @@
 """Learning regression: MoPA-SAC learns 2D Reach behind a wall (real MJX, real OMPL pool, CPU, seeded).
 
 The README quick start's settings (`mopa_jax/envs/reach2d.py`, results/README.md), stopped at STEPS env steps.
-Measured on seeds 0-2 (8 eval episodes): MoPA-SAC's eval success at 10,000 / 12,500 env steps was 0.875 / 1.0,
-1.0 / 1.0 and 1.0 / 1.0 (quick start runs: 0.0 / 1.0, 0.125 / 0.0, 1.0 / 1.0, 0.875 / 0.875), while SAC (direct
-actions only) stayed at 0.0 to 20,000. From the near-fixed start an evaluation's episodes mostly succeed or fail
-together, and a seed may dip at any evaluation (one quick start run ended at 0.0 after 0.75 at 5,000
-steps), so the test takes the best of its evaluations at 5,000, 10,000 and 12,500 env steps: >= 0.75 in all 8
-measured runs of these settings. With the planner routing broken (no action planned) the evaluations gave
-0.0 / 0.0 / 0.0, with the actor never updated 0.06 / 0.19 / 0.0. A broken SMDP discount (gamma instead of
-gamma^H) still learns this task and passed: tests/agents/test_sac.py checks gamma^H by hand.
+Two checks on the trained agent:
+
+1. Success: the best of the evaluations at 5,000, 10,000 and 12,500 env steps reaches THRESHOLD (from the near-fixed
+   start an evaluation's episodes mostly succeed or fail together, and a seed may dip at any evaluation).
+2. Value calibration: on 32 fresh evaluation episodes, the critic's estimate Q(s0, u0) of each episode's first
+   decision against the return the episode then earned, discounted per env step (sum_t gamma^t * scale * r_t, t
+   counting the env steps along planned paths too: the semi-MDP return of paper Sec. 3.2), averaged over the
+   episodes that ended in success (a time-limit end is not terminal: the critic values the time after it).
+
+Measured (seed 0, 16-episode evaluations; calibration as mean Q vs mean discounted return over the successful
+calibration episodes): the code as it is: best success 0.9375 in both runs, Q 60.3 vs 57.7 (27 of 32 episodes,
+4.4% apart) and 66.7 vs 69.3 (31 of 32, 3.6%); the whole test 105 s with compiles cached. Broken once each:
+- SMDP discount (gamma per decision instead of gamma^H in `agents.sac.smdp_discount`): still learns (best 0.9375),
+  but Q 87.1 vs 63.9 (31 of 32: 36% over), so check 2 fails; a 30-40 env-step episode of ~7 decisions is valued
+  as if it lasted 7 steps.
+- planner routing (no action planned): evaluations 0.0 / 0.0 / 0.0, check 1 fails.
+- SAC update (the actor never updated): 0.06 / 0.19 / 0.0, check 1 fails.
 """
 
 from __future__ import annotations
 
 import csv
 
+import jax
+import numpy as np
 import pytest
 
 from mopa_jax import train
+from mopa_jax.evaluate import load_agent
+from mopa_jax.evaluator import Evaluator
 from mopa_jax.train_config import resolve_config
 
 # The README quick start's settings, stopped at STEPS env steps, with evaluations (16 episodes) at 5,000, 10,000
@@ -27,6 +40,56 @@ LEARN = ["--env", "reach2d", "--num-envs", "8", "--start-steps", "1000", "--upda
          "--hidden", "128", "128", "--batch-size", "128", "--total-steps", str(STEPS), "--eval-interval", "5000",
          "--eval-episodes", "16", "--no-progress", "--status-interval-s", "0"]
 THRESHOLD = 0.5
+CALIBRATION = 0.2  # |mean Q(s0, u0) - mean discounted return| / |mean discounted return|
+CALIBRATION_ROUNDS = 4  # x num_envs first episodes
+MIN_CALIBRATION_EPISODES = 8  # successful ones among them
+
+
+class FirstEpisodeReturns:
+    """`Evaluator.run`'s `on_step` for one round: each env's first decision (obs, action), and the discounted return
+    and success of its first episode (the return from the per-step change of the rollout's undiscounted one)."""
+
+    def __init__(self, num_envs: int, gamma: float):
+        self.gamma = gamma
+        self.done = np.zeros(num_envs, bool)
+        self.success = np.zeros(num_envs, bool)
+        self.discounted = np.zeros(num_envs)
+        self.first_decision = None
+
+    def __call__(self, before, episodes, after) -> None:
+        if self.first_decision is None:  # every env decides at the round's first step
+            self.first_decision = jax.device_get((before.option_obs, before.option_action))
+        ret_before, t, ret_after, ended, ended_ret, success = jax.device_get(
+            (before.ep_return, before.ep_length, after.ep_return, episodes.mask, episodes.ret, episodes.success))
+        reward = np.where(ended, ended_ret, ret_after) - ret_before  # 0 for an env that did not step
+        live = ~self.done
+        self.discounted[live] += self.gamma ** t[live] * reward[live]
+        self.success[live & ended] = success[live & ended]
+        self.done |= ended
+
+
+def value_calibration(trainer: train.Trainer, agent, seed: int = 0) -> dict[str, np.ndarray]:
+    """Per first episode of CALIBRATION_ROUNDS rounds of the trainer's evaluation: the critic's estimate of its first
+    decision `q` (mean of the twin critics), its scaled discounted return `g` and its `success`."""
+    steps, n = trainer.steps, trainer.config.num_envs
+    evaluator = Evaluator(steps, trainer.link, n, n)
+    out = {"q": [], "g": [], "success": []}
+    for r in range(CALIBRATION_ROUNDS):
+        tracker = FirstEpisodeReturns(n, steps.agent_config.gamma)
+        evaluator.run(agent, jax.random.PRNGKey(1000 * seed + r), on_step=tracker)
+        obs, action = tracker.first_decision
+        out["q"].append(np.asarray(jax.numpy.mean(steps.networks.q_apply(agent.q_params, obs, action), axis=-1)))
+        out["g"].append(steps.agent_config.reward_scale * tracker.discounted)
+        out["success"].append(tracker.success)
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def calibration_error(cal: dict[str, np.ndarray]) -> tuple[float, float, int]:
+    """(mean Q(s0, u0), mean discounted return, episodes) over the episodes that ended in success: their return is
+    complete, while a time-limit end (not terminal: the critic bootstraps past it) leaves its return unfinished."""
+    ok = cal["success"]
+    return float(np.mean(cal["q"][ok])) if ok.any() else float("nan"), \
+        float(np.mean(cal["g"][ok])) if ok.any() else float("nan"), int(ok.sum())
 
 
 # `slow`: CI runs the same training as the README quick start (the preset's 12,500 env steps, eval every 2,500) and
@@ -37,9 +100,17 @@ def test_mopa_sac_learns_reach2d(tmp_path):
     trainer = train.Trainer(cfg)
     try:
         trainer.run()
+        agent, _ = load_agent(trainer.steps, tmp_path / "checkpoint")
+        cal = value_calibration(trainer, agent)
     finally:
         trainer.close()
     rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    q0, g0, n_ok = calibration_error(cal)
+    print(f"eval success {[(r['env_steps'], r['success_rate']) for r in rows]}; over {n_ok} successful episodes "
+          f"Q(s0, u0) {q0:.2f}, discounted return {g0:.2f}; over all {len(cal['q'])}: {cal['q'].mean():.2f}, "
+          f"{cal['g'].mean():.2f}")
     assert [int(r["env_steps"]) // 100 for r in rows] == [50, 100, 125]
     best = max(float(r["success_rate"]) for r in rows)
     assert best >= THRESHOLD, [(r["env_steps"], r["success_rate"]) for r in rows]
+    assert n_ok >= MIN_CALIBRATION_EPISODES, f"only {n_ok} of {len(cal['q'])} calibration episodes succeeded"
+    assert abs(q0 - g0) <= CALIBRATION * abs(g0), (q0, g0)
