@@ -78,7 +78,7 @@ def value_calibration(trainer: train.Trainer, agent, seed: int = 0) -> dict[str,
         tracker = FirstEpisodeReturns(n, steps.agent_config.gamma)
         evaluator.run(agent, jax.random.PRNGKey(1000 * seed + r), on_step=tracker)
         obs, action = tracker.first_decision
-        out["q"].append(np.asarray(jax.numpy.mean(steps.networks.q_apply(agent.q_params, obs, action), axis=-1)))
+        out["q"].append(np.asarray(steps.networks.q_apply(agent.q_params, obs, action)).mean(axis=-1))
         out["g"].append(steps.agent_config.reward_scale * tracker.discounted)
         out["success"].append(tracker.success)
     return {k: np.concatenate(v) for k, v in out.items()}
