@@ -5,7 +5,7 @@ Two checks on the trained agent:
 
 1. Success: the best of the evaluations at 5,000, 10,000 and 12,500 env steps reaches THRESHOLD (from the near-fixed
    start an evaluation's episodes mostly succeed or fail together, and a seed may dip at any evaluation).
-2. Value calibration: on 32 fresh evaluation episodes, the critic's estimate Q(s0, u0) of each episode's first
+2. Value calibration: on 32 or more fresh evaluation episodes, the critic's estimate Q(s0, u0) of each episode's first
    decision against the return the episode then earned, discounted per env step (sum_t gamma^t * scale * r_t, t
    counting the env steps along planned paths too: the semi-MDP return of paper Sec. 3.2), averaged over the
    episodes that ended in success (a time-limit end is not terminal: the critic values the time after it).
@@ -41,8 +41,9 @@ LEARN = ["--env", "reach2d", "--num-envs", "8", "--start-steps", "1000", "--upda
          "--eval-episodes", "16", "--no-progress", "--status-interval-s", "0"]
 THRESHOLD = 0.5
 CALIBRATION = 0.2  # |mean Q(s0, u0) - mean discounted return| / |mean discounted return|
-CALIBRATION_ROUNDS = 4  # x num_envs first episodes
-MIN_CALIBRATION_EPISODES = 8  # successful ones among them
+MIN_CALIBRATION_EPISODES = 8  # successful first episodes to average over
+MIN_CALIBRATION_ROUNDS, MAX_CALIBRATION_ROUNDS = 4, 12  # rounds of num_envs first episodes (a policy that
+# wandered succeeds less often: up to 12 rounds to find its successes)
 
 
 class FirstEpisodeReturns:
@@ -69,12 +70,15 @@ class FirstEpisodeReturns:
 
 
 def value_calibration(trainer: train.Trainer, agent, seed: int = 0) -> dict[str, np.ndarray]:
-    """Per first episode of CALIBRATION_ROUNDS rounds of the trainer's evaluation: the critic's estimate of its first
-    decision `q` (mean of the twin critics), its scaled discounted return `g` and its `success`."""
+    """Per first episode of rounds of the trainer's evaluation (MIN_CALIBRATION_ROUNDS, then more until
+    MIN_CALIBRATION_EPISODES succeeded, at most MAX_CALIBRATION_ROUNDS): the critic's estimate of its first decision
+    `q` (mean of the twin critics), its scaled discounted return `g` and its `success`."""
     steps, n = trainer.steps, trainer.config.num_envs
     evaluator = Evaluator(steps, trainer.link, n, n)
     out = {"q": [], "g": [], "success": []}
-    for r in range(CALIBRATION_ROUNDS):
+    for r in range(MAX_CALIBRATION_ROUNDS):
+        if r >= MIN_CALIBRATION_ROUNDS and sum(x.sum() for x in out["success"]) >= MIN_CALIBRATION_EPISODES:
+            break
         tracker = FirstEpisodeReturns(n, steps.agent_config.gamma)
         evaluator.run(agent, jax.random.PRNGKey(1000 * seed + r), on_step=tracker)
         obs, action = tracker.first_decision
