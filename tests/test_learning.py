@@ -11,8 +11,9 @@ Two checks on the trained agent:
    episodes that ended in success (a time-limit end is not terminal: the critic values the time after it).
 
 Measured (seed 0, 16-episode evaluations; calibration as mean Q vs mean discounted return over the successful
-calibration episodes): the code as it is: best success 0.9375 in both runs, Q 60.3 vs 57.7 (27 of 32 episodes,
-4.4% apart) and 66.7 vs 69.3 (31 of 32, 3.6%); the whole test 105 s with compiles cached. Broken once each:
+calibration episodes): the code as it is, three runs: best success 0.9375, 0.9375 and 1.0; Q 60.3 vs 57.7 (27 of
+32 episodes, 4.4% apart), 66.7 vs 69.3 (31 of 32, 3.6%) and 68.6 vs 72.4 (32 of 32, 5.2%); the whole test 105-138 s
+with compiles cached. Broken once each:
 - SMDP discount (gamma per decision instead of gamma^H in `agents.sac.smdp_discount`): still learns (best 0.9375),
   but Q 87.1 vs 63.9 (31 of 32: 36% over), so check 2 fails; a 30-40 env-step episode of ~7 decisions is valued
   as if it lasted 7 steps.
