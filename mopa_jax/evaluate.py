@@ -1,7 +1,8 @@
-"""Evaluate a trained agent: `python -m mopa_jax.evaluate --checkpoint runs/x [--episodes N] [--video out.mp4]`.
+"""Evaluate a trained agent: `python -m mopa_jax.evaluate --checkpoint runs/x[/best] [--episodes N] [--video out.mp4]`.
 
 Loads the run's `config.json` and the agent alone from its checkpoint (written by the trainer; the replay is not
-read), rebuilds the trainer's env, jitted rollout steps and planner pool from the config, and runs its
+read): the final one (`runs/x` or `runs/x/checkpoint`) or the agent of the run's best evaluation (`runs/x/best`).
+Rebuilds the trainer's env, jitted rollout steps and planner pool from the config, and runs its
 `evaluator.Evaluator` (the same code as the evaluation rows of metrics.csv: the first episode of each of
 `num_envs` fresh envs, in rounds; MoPA-SAC samples the stochastic policy and routes large actions to the planner,
 the baselines act deterministically). Prints success rate, return, contact force, episode length and planner use. With
@@ -32,19 +33,21 @@ class CheckpointError(RuntimeError):
 
 
 def find_run(path: str | Path) -> tuple[Path, Path]:
-    """(run dir holding config.json, checkpoint dir), both absolute, for a run dir or its `checkpoint/` folder
-    (relative to the working directory unless absolute)."""
+    """(run dir holding config.json, checkpoint dir), both absolute, for a run dir (its final `checkpoint/`) or one
+    of its checkpoint folders (`checkpoint/`, or `best/`: the agent of the run's best evaluation), relative to the
+    working directory unless absolute."""
     path = absolute(path)
     if not path.exists():
         raise CheckpointError(f"{path} does not exist")
     if not path.is_dir():
         raise CheckpointError(f"{path} is not a directory (pass a training run's log dir)")
+    ckpt = None
     if (path / "meta.json").exists() and not (path / "config.json").exists():
-        path = path.parent  # the checkpoint folder itself
+        path, ckpt = path.parent, path  # a checkpoint folder itself
     if not (path / "config.json").exists():
         raise CheckpointError(f"{path} has no config.json: not a training run dir (python -m mopa_jax.train "
                               f"--log-dir DIR writes one)")
-    ckpt = path / "checkpoint"
+    ckpt = ckpt or path / "checkpoint"
     if not (ckpt / "meta.json").exists():
         raise CheckpointError(f"{path} has no checkpoint ({ckpt}/meta.json); the run saves one "
                               f"every --ckpt-interval env steps, at the end and on Ctrl-C")
@@ -142,7 +145,9 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m mopa_jax.evaluate", description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True, help="the training run's log dir (or its checkpoint/)")
+    parser.add_argument("--checkpoint", required=True,
+                        help="the training run's log dir or its checkpoint/ (the final agent), or its best/ (the "
+                             "agent of its best evaluation)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes (default: the run's --eval-episodes)")
     parser.add_argument("--video", default=None, help="write the first episode of env 0 to this MP4")
     parser.add_argument("--seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")

@@ -19,7 +19,8 @@ trainer runs `eval_episodes` (default 8) fresh episodes, the first episode of ea
 mean success rate, return, length, contact force and planner fraction. The original evaluated 1 episode
 every 10,000 *updates* (= stored transitions, which include reused segments); MoPA scripts evaluate the
 stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
-paper's x axis.
+paper's x axis. The agent of the evaluation whose success rate beat every earlier one is kept in the log dir's
+`best/` (agent only), for `evaluate --checkpoint DIR/best`.
 
 Plan delivery (`planner_link.pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
 `receive_plans`, which also holds the gripper). The path buffer (`TrainConfig.path_buffer_len`) is by
@@ -64,6 +65,7 @@ from mopa_jax.run_dir import TrainingError, prepare_log_dir
 from mopa_jax.train_config import TrainConfig, resolve_config
 
 AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
+BEST_DIR = "best"  # the log dir's folder holding the agent of the best evaluation so far (agent only, no replay)
 
 
 @dataclass
@@ -81,6 +83,7 @@ class RunLog:
     losses: Any = None  # the last update chunk's metrics, as last read
     finite: bool = True  # every loss finite, as last read
     saved_at: int = -1  # env step of the last checkpoint written (nothing changes between iterations)
+    best_success: float = -math.inf  # eval success of the agent in BEST_DIR
 
 
 class Trainer:
@@ -164,9 +167,10 @@ class Trainer:
             replay = jax.device_put(replay, steps.replay_sharding)
         rs = steps.init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         stats = steps.init_stats(counters, cfg.start_steps, cfg.updates_per_transition)
-        # The wall clock continues across --resume.
+        # The wall clock continues across --resume, and so does the best evaluation.
         return (TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key),
-                RunLog(counters=counters, lane=Lane(TRAIN_ID_OFFSET), start_wall=time.time() - counters.wall_s))
+                RunLog(counters=counters, lane=Lane(TRAIN_ID_OFFSET), start_wall=time.time() - counters.wall_s,
+                       best_success=best_success(Path(cfg.log_dir)) if cfg.resume else -math.inf))
 
     def iterate(self, state: TrainState, log: RunLog, ckpt_dir: Path) -> tuple[TrainState, int]:
         """One loop iteration on the training lane: decide (uniform random actions while `RunStats.warmup`) ->
@@ -253,6 +257,8 @@ class Trainer:
         log.window = Window.now(log.counters)
         append_csv(Path(self.config.log_dir) / "metrics.csv", row)
         writer.write(row)
+        if row["success_rate"] > log.best_success:
+            self._save_best(state, log, row["success_rate"])
         bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
         log.counters.next_eval += self.config.eval_interval
         return state.replace(key=key)
@@ -273,11 +279,25 @@ class Trainer:
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: state.agent, "replay": state.replay, "key": state.key},
                       meta={"counters": log.counters.to_dict(), "config": json.loads(self.config.to_json())})
 
+    def _save_best(self, state: TrainState, log: RunLog, success: float) -> None:
+        """Keep the agent of this evaluation in BEST_DIR: its success beat every earlier one of the run."""
+        log.best_success = success
+        ckpt_lib.save(Path(self.config.log_dir) / BEST_DIR, {AGENT_KEY: state.agent},
+                      meta={"counters": log.counters.to_dict(), "config": json.loads(self.config.to_json()),
+                            "best": {"env_steps": log.counters.env_steps, "success_rate": success}})
+
     def close(self) -> None:
         if self.pool is not None:
             self.pool.close()
             self.pool = None
             self.link = None
+
+
+def best_success(log_dir: Path) -> float:
+    """The eval success of the agent kept in `log_dir`/BEST_DIR (-inf if none is kept)."""
+    if not ckpt_lib.exists(log_dir / BEST_DIR):
+        return -math.inf
+    return float(ckpt_lib.read_meta(log_dir / BEST_DIR).get("best", {}).get("success_rate", -math.inf))
 
 
 def _snapshot(log: RunLog, timer: PhaseTimer) -> status_lib.Snapshot:

@@ -17,6 +17,7 @@ import pytest
 
 from mopa_jax import checkpoint as ckpt_lib
 from mopa_jax import collect
+from mopa_jax import evaluate
 from mopa_jax import programs
 from mopa_jax import replay as replay_lib
 from mopa_jax import run_dir
@@ -492,6 +493,44 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
     assert interrupted["agent_step"] == before["updates"] and resumed["agent_step"] == after["updates"]
     config = json.loads((log_dir / "config.json").read_text())
     assert config["total_steps"] == 800 and config["resume"] is False and config["num_envs"] == 4
+
+
+def test_best_keeps_the_first_of_the_best_evaluations_across_the_resume(mopa_run):
+    """`best/` holds the agent of the run's first best evaluation; the resumed part knows the best of part 1 (else
+    its own first row would replace it)."""
+    log_dir, _, _ = mopa_run
+    rows = _rows(log_dir)
+    top = max(float(r["success_rate"]) for r in rows)
+    first = next(r for r in rows if float(r["success_rate"]) == top)
+    best = ckpt_lib.read_meta(log_dir / train.BEST_DIR)["best"]
+    assert best["env_steps"] == int(first["env_steps"]) and best["success_rate"] == pytest.approx(top, abs=1e-4)
+
+
+def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
+    """Evaluations scripted to 0.0, 0.25, 0.5, 0.5: `best/` is the agent of the third (a tie keeps the earlier one),
+    loadable on its own, with fewer updates than the final agent."""
+    import jax
+
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "400", "--eval-interval",
+                                                            "100", "--log-dir", str(tmp_path / "run")]))
+    trainer = train.Trainer(config)
+    scripted = iter([0.0, 0.25, 0.5, 0.5])
+    metrics = {"return": 0.0, "contact_force": 0.0, "episode_length": 60.0, "mp_fraction": 0.0,
+               "eval_contact_overflow_steps": 0}
+    trainer.evaluator.run = lambda agent, key, on_step=None: {"success_rate": next(scripted), **metrics}
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    rows = _rows(tmp_path / "run")
+    assert [float(r["success_rate"]) for r in rows] == [0.0, 0.25, 0.5, 0.5]
+    meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
+    assert meta["best"] == {"env_steps": int(rows[2]["env_steps"]), "success_rate": 0.5}
+    assert meta["counters"]["env_steps"] == int(rows[2]["env_steps"])
+    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
+    final, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / "checkpoint")
+    assert 0 < int(jax.device_get(best.step)) < int(jax.device_get(final.step))
+    assert evaluate.find_run(tmp_path / "run" / train.BEST_DIR) == (tmp_path / "run", tmp_path / "run" / "best")
 
 
 @pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
