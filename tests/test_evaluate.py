@@ -56,10 +56,6 @@ def test_evaluate_accepts_the_checkpoint_folder_and_uses_the_planner(tiny_run):
     # Contact-budget overflows of the evaluation's env steps (issue 27): counted, at most one per env step.
     assert 0 <= metrics["eval_contact_overflow_steps"] <= metrics["episode_length"] * metrics["episodes"] * 16
     assert metrics["video"] is None
-    # The agent of the run's best evaluation, from its own folder: the env step its meta names.
-    best = evaluate.evaluate(tiny_run / "best", episodes=1, planner_workers=1, log=lambda _: None)
-    assert best["env_steps"] == json.loads((tiny_run / "best" / "meta.json").read_text())["best"]["env_steps"]
-    assert 0.0 <= best["success_rate"] <= 1.0 and best["episode_length"] > 0
 
 
 def test_the_trainer_writes_an_eval_video_every_k_evals(tiny_run, capsys):

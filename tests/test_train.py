@@ -511,8 +511,10 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     loadable on its own, with fewer updates than the final agent."""
     import jax
 
-    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "400", "--eval-interval",
-                                                            "100", "--log-dir", str(tmp_path / "run")]))
+    # TINY's compiled shapes; warm-up, total and eval interval are data and host settings: 4 evals in 200 env steps.
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "200", "--eval-interval",
+                                                            "50", "--start-steps", "50",
+                                                            "--log-dir", str(tmp_path / "run")]))
     trainer = train.Trainer(config)
     scripted = iter([0.0, 0.25, 0.5, 0.5])
     metrics = {"return": 0.0, "contact_force": 0.0, "episode_length": 60.0, "mp_fraction": 0.0,
