@@ -41,13 +41,12 @@ def find_run(path: str | Path) -> tuple[Path, Path]:
         raise CheckpointError(f"{path} does not exist")
     if not path.is_dir():
         raise CheckpointError(f"{path} is not a directory (pass a training run's log dir)")
-    ckpt = None
+    ckpt = path / "checkpoint"
     if (path / "meta.json").exists() and not (path / "config.json").exists():
         path, ckpt = path.parent, path  # a checkpoint folder itself
     if not (path / "config.json").exists():
         raise CheckpointError(f"{path} has no config.json: not a training run dir (python -m mopa_jax.train "
                               f"--log-dir DIR writes one)")
-    ckpt = ckpt or path / "checkpoint"
     if not (ckpt / "meta.json").exists():
         raise CheckpointError(f"{path} has no checkpoint ({ckpt}/meta.json); the run saves one "
                               f"every --ckpt-interval env steps, at the end and on Ctrl-C")

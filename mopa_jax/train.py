@@ -277,14 +277,17 @@ class Trainer:
         log.counters.wall_s = time.time() - log.start_wall
         log.saved_at = log.counters.env_steps
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: state.agent, "replay": state.replay, "key": state.key},
-                      meta={"counters": log.counters.to_dict(), "config": json.loads(self.config.to_json())})
+                      meta=self._meta(log))
 
     def _save_best(self, state: TrainState, log: RunLog, success: float) -> None:
         """Keep the agent of this evaluation in BEST_DIR: its success beat every earlier one of the run."""
         log.best_success = success
         ckpt_lib.save(Path(self.config.log_dir) / BEST_DIR, {AGENT_KEY: state.agent},
-                      meta={"counters": log.counters.to_dict(), "config": json.loads(self.config.to_json()),
-                            "best": {"env_steps": log.counters.env_steps, "success_rate": success}})
+                      meta=self._meta(log, best={"env_steps": log.counters.env_steps, "success_rate": success}))
+
+    def _meta(self, log: RunLog, **extra: Any) -> dict:
+        """A checkpoint's meta: the run's counters and config (plus `extra`)."""
+        return {"counters": log.counters.to_dict(), "config": json.loads(self.config.to_json()), **extra}
 
     def close(self) -> None:
         if self.pool is not None:

@@ -93,8 +93,9 @@ def calibration_error(cal: dict[str, np.ndarray]) -> tuple[float, float, int]:
     """(mean Q(s0, u0), mean discounted return, episodes) over the episodes that ended in success: their return is
     complete, while a time-limit end (not terminal: the critic bootstraps past it) leaves its return unfinished."""
     ok = cal["success"]
-    return float(np.mean(cal["q"][ok])) if ok.any() else float("nan"), \
-        float(np.mean(cal["g"][ok])) if ok.any() else float("nan"), int(ok.sum())
+    if not ok.any():
+        return float("nan"), float("nan"), 0
+    return float(np.mean(cal["q"][ok])), float(np.mean(cal["g"][ok])), int(ok.sum())
 
 
 # `slow`: CI runs the same training as the README quick start (the preset's 12,500 env steps, eval every 2,500) and
