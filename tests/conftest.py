@@ -19,19 +19,20 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # pytest-xdist groups (`--dist loadgroup`, pyproject.toml): tests that compile or reuse the same MJX programs
 # run on one worker, so a program is compiled once and then served by the session fixtures and the persistent
 # cache; everything else is spread over the workers.
-_PUSH2D_FAMILY = {"test_train.py", "test_algos.py", "test_evaluate.py", "test_benchmarks.py", "test_push2d.py",
+_PLANAR_FAMILY = {"test_train.py", "test_algos.py", "test_evaluate.py", "test_benchmarks.py", "test_push2d.py",
                   "test_registry.py", "test_gym.py"}
 _SAWYER_FAMILY = {"test_sawyer_tasks.py", "test_lean.py", "test_plan_following.py"}
 
 
 def xdist_group(item) -> str | None:
-    """"sawyer" for tests that step a Sawyer task in MJX, "push2d" for the push2d env and trainer tests."""
+    """"sawyer" for tests that step a Sawyer task in MJX, "planar" for the 2D tasks' env tests and the trainer
+    tests (their tiny runs are on reach2d)."""
     name = item.path.name
     sawyer = "sawyer" in item.nodeid or "lift_trainer" in getattr(item, "fixturenames", ())
-    if name in _SAWYER_FAMILY or (name in _PUSH2D_FAMILY and sawyer):
+    if name in _SAWYER_FAMILY or (name in _PLANAR_FAMILY and sawyer):
         return "sawyer"
-    if name in _PUSH2D_FAMILY:
-        return "push2d"
+    if name in _PLANAR_FAMILY:
+        return "planar"
     return None
 
 

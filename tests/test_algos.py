@@ -1,4 +1,4 @@
-"""The paper's other systems and ablations (issue 9): tiny end-to-end runs on push2d and their pieces.
+"""The paper's other systems and ablations (issue 9): tiny end-to-end runs on reach2d and their pieces.
 
 The runs reuse test_train.py's TINY shapes so that compiled steps shared with it come from the cache.
 """
@@ -36,7 +36,7 @@ def _run(tmp_path, name: str, *argv: str, steps: int = 400) -> dict:
 
 
 def _stored(tmp_path, name: str, *argv: str) -> replay_lib.Transition:
-    """The transitions in the final checkpoint of the TINY push2d run `name` made with `argv`."""
+    """The transitions in the final checkpoint of the TINY reach2d run `name` made with `argv`."""
     return _stored_in(tmp_path / name, TINY + list(argv))
 
 
@@ -77,13 +77,13 @@ def test_naive_invalid_target_never_backs_off(no_direct_naive_run):
     assert int(last["plans"]) > 0
     # Goals are clipped into the limits on the device, so only a back-off could adjust one.
     assert int(last["plan_goal_adjusted"]) == 0
-    assert int(last["plan_failed"]) > 0, "random 1-rad goals on push2d hit obstacles; naive must fail them"
+    assert int(last["plan_failed"]) > 0, "random 1.2-rad goals on reach2d hit the wall; naive must fail them"
 
 
-@pytest.mark.parametrize("task", [t for t in TASK_NAMES if t != "push2d"])
+@pytest.mark.parametrize("task", [t for t in TASK_NAMES if t != "reach2d"])
 def test_every_system_traces_on_every_task(task):
-    """Every algorithm's device steps (decide, advance, update) trace with consistent shapes on each Sawyer
-    task (push2d runs every system end to end above).
+    """Every algorithm's device steps (decide, advance, update) trace with consistent shapes on 2D Push and each
+    Sawyer task (reach2d runs every system end to end in this file).
 
     Shapes only (`jax.eval_shape`, nothing compiles): the end-to-end runs execute them.
     """
@@ -188,23 +188,23 @@ def test_split_large_makes_equal_sub_steps_of_at_most_dq_step():
 
 
 def test_sac_large_never_plans_and_stores_multi_step_options(tmp_path):
-    # ~8 env steps per decision (E max_j |u_j| = 0.8 rad of 0.1 rad sub-steps): ~45 transitions in 400 env
-    # steps, so a short warm-up lets one update chunk (32) run.
+    # ~5 env steps per decision (E max_j |u_j| = 0.8 of dq_mp 1.2 rad in 0.2 rad sub-steps): ~80 transitions in
+    # 400 env steps, so a short warm-up lets one update chunk (32) run.
     last = _run(tmp_path, "large", "--algo", "sac_large", "--start-steps", "4")
     assert int(last["plans"]) == 0 and int(last["planner_transitions"]) == 0
     assert float(last["mp_fraction"]) == 0.0
     assert int(last["updates"]) > 0
     data = _stored(tmp_path, "large", "--algo", "sac_large")
     steps = data.steps
-    # u ~ U[-1, 1]^4 times dq_mp = 1 rad in 0.1 rad sub-steps: options of up to 10 env steps.
-    assert steps.min() >= 1 and steps.max() <= 10 and np.mean(steps) > 4
+    # u ~ U[-1, 1]^4 times dq_mp = 1.2 rad in dq_step = 0.2 rad sub-steps: options of up to 6 env steps.
+    assert steps.min() >= 1 and steps.max() <= 6 and np.mean(steps) > 3
     assert int(last["transitions"]) < 0.5 * int(last["env_steps"])
 
 
 def test_sac_large_h1_flag_reaches_the_collector():
     t = train.Trainer(resolve_config(TINY + ["--algo", "sac_large", "--sac-large-h1", "--log-dir", "x"]))
     assert t.steps.spec.mode.store_h1 and t.steps.spec.mode.SPLITS_LARGE and not t.steps.spec.mode.uses_planner
-    np.testing.assert_allclose(float(t.steps.spec.space.omega), 0.1)  # linear u * dq_mp
+    np.testing.assert_allclose(float(t.steps.spec.space.omega), 0.2 / 1.2)  # linear u * dq_mp: dq_step / dq_mp
 
 
 # ---- MoPA-TD3 ------------------------------------------------------------------------------------
@@ -279,7 +279,7 @@ SAWYER_SYSTEMS = {
 
 
 # mopa_sac_ik runs in the default suite (IK with rotation and gripper, the planner, IK-labelled reuse, on a
-# Sawyer task); the others are `slow` (1-3 min each here): their switches are the same code as on push2d,
+# Sawyer task); the others are `slow` (1-3 min each here): their switches are the same code as on reach2d,
 # run end to end above, and their shapes on every task are checked by the trace test.
 @pytest.mark.parametrize("algo", [a if a == "mopa_sac_ik" else pytest.param(a, marks=pytest.mark.slow)
                                   for a in SAWYER_SYSTEMS])

@@ -1,4 +1,4 @@
-"""`python -m mopa_jax.evaluate` on a tiny push2d MoPA-SAC run (real MJX, real OMPL pool), and the trainer's videos."""
+"""`python -m mopa_jax.evaluate` on a tiny reach2d MoPA-SAC run (real MJX, real OMPL pool), and the trainer's videos."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The trainer end to end on push2d (real MJX, real OMPL pool) and the CLI's input checks."""
+"""The trainer end to end on reach2d (real MJX, real OMPL pool) and the CLI's input checks."""
 
 import contextlib
 import csv
@@ -26,8 +26,9 @@ from mopa_jax.metrics import Counters
 from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, pack_plans
 from mopa_jax.train_config import resolve_config
 
-# Small and fast: 4 envs, 60-step episodes, a short warm-up, one planner worker.
-TINY = ["--env", "push2d", "--num-envs", "4", "--horizon", "60", "--start-steps", "200", "--eval-interval", "400",
+# Small and fast: reach2d (its MJX step is ~4 ms at 4 envs on a 2-core CPU, 2D Push's 100 substeps ~50-100 ms),
+# 4 envs, 60-step episodes, a short warm-up, one planner worker.
+TINY = ["--env", "reach2d", "--num-envs", "4", "--horizon", "60", "--start-steps", "200", "--eval-interval", "400",
         "--eval-episodes", "4", "--replay-capacity", "20000", "--planner-workers", "1", "--update-chunk", "32",
         "--batch-size", "64", "--ckpt-interval", "400", "--no-progress"]
 
@@ -123,7 +124,7 @@ def _env0(tree):
 
 
 def _joints(obs):
-    """push2d's joint angles (4,) from an observation (cos q, sin q first)."""
+    """reach2d's joint angles (4,) from an observation (cos q, sin q first)."""
     import numpy as np
 
     obs = np.asarray(obs)
@@ -172,7 +173,7 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     assert float(last.option.done[0]) == 0.0 and not bool(last.episodes.mask[0])
     np.testing.assert_allclose(np.asarray(last.option.action[0]), 0.9)
     # The original's plan following (q_des carries over, rollout.plan_follow_target): the wrist ends within
-    # 0.01 rad of the path's end after 6 steps of 0.083 rad (below the actuators' ~0.099 rad/step).
+    # 0.01 rad of the path's end after 6 steps of 0.083 rad (reach2d's servo does ~87% of a step in one env step).
     np.testing.assert_allclose(_joints(own_obs[-1]), path[0, n_way], atol=0.01)
     # Reused sub-segments come only from env 0 (the planner path), each with 1 <= H <= 6.
     m = trainer.steps.spec.reused_per_path
@@ -313,8 +314,8 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
         option_action=u)
     qpos = np.asarray(rs.env.mjx_data.qpos, np.float64)
     q = qpos[:, env.robot_qpos_ids]
-    # Env 0: joint0 +0.8 rad swings the arm into obstacle1; the naive planner fails that goal.
-    failed = MotionPlanner(env.planner_spec(), invalid_target="naive").plan(qpos[0], q[0] + [0.8, 0, 0, 0])
+    # Env 0: joint0 +0.4 rad puts the stretched arm through the wall; the naive planner fails that goal.
+    failed = MotionPlanner(env.planner_spec(), invalid_target="naive").plan(qpos[0], q[0] + [0.4, 0, 0, 0])
     assert failed.status is PlanStatus.FAILED
     # Env 1: a (made-up) plan of more waypoints than the buffer (= the 60-step horizon) holds.
     length = trainer.steps.spec.max_path_len
@@ -336,7 +337,7 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
     data = jax.tree.map(lambda x: x[0], rs1.env.mjx_data)
     np.testing.assert_allclose(float(out.option.reward[0]), float(env._reward(data)[0]), rtol=1e-6)
-    # The hold: the arm stays where it was (reset velocities are at most 0.005 rad/s).
+    # The hold: the arm stays where it was (it starts at rest).
     np.testing.assert_allclose(np.asarray(data.qpos)[env.robot_qpos_ids], q[0], atol=0.01)
     np.testing.assert_allclose(np.asarray(out.option.next_obs[0]), np.asarray(env._observe(data)), atol=1e-6)
     assert float(out.option.done[0]) == 0.0
@@ -426,7 +427,7 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert 0 < planner < int(last["transitions"]), "need both direct and planner transitions"
     assert int(last["reused_transitions"]) > 0
     assert int(last["updates"]) > 0
-    assert int(last["plan_too_long"]) >= 0  # counted (60-step episodes: some 1-rad plans are longer)
+    assert int(last["plan_too_long"]) >= 0  # counted (60-step episodes: some 1.2-rad plans are longer)
     assert 0 <= int(last["contact_overflow_steps"]) <= int(last["env_steps"])
     for key in ("success_rate", "return", "contact_force", "mp_fraction", "critic_loss"):
         assert rows[-1][key] not in ("", "nan"), key
@@ -475,7 +476,7 @@ def test_killed_worker_and_ctrl_c_then_resume_from_the_log_dir_alone(mopa_run):
     before = interrupted["meta"]["counters"]
     assert 400 <= before["env_steps"] < 800
     assert f"interrupted at env step {before['env_steps']}; checkpoint saved" in interrupted["stderr"]
-    assert f"resuming mopa_sac on push2d at env step {before['env_steps']} of 800 " in resumed["stderr"]
+    assert f"resuming mopa_sac on reach2d at env step {before['env_steps']} of 800 " in resumed["stderr"]
     assert interrupted["metrics"].count("\n") == 2  # header + the row at step 400
     # The resume went on from the checkpoint: the same rows plus one appended, at the run's total.
     text = (log_dir / "metrics.csv").read_text()
@@ -692,8 +693,8 @@ def test_resume_takes_the_saved_config_and_only_the_flags_given(tmp_path):
     (["--replay-capacity", "50000"], "--replay-capacity 50000 (it has --replay-capacity 20000)"),
     (["--hidden", "32", "32"], "--hidden 32 32 (it has --hidden 256 256)"),
     (["--algo", "sac"], "--algo sac (it has --algo mopa_sac)"),
-    (["--env", "sawyer_lift"], "--env sawyer_lift (it has --env push2d)"),
-    (["--batch-size", "128", "--reuse-m", "3"], "--reuse-m 3 (it has --reuse-m 30), --batch-size 128 (it has "
+    (["--env", "sawyer_lift"], "--env sawyer_lift (it has --env reach2d)"),
+    (["--batch-size", "128", "--reuse-m", "3"], "--reuse-m 3 (it has --reuse-m 15), --batch-size 128 (it has "
                                                 "--batch-size 64)"),
 ])
 def test_resume_refuses_a_flag_that_sets_a_shape(flags, named, tmp_path, capsys):

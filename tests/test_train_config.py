@@ -72,9 +72,9 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
     assert raw["td3"] == {"target_noise": 0.3, "noise_clip": 0.4, "action_noise": 0.2, "policy_delay": 3}
     assert raw["ik"] == {"action_range": 0.05}
     assert raw["preset"]["planner"] == {"workers": 2, "algorithm": "rrt_star", "simplify": False,
-                                        "invalid_target": "backoff", "time_limit": 1.0, "range": 0.2,
-                                        "ith_step_size": 0.04, "ith_trials": 100, "contact_threshold": -0.0015,
-                                        "joint_margin": 0.0}
+                                        "invalid_target": "backoff", "time_limit": 0.5, "range": 0.3,
+                                        "ith_step_size": 0.05, "ith_trials": 100, "contact_threshold": -0.005,
+                                        "joint_margin": 0.0}  # reach2d's planning constants (TINY's task)
     assert not set(raw) & {"td3_target_noise", "planner_workers", "ik_action_range", "invalid_target", "planner"}
     assert config_from_json(log_dir / "config.json") == dataclasses.replace(saved, resume=False)
     resumed = resolve_config(["--log-dir", str(log_dir), "--resume"])
