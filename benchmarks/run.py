@@ -28,7 +28,7 @@ def _env_step(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
 
     sizes = [4] if quick else opts.batch_sizes
     physics = [env_throughput.parse_physics(p) for p in opts.physics]
-    # --quick times the trainer tests' physics program (push2d, batch 4: tests/test_train.py), which the test suite
+    # --quick times the env tests' physics program (push2d, batch 4: tests/envs/conftest.py), which the test suite
     # compiles anyway (every horizon steps the same program: the time limit is data).
     return env_throughput.run(tasks=tasks, batch_sizes=sizes, steps=2 if quick else opts.env_steps,
                               repeats=1 if quick else 3, physics=physics, on_result=opts.save_partial)
@@ -61,8 +61,8 @@ def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     out = {}
     for task in tasks:
         for algo in opts.algos:
-            if quick:  # the shapes of tests/test_train.py's runs, so their compiles are shared; one window, and
-                # a warm-up of 60 transitions so that the 120 env steps reach an update chunk
+            if quick:  # the shapes of tests/test_train.py's runs (on push2d, whose physics step the env tests
+                # compile); one window, and a warm-up of 60 transitions so that the 120 env steps reach an update chunk
                 out[f"{task}/{algo}"] = train_throughput.run(
                     task, algo, steps=120, num_envs=4, planner_workers=1, windows=1,
                     extra=["--horizon", "60", "--start-steps", "60", "--update-chunk", "32", "--batch-size", "64",

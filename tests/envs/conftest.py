@@ -21,11 +21,11 @@ from mopa_jax.envs import Env, EnvState, make
 from mopa_jax.rollout import compile_reset, compile_step_envs
 
 # One batch shape per task, used by every test (a different shape would compile again): the envs of the
-# trainer tests (tests/test_train.py TINY, tests/test_algos.py SAWYER_TINY; reach2d: the learning test's,
-# tests/test_learning.py).
-BATCH = {"push2d": 4, "reach2d": 8, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
-# Preset overrides of the env tests: push2d at the trainer tests' horizon (TINY's 60 steps). The horizon is data
-# of the compiled step (`EnvState.time_limit`), so every horizon steps the same program.
+# trainer tests (tests/test_train.py TINY on reach2d, tests/test_algos.py SAWYER_TINY) and of the benchmarks'
+# quick mode (push2d, tests/test_benchmarks.py).
+BATCH = {"push2d": 4, "reach2d": 4, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
+# Preset overrides of the env tests: push2d at 60-step episodes (its own 400 would make the episode tests long).
+# The horizon is data of the compiled step (`EnvState.time_limit`), so every horizon steps the same program.
 OVERRIDES = {"push2d": {"horizon": 60}}
 
 
