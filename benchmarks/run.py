@@ -61,8 +61,9 @@ def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     out = {}
     for task in tasks:
         for algo in opts.algos:
-            if quick:  # the shapes of tests/test_train.py's runs (on push2d, whose physics step the env tests
-                # compile); one window, and a warm-up of 60 transitions so that the 120 env steps reach an update chunk
+            if quick:  # TINY's sizes (tests/test_train.py) on push2d: the physics step is the env tests' program,
+                # the trainer's own programs compile here; one window, and a warm-up of 60 transitions so that the
+                # 120 env steps reach an update chunk
                 out[f"{task}/{algo}"] = train_throughput.run(
                     task, algo, steps=120, num_envs=4, planner_workers=1, windows=1,
                     extra=["--horizon", "60", "--start-steps", "60", "--update-chunk", "32", "--batch-size", "64",
