@@ -62,7 +62,9 @@ def measure(name: str, batch_size: int, steps: int = 20, repeats: int = 3, seed:
 
     The step is the trainer's own compiled physics step (`mopa_jax.rollout.compile_step_envs`: controller,
     substeps and auto-reset), fed random direct targets by a small jitted function; two warm-up calls come
-    before the timing (a second call can compile again). `overrides`: task preset fields. With the default
+    before the timing (a second call can compile again); `reset_compile_s` is the first reset, which compiles
+    that step (the reset runs through it, `rollout.compile_reset`), `step_compile_s` the two warm-up steps after
+    it. `overrides`: task preset fields. With the default
     model and no overrides the env is the trainer's own (`envs.make` returns one object per configuration),
     so `--quick` times the program the test suite has compiled and traced already.
     """

@@ -279,11 +279,12 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     mesh = parallel.make_mesh(parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
                                                        config.replay_capacity))
     init_replay_fn = functools.partial(replay_lib.init, buffer)
-    # The rollout layout from the compiled reset's own abstract trace (jit keeps it for the first real call),
-    # so the MJX reset is traced once per task and batch, not once more per configuration.
+    # The rollout layout from the reset's placeholder states (the reset's output has their layout: the physics
+    # step maps a batch state to one of the same types), so no MJX program is traced for it.
     reset = compile_reset(env, mesh)
     key = jax.random.PRNGKey(0)
-    env_shape = jax.eval_shape(reset, jax.eval_shape(functools.partial(jax.random.split, num=config.num_envs), key))
+    keys = jax.eval_shape(functools.partial(jax.random.split, num=config.num_envs), key)
+    env_shape = jax.eval_shape(reset.func.placeholders, keys, reset.keywords["time_limit"])[0]
     rs_sharding = parallel.rollout_shardings(mesh, jax.eval_shape(functools.partial(rollout_of, env, spec),
                                                                   env_shape, key))
     replay_sharding = parallel.replay_shardings(mesh, jax.eval_shape(init_replay_fn))
@@ -313,8 +314,8 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
                                  out_shardings=(rs_sharding, replay_sharding, replicated, None)),
         finish_episodes=jax.jit(functools.partial(finish_episodes, env, spec),
                                 out_shardings=(rs_sharding, None, None)),
-        # `init_rollout` as the task's compiled reset (`compile_reset`: one program per task and batch, shared by
-        # every algorithm, like the physics) and this configuration's rollout zeros around it.
+        # `init_rollout` as the task's reset (`compile_reset`: through the physics step, shared by every algorithm)
+        # and this configuration's rollout zeros around it.
         init_rollout=functools.partial(
             _init_rollout, reset, jax.jit(functools.partial(rollout_of, env, spec), out_shardings=rs_sharding),
             config.num_envs),

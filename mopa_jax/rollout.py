@@ -60,7 +60,7 @@ from jax.sharding import Mesh
 from mopa_jax.action_modes import ActionMode
 from mopa_jax.action_space import ActionSpace
 from mopa_jax.agents.networks import Params, SACNetworks
-from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset
+from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset, expiring_state
 from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
 
@@ -175,8 +175,8 @@ def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> 
 def rollout_of(env: Env, spec: RolloutSpec, env_state: EnvState, key: jax.Array) -> RolloutState:
     """The rollout state of the freshly reset batch `env_state`: every env waiting for a decision.
 
-    The trainer compiles this apart from the reset (`compile_reset`, one program per task and batch shared by
-    every algorithm), so each configuration compiles only these zeros, not the MJX reset again.
+    The trainer compiles this apart from the reset (`compile_reset`, which runs through the task's physics step,
+    shared by every algorithm), so each configuration compiles only these zeros.
     """
     n, length = env_state.step_count.shape[0], spec.max_path_len
     zeros_f = jnp.zeros((n,), jnp.float32)
@@ -196,19 +196,67 @@ def rollout_of(env: Env, spec: RolloutSpec, env_state: EnvState, key: jax.Array)
 
 @functools.lru_cache(maxsize=64)
 def compile_reset(env: Env, mesh: Mesh) -> Callable[[jax.Array], EnvState]:
-    """Keys (N, 2) -> a batch of N fresh `EnvState`s, the env axis split over `mesh` (`batch_reset` with the
-    keys already split); one jitted function per physics (`Env.physics_env`) and mesh, shared like
-    `compile_step_envs` (the time limit, `env.horizon`, is bound as data)."""
-    return functools.partial(_compile_reset(env.physics_env, mesh), time_limit=jnp.int32(env.horizon))
+    """Keys (N, 2) -> a batch of N fresh `EnvState`s, the env axis split over `mesh`: `reset_envs` of the keys
+    with the time limit `env.horizon` (bound as data), computed by the task's compiled physics step.
+
+    The step auto-resets a state that reaches its time limit, and the new episode of a state with key k is
+    `env.reset(k)` (`envs.base.autoreset_step`); so the reset steps N placeholder states that expire at that step
+    (`envs.base.expiring_state`) through `compile_step_envs` and resets the fields that describe the step (reward,
+    done, ...). No MJX program of its own is traced or compiled (a Sawyer reset took 10-20 s to compile and 3-4 s
+    to trace on a 2-core CPU): only the placeholders and the field reset, two small programs. One `BatchReset`
+    per physics (`Env.physics_env`) and mesh, shared like `compile_step_envs`.
+    """
+    return functools.partial(_batch_reset(env.physics_env, mesh), time_limit=jnp.int32(env.horizon))
+
+
+@dataclass(frozen=True)
+class BatchReset:
+    """(keys (N, 2), time_limit) -> N fresh `EnvState`s through the compiled physics step (`compile_reset`).
+
+    Attributes:
+      placeholders: jitted (keys, time_limit) -> the inputs of `step`: N expiring states and their (held)
+        targets, stepping flags and controller references.
+      step: the task's compiled `step_envs`.
+      clear: jitted: the stepped batch with the fields of a fresh state (`cleared_step_fields`).
+    """
+
+    placeholders: Callable[[jax.Array, jax.Array], tuple]
+    step: Callable[..., tuple[EnvState, EnvState]]
+    clear: Callable[[EnvState], EnvState]
+
+    def __call__(self, keys: jax.Array, time_limit: jax.Array) -> EnvState:
+        return self.clear(self.step(*self.placeholders(keys, time_limit))[0])
 
 
 @functools.lru_cache(maxsize=64)
-def _compile_reset(env: Env, mesh: Mesh) -> Callable[..., EnvState]:
-    return jax.jit(functools.partial(reset_envs, env), out_shardings=split_leading(mesh))
+def _batch_reset(env: Env, mesh: Mesh) -> BatchReset:
+    split = split_leading(mesh)
+    return BatchReset(placeholders=jax.jit(functools.partial(expiring_batch, env), out_shardings=split),
+                      step=compile_step_envs(env, mesh),
+                      clear=jax.jit(cleared_step_fields, out_shardings=split))
+
+
+def expiring_batch(env: Env, keys: jax.Array, time_limit: jax.Array
+                   ) -> tuple[EnvState, jax.Array, jax.Array, jax.Array]:
+    """`step_envs`' inputs that reset the batch: an `expiring_state` per key, each holding its (qpos0) joints."""
+    states = jax.vmap(expiring_state, in_axes=(None, 0, None))(env, keys, time_limit)
+    q = robot_q(env, states)
+    target = jnp.concatenate([q, jnp.zeros((q.shape[0], env.gripper_dim), q.dtype)], axis=1)
+    return states, target, jnp.ones((q.shape[0],), bool), q
+
+
+def cleared_step_fields(state: EnvState) -> EnvState:
+    """A batch auto-reset by its last step, with the fields that described that step as `reset` sets them: reward,
+    contact force 0, done / truncated / success / contact overflow False, final_obs = obs."""
+    zero = jnp.zeros_like(state.reward)
+    false = jnp.zeros_like(state.done)
+    return state.replace(final_obs=state.obs, reward=zero, done=false, truncated=false, success=false,
+                         contact_force=jnp.zeros_like(state.contact_force),
+                         contact_overflow=jnp.zeros_like(state.contact_overflow))
 
 
 def reset_envs(env: Env, keys: jax.Array, time_limit: jax.Array) -> EnvState:
-    """Fresh episodes of `time_limit` steps, one per key (keys (N, 2))."""
+    """Fresh episodes of `time_limit` steps, one per key (keys (N, 2)): the values `compile_reset` computes."""
     return jax.vmap(env.reset, in_axes=(0, None))(keys, time_limit)
 
 

@@ -382,20 +382,22 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
     `mjx_data`, `step_count`, `ctrl_state` and `reward_terms` belong to the new episode when `done`.
     Reward, done, truncated, success and contact force describe the step that was taken.
 
-    The same values as `env.step` then `env.reset(fresh key)`; the stepped and the fresh positions go through
-    one (vmapped) `mjx.kinematics`, so the program traces and compiles kinematics once instead of twice (on
-    a 2-core CPU, batch 4: Sawyer Assembly's batch step 31.8 -> 27.4 s of trace + compile, push2d's 18.6 ->
+    The same values as `env.step` then `env.reset(state.key, state.time_limit)`: the new episode is the reset of
+    the state's key, and the state's next key is that reset's (the first half of its split) whether the episode
+    ended or not. So a state about to reach its time limit, stepped, is `reset(key)`: the trainer's batch reset
+    runs this way through the compiled step (`rollout.compile_reset`). The stepped and the fresh positions go
+    through one (vmapped) `mjx.kinematics`, so the program traces and compiles kinematics once instead of twice
+    (on a 2-core CPU, batch 4: Sawyer Assembly's batch step 31.8 -> 27.4 s of trace + compile, push2d's 18.6 ->
     16.7 s; the same values and the same time per call).
     """
     data, rest = env._simulate(state, target, q_ref)
-    key, reset_key = jax.random.split(state.key)
-    fresh_key, fresh_data = env._fresh_data(reset_key)
+    key, fresh_data = env._fresh_data(state.key)
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), data, fresh_data)
     both = jax.vmap(lambda d: mjx.kinematics(env.mjx_model, d))(both)
     data, fresh_data = (jax.tree.map(lambda x, i=i: x[i], both) for i in (0, 1))
     fresh_data = env._at_reset(fresh_data)
     stepped = env._stepped_state(state, data, *rest)
-    fresh = env._fresh_state(fresh_key, fresh_data, state.time_limit)
+    fresh = env._fresh_state(key, fresh_data, state.time_limit)
 
     def pick(new, old):
         return jnp.where(stepped.done, new, old)
@@ -406,6 +408,18 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
         ctrl_state=pick(fresh.ctrl_state, stepped.ctrl_state),
         reward_terms=jax.tree.map(pick, fresh.reward_terms, stepped.reward_terms), key=key,
     )
+
+
+def expiring_state(env: Env, key: jax.Array, time_limit: jax.Array) -> EnvState:
+    """A placeholder state whose next step reaches `time_limit`, with PRNG key `key`: `autoreset_step` of it is
+    `env.reset(key, time_limit)` (with the stepped fields: reward, done, ...). The model's default data
+    (`mjx.make_data`: qpos0, at rest) and zeros elsewhere; no MJX computation, so jitted it compiles in well under
+    a second."""
+    data = mjx.make_data(env.mjx_model)
+    shapes = jax.eval_shape(env._fresh_state, key, data, time_limit)
+    state = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    limit = jnp.asarray(time_limit, jnp.int32)
+    return state.replace(mjx_data=data, step_count=limit - 1, time_limit=limit, key=key)
 
 
 def batch_step(env: Env, state: EnvState, targets: jax.Array) -> EnvState:

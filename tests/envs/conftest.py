@@ -57,7 +57,9 @@ class CompiledEnv:
     @property
     def traces(self) -> dict[str, int]:
         """Executables compiled for reset / step so far (more than one means a silent recompile)."""
-        return {"reset": self.reset.func._cache_size(), "step": self.physics._cache_size()}
+        # `rollout.BatchReset`: its placeholder program (one per task), then the step; its field reset is one
+        # jitted function for every task (one executable per state signature).
+        return {"reset": self.reset.func.placeholders._cache_size(), "step": self.physics._cache_size()}
 
     def reset_seed(self, seed: int) -> EnvState:
         return self.reset(jax.random.split(jax.random.PRNGKey(seed), self.batch))

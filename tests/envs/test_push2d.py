@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -58,8 +60,46 @@ def test_determinism(get_compiled):
 
 
 
-def test_autoreset_is_the_step_then_a_reset_with_the_split_key(get_compiled):
-    """`autoreset_step` (one kinematics for the stepped and the fresh data) == `step`, then `reset(split key)`."""
+@functools.lru_cache(maxsize=None)
+def _pure_reset(env):
+    from mopa_jax.rollout import reset_envs
+
+    return jax.jit(functools.partial(reset_envs, env))
+
+
+def reset_of_each_key(env, keys: np.ndarray):
+    """`env.reset(k, horizon)` of each key (the pure reset, vmapped and jitted apart from the trainer's)."""
+    return _pure_reset(env.physics_env)(jnp.asarray(keys), jnp.int32(env.horizon))
+
+
+def test_the_compiled_reset_is_the_reset_of_each_key(get_compiled):
+    """`rollout.compile_reset` (the placeholders' auto-reset through the compiled step) gives `env.reset(k)` of
+    each key: the new episode's physics, observation, key and time limit, and a fresh state's step fields (no
+    reward, no flags, final_obs = obs), with no program of its own beyond its two small ones. Its arrays have the
+    types of a stepped state's, weak types included (the pure reset's zero reward terms are weakly typed)."""
+    c = get_compiled(NAME)
+    keys = np.asarray(jax.random.split(jax.random.PRNGKey(11), c.batch))
+    got, want = c.reset(jnp.asarray(keys)), reset_of_each_key(c.env, keys)
+    stepped = c.step(got, got.mjx_data.qpos[:, c.env.robot_qpos_ids])
+    assert jax.tree.structure(got) == jax.tree.structure(want) == jax.tree.structure(stepped)
+    for (path, a), b, s in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want),
+                               jax.tree.leaves(stepped)):
+        name = jax.tree_util.keystr(path)
+        assert (a.shape, a.dtype) == (b.shape, b.dtype), name
+        assert (a.shape, a.dtype, a.weak_type) == (s.shape, s.dtype, s.weak_type), name
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=1e-6, err_msg=name)
+    np.testing.assert_array_equal(np.asarray(got.key), np.asarray(jax.vmap(jax.random.split)(jnp.asarray(keys)))[:, 0])
+    np.testing.assert_array_equal(np.asarray(got.step_count), 0)
+    np.testing.assert_array_equal(np.asarray(got.time_limit), c.env.horizon)
+    for flag in (got.done, got.truncated, got.success, got.contact_overflow):
+        assert not np.asarray(flag).any()
+    np.testing.assert_array_equal(np.asarray(got.reward), 0.0)
+    np.testing.assert_array_equal(np.asarray(got.final_obs), np.asarray(got.obs))
+    assert c.traces == {"reset": 1, "step": 1}, c.traces
+
+
+def test_autoreset_is_the_step_then_a_reset_with_the_states_key(get_compiled):
+    """`autoreset_step` (one kinematics for the stepped and the fresh data) == `step`, then `reset(state.key)`."""
     c = get_compiled(NAME)
     s = c.reset_seed(5)
     t = s.mjx_data.qpos[:, c.env.robot_qpos_ids] + 0.03
@@ -70,9 +110,10 @@ def test_autoreset_is_the_step_then_a_reset_with_the_split_key(get_compiled):
     np.testing.assert_array_equal(np.asarray(ending.reward), np.asarray(going.reward))
     np.testing.assert_array_equal(np.asarray(ending.final_obs), np.asarray(going.final_obs))
     np.testing.assert_array_equal(np.asarray(going.obs), np.asarray(going.final_obs))
-    # The new episode: the reset of the second half of the split key; the state keeps the first half.
-    keys = np.asarray(jax.vmap(jax.random.split)(s.key))  # on the host: reset's one call signature (no retrace)
-    fresh = c.reset(jnp.asarray(keys[:, 1]))
+    # The new episode: the reset of the state's key; the next key, ended or not, is the first half of its split
+    # (the reset's own).
+    keys = np.asarray(jax.vmap(jax.random.split)(s.key))
+    fresh = reset_of_each_key(c.env, np.asarray(s.key))
     np.testing.assert_allclose(np.asarray(ending.obs), np.asarray(fresh.obs), atol=1e-6)
     np.testing.assert_allclose(np.asarray(ending.mjx_data.qpos), np.asarray(fresh.mjx_data.qpos), atol=1e-6)
     np.testing.assert_allclose(np.asarray(ending.mjx_data.site_xpos), np.asarray(fresh.mjx_data.site_xpos),
