@@ -1,0 +1,34 @@
+#!/bin/bash
+# GPU measurements on the device machine (run from the repo root with the wheels in .whl/ carried; needs $OUT).
+#   bash benchmarks/gpu.sh physics   # lean env step of the four tasks at 16,384 envs (Assembly also 32,768 and
+#                                    # 65,536), the 16-process CPU peer (lean + full MJCF), the planner pool alone
+# Every step's output is tee'd into $OUT as it goes (a machine can be taken back mid-call); the JSON of each
+# benchmark is written into $OUT after each step.
+set -u
+T0=$(date +%s)
+since() { echo "$(( $(date +%s) - T0 )) s"; }
+. benchmarks/device_setup.sh
+nvidia-smi --query-gpu=name,memory.total --format=csv | tee -a "$OUT/gpu.log"
+quiet() { grep -v -i "warp\|Source Location\|external/xla" ; }
+
+physics() {
+  # The CPU peer first: it needs no GPU (JAX kept on the CPU, or its 16 processes take the GPU's memory).
+  JAX_PLATFORMS=cpu timeout 120 python3 -m benchmarks.run --only cpu_peer --peer-seconds 3 --out-dir "$OUT/peer" \
+    2>&1 | quiet | tee -a "$OUT/gpu.log" | tail -40
+  echo "peer done after $(since)" | tee -a "$OUT/gpu.log"
+  JAX_PLATFORMS=cpu timeout 150 python3 -m benchmarks.planner_throughput --task sawyer_assembly --workers 4 16 \
+    --stream 2000 --out "$OUT/planner_sawyer_assembly.json" 2>&1 | quiet | tee -a "$OUT/gpu.log" | tail -30
+  echo "planner done after $(since)" | tee -a "$OUT/gpu.log"
+  timeout 260 python3 -m benchmarks.run --only env_step --tasks sawyer_assembly --batch-sizes 16384 32768 65536 \
+    --env-steps 8 --out-dir "$OUT/assembly" 2>&1 | quiet | tee -a "$OUT/gpu.log" | tail -30
+  echo "assembly env_step done after $(since)" | tee -a "$OUT/gpu.log"
+  timeout $(( 570 - ($(date +%s) - T0) )) python3 -m benchmarks.run --only env_step \
+    --tasks sawyer_push sawyer_lift push2d --batch-sizes 16384 --env-steps 8 --out-dir "$OUT/others" 2>&1 | quiet \
+    | tee -a "$OUT/gpu.log" | tail -30
+  echo "all done after $(since)" | tee -a "$OUT/gpu.log"
+}
+
+case "${1:-}" in
+  physics) physics ;;
+  *) echo "usage: bash benchmarks/gpu.sh physics" >&2; exit 2 ;;
+esac
