@@ -2,8 +2,10 @@
 # GPU measurements on the device machine (run from the repo root with the wheels in .whl/ carried; needs $OUT).
 #   bash benchmarks/gpu.sh physics   # lean env step of the four tasks at 16,384 envs (Assembly also 32,768 and
 #                                    # 65,536), the 16-process CPU peer (lean + full MJCF), the planner pool alone
+#   bash benchmarks/gpu.sh eval      # MoPA-SAC Sawyer Assembly, 1,024 envs, --profile: without evaluation, then with
+#                                    # --eval-interval 20000 --eval-episodes 64, each for about half the call
 # Every step's output is tee'd into $OUT as it goes (a machine can be taken back mid-call); the JSON of each
-# benchmark is written into $OUT after each step.
+# benchmark and each run's metrics.csv / config.json land in $OUT.
 set -u
 T0=$(date +%s)
 since() { echo "$(( $(date +%s) - T0 )) s"; }
@@ -28,7 +30,26 @@ physics() {
   echo "all done after $(since)" | tee -a "$OUT/gpu.log"
 }
 
+train_run() {  # NAME SECONDS FLAGS...: one training run of at most SECONDS (compiles included)
+  local name=$1 secs=$2; shift 2
+  local min; min=$(python3 -c "print(round(($secs - 40) / 60, 2))")
+  echo "== $name: --max-minutes $min $*" | tee -a "$OUT/gpu.log"
+  timeout $(( secs - 5 )) python3 -m mopa_jax.train --max-minutes "$min" --profile --no-progress \
+    --ckpt-interval 100000000 --log-dir "/tmp/$name" "$@" 2>&1 | quiet | tee "$OUT/$name.log" | tail -n 6
+  echo "$name rc $? after $(since)" | tee -a "$OUT/gpu.log"
+  cp "/tmp/$name/metrics.csv" "$OUT/${name}_metrics.csv" 2>/dev/null
+  cp "/tmp/$name/config.json" "$OUT/${name}_config.json" 2>/dev/null
+}
+
+eval_cost() {
+  local common=(--env sawyer_assembly --num-envs 1024 --planner-workers 14)
+  train_run noeval 270 "${common[@]}" --eval-interval 100000000
+  train_run eval $(( 575 - ($(date +%s) - T0) )) "${common[@]}" --eval-interval 20000 --eval-episodes 64
+  echo "all done after $(since)" | tee -a "$OUT/gpu.log"
+}
+
 case "${1:-}" in
   physics) physics ;;
-  *) echo "usage: bash benchmarks/gpu.sh physics" >&2; exit 2 ;;
+  eval) eval_cost ;;
+  *) echo "usage: bash benchmarks/gpu.sh physics|eval" >&2; exit 2 ;;
 esac

@@ -31,11 +31,12 @@ def decide(steps: "DeviceSteps", rs: "RolloutState", policy_params: Any, key: ja
 
 
 def plan(link: "PlannerLink | None", lane: "Lane | None", rs: "RolloutState", requests: "PlanRequests",
-         counters: "PlanCounters | None" = None, timer: "PhaseTimer | None" = None, read_with: Any = None
-         ) -> tuple["RolloutState", Any]:
+         counters: "PlanCounters | None" = None, timer: "PhaseTimer | None" = None, read_with: Any = None,
+         active: int | None = None) -> tuple["RolloutState", Any]:
     """Submit the planner requests on `lane` (the one blocking read, which also brings `read_with` to the host)
     and deliver its finished plans (the upload); without a `link` (the baselines) nothing leaves the device.
-    `counters` counts the delivered plans; `timer` gets the "decide" and "planner_wait" laps. Returns (rollout
+    `counters` counts the delivered plans; `timer` gets the "decide" and "planner_wait" laps. The delivery waits
+    for a plan once every env waits for one, or every one of `active` envs (the rest `IDLE`). Returns (rollout
     state, `read_with` on the host; None without a link)."""
     if link is None:
         return rs, None
@@ -43,7 +44,7 @@ def plan(link: "PlannerLink | None", lane: "Lane | None", rs: "RolloutState", re
     link.submit(lane, requests)
     if timer is not None:
         timer.lap("decide")
-    rs = link.deliver(lane, rs, counters)
+    rs = link.deliver(lane, rs, counters, block=None if active is None else len(lane.waiting) >= active)
     if timer is not None:
         timer.lap("planner_wait")
     return rs, extra
@@ -59,9 +60,10 @@ def advance_and_store(steps: "DeviceSteps", rs: "RolloutState", replay: Any, sta
 
 
 def advance_episodes(steps: "DeviceSteps", rs: "RolloutState", key: jax.Array
-                     ) -> tuple["RolloutState", "EpisodeStats", jax.Array]:
-    """Evaluation's advance on the device: no replay, no reuse. Returns (rollout state, the episodes that
-    ended, the stepping envs whose step may have dropped a contact)."""
+                     ) -> tuple["RolloutState", "EpisodeStats", jax.Array, jax.Array]:
+    """Evaluation's advance on the device: no replay, no reuse; an env whose episode ended goes `IDLE`. Returns
+    (rollout state, the episodes that ended, the stepping envs whose step may have dropped a contact, the env
+    steps taken)."""
     target, stepping, q_ref = steps.step_targets(rs)
     env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)
     return steps.finish_episodes(rs, env_state, stepped, key)

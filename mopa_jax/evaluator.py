@@ -1,19 +1,27 @@
 """Evaluation episodes on fresh envs with the training loop's collector (`collect`).
 
-`Evaluator.run` plays `episodes` episodes, the first episode of each env in rounds of `num_envs`, with the
-training's compiled decide and physics and evaluation's own finish (`collect.advance_episodes`: no replay, no
-run statistics), the planner requests on the link's evaluation lane (`planner_link.EVAL_ID_OFFSET`), and returns
-the mean success rate, return, contact force, episode length and planner fraction, and the env steps of the
-evaluation whose lean contact budget may have dropped a contact (`eval_contact_overflow_steps`; the training
-steps' count is the metrics column `contact_overflow_steps`).
+An evaluation of a policy is the first episode of each of `episodes` fresh envs. `Evaluator.run_many` evaluates up
+to `policies` policies (the agents of several evaluation points) in one batch of the training's `num_envs` rows:
+rows [k E, (k + 1) E) play policy k's E episodes (`rollout.sample_policy_groups`), the rows past them are `IDLE`
+from the start, and an env whose first episode ended goes `IDLE` (`programs.finish_episodes`): nothing steps
+twice, so an evaluation costs the env steps of its episodes (`eval_env_steps`), and K policies share every
+physics call. The batch is the training's, so evaluation compiles no physics of its own. With more episodes than
+envs, one policy is evaluated in rounds of `num_envs` envs and the first `episodes` episodes are kept.
+
+It uses the training's compiled decide and physics and evaluation's own finish (`collect.advance_episodes`: no
+replay, no run statistics), the planner requests on the link's evaluation lane (`planner_link.EVAL_ID_OFFSET`),
+and returns per policy the mean success rate, return, contact force, episode length and planner fraction, the
+env steps the evaluation ran, and those of its steps whose lean contact budget may have dropped a contact
+(`eval_contact_overflow_steps`; the training steps' count is the metrics column `contact_overflow_steps`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mopa_jax import collect
@@ -43,6 +51,13 @@ def summarize(stats: dict[str, list[float]], take: int) -> dict[str, float]:
             "episode_length": mean["length"], "mp_fraction": mean["planner_fraction"]}
 
 
+def policies_per_batch(num_envs: int, episodes: int, limit: int = 0) -> int:
+    """How many policies one evaluation batch of `num_envs` envs holds at `episodes` episodes each (at least 1;
+    at most `limit` if > 0)."""
+    fit = max(1, num_envs // episodes)
+    return min(fit, limit) if limit > 0 else fit
+
+
 class Evaluator:
     """Evaluation episodes of a config's compiled steps.
 
@@ -51,47 +66,71 @@ class Evaluator:
         picks the policy's sampling mode: the MoPA-SAC scripts evaluate the stochastic policy, the SAC baselines
         and TD3 the deterministic one).
       link: the trainer's `PlannerLink` (None: no planner).
-      num_envs / episodes: the batch and the number of episodes.
+      num_envs / episodes: the batch and the number of episodes per policy.
+      policies: the most policies one batch evaluates (0: as many as fit, `policies_per_batch`).
+    Attributes:
+      policies: the policies one `run_many` call takes.
     """
 
-    def __init__(self, steps: "DeviceSteps", link: "PlannerLink | None", num_envs: int, episodes: int):
+    def __init__(self, steps: "DeviceSteps", link: "PlannerLink | None", num_envs: int, episodes: int,
+                 policies: int = 0):
         self.steps, self.link, self.num_envs, self.episodes = steps, link, num_envs, episodes
+        self.policies = policies_per_batch(num_envs, episodes, policies)
 
     def run(self, agent_state: Any, key: jax.Array, on_step: Callable[..., None] | None = None) -> dict[str, float]:
-        """The metrics of `episodes` episodes from `key`; `on_step(rs_before, episodes, rs_after)`, if given, sees
-        every `advance` (e.g. `video.EpisodeRecorder`)."""
-        stats: dict[str, list[float]] = {k: [] for k in EPISODE_FIELDS}
-        overflow = 0
-        for _ in range(math.ceil(self.episodes / self.num_envs)):
-            first, key, round_overflow = self._round(agent_state, key, on_step)
-            overflow += round_overflow
-            for k in stats:
-                stats[k].extend(first[k].tolist())
-        return {**summarize(stats, self.episodes), "eval_contact_overflow_steps": overflow}
+        """The metrics of `episodes` episodes of one agent from `key` (`run_many` of one)."""
+        return self.run_many([agent_state], key, on_step)[0]
 
-    def _round(self, agent_state: Any, key: jax.Array, on_step: Callable[..., None] | None
-               ) -> tuple[dict[str, np.ndarray], jax.Array, int]:
-        """One round: every env of a fresh batch until its first episode ends; its outstanding plans are then
+    def run_many(self, agent_states: Sequence[Any], key: jax.Array, on_step: Callable[..., None] | None = None
+                 ) -> list[dict[str, float]]:
+        """The metrics of `episodes` episodes of each of up to `policies` agents from `key`, in one batch;
+        `on_step(rs_before, episodes, rs_after)`, if given, sees every `advance` (e.g. `video.EpisodeRecorder`:
+        policy k's first env is env k * episodes)."""
+        k = len(agent_states)
+        if not 1 <= k <= self.policies:
+            raise ValueError(f"run_many takes 1 to {self.policies} agents, got {k}")
+        stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *[a.policy_params for a in agent_states])
+        group = min(self.episodes, self.num_envs)
+        stats: list[dict[str, list[float]]] = [{f: [] for f in EPISODE_FIELDS} for _ in range(k)]
+        overflow, env_steps = 0, 0
+        for _ in range(math.ceil(self.episodes / self.num_envs)):  # one round unless episodes > num_envs
+            first, key, round_overflow, round_steps = self._round(stacked, k * group, group, key, on_step)
+            overflow, env_steps = overflow + round_overflow, env_steps + round_steps
+            for p in range(k):
+                for f in EPISODE_FIELDS:
+                    stats[p][f].extend(first[f][p * group:(p + 1) * group].tolist())
+        # The overflow and env step counts are the batch's: one figure for the policies evaluated together.
+        return [{**summarize(s, self.episodes), "eval_contact_overflow_steps": overflow, "eval_env_steps": env_steps}
+                for s in stats]
+
+    def _round(self, stacked_params: Any, active: int, group: int, key: jax.Array,
+               on_step: Callable[..., None] | None) -> tuple[dict[str, np.ndarray], jax.Array, int, int]:
+        """One round: every env of a fresh batch below `active` until its first episode ends (then `IDLE`), rows
+        [k group, (k + 1) group) acting with policy k of `stacked_params`; the outstanding plans are then
         waited for and dropped. Returns (first episodes per field, key, env steps of the round whose contact
-        budget may have dropped a contact: `rollout.StepOutput.contact_overflow`)."""
-        n = self.num_envs
+        budget may have dropped a contact: `rollout.StepOutput.contact_overflow`, env steps of the round)."""
+        n, steps = self.num_envs, self.steps
         key, init_key = jax.random.split(key)
-        rs = self.steps.init_rollout(init_key)
-        done = np.zeros(n, bool)
-        first = {k: np.zeros(n) for k in EPISODE_FIELDS}
+        rs = steps.init_rollout(init_key)
+        if active < n:
+            rs = steps.idle_from(rs, active)
+        done = np.arange(n) >= active
+        first = {f: np.zeros(n) for f in EPISODE_FIELDS}
         lane = Lane(EVAL_ID_OFFSET)
-        overflow = 0
+        overflow, env_steps = 0, 0
         while not done.all():
             key, k_decide, k_advance = jax.random.split(key, 3)
-            rs, requests = collect.decide(self.steps, rs, agent_state.policy_params, k_decide,
-                                          deterministic=self.steps.eval_deterministic)
-            rs_before, _ = collect.plan(self.link, lane, rs, requests)
-            rs, episodes, step_overflow = collect.advance_episodes(self.steps, rs_before, k_advance)
+            u = steps.sample_policy_groups(rs.env.obs, stacked_params, k_decide, group_size=group,
+                                           deterministic=steps.eval_deterministic)
+            rs, requests = steps.route(rs, u)
+            rs_before, _ = collect.plan(self.link, lane, rs, requests, active=int((~done).sum()))
+            rs, episodes, step_overflow, stepped = collect.advance_episodes(steps, rs_before, k_advance)
             if on_step is not None:
                 on_step(rs_before, episodes, rs)
-            episodes, step_overflow = jax.device_get((episodes, step_overflow))
+            episodes, step_overflow, stepped = jax.device_get((episodes, step_overflow, stepped))
             done = record_first(first, done, episodes)
             overflow += int(step_overflow)
+            env_steps += int(stepped)
         if self.link is not None:
             self.link.drain(lane)
-        return first, key, overflow
+        return first, key, overflow, env_steps

@@ -25,7 +25,8 @@ METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "r
                  "critic_loss", "actor_loss", "alpha", "entropy", "train_success_rate", "plans", "plan_interpolated",
                  "plan_planned", "plan_goal_adjusted", "plan_failed", "plan_too_long", "contact_overflow_steps",
                  "eval_contact_overflow_steps",
-                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update")
+                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update",
+                 "time_eval", "time_checkpoint", "time_other", "eval_env_steps")
 PLAN_STATUSES = ("interpolated", "planned", "goal_adjusted", "failed")  # metrics.csv's plan_* columns
 LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy")  # TD3 has no alpha / entropy: those stay nan
 
@@ -113,9 +114,11 @@ class Window:
 def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float, start_wall: float,
              window: Window, timing: Mapping[str, float], last_metrics: Any) -> dict:
     """One metrics.csv row (`METRIC_FIELDS`): `counters` after the window that began at `window` and ends at
-    wall clock `now` (the run started at `start_wall`), the `evaluation` metrics (`Evaluator.run`), the
-    window's host seconds per phase `timing` and the last update chunk's metrics (None or nan before the first
-    update: the losses are nan). The training success rate is the window's finished episodes'."""
+    wall clock `now` (the run started at `start_wall`), the `evaluation` metrics (`Evaluator.run`; {} when they
+    come later, `train.Trainer` merges them), the window's host seconds per phase `timing` and the last update
+    chunk's metrics (None or nan before the first update: the losses are nan). The rate and the time split are over
+    the window's wall clock, evaluations and checkpoints in it included. The training success rate is the window's
+    finished episodes'."""
     status, plans = counters.plan_status, counters.plans
     row = {"env_steps": counters.env_steps, "wall_s": round(now - start_wall, 2),
            "transitions": counters.transitions, "planner_transitions": counters.planner_transitions,
@@ -127,9 +130,12 @@ def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float,
         row[f"plan_{s}"] = status.get(s, 0)
     row["plan_too_long"] = counters.plans_too_long
     row["contact_overflow_steps"] = counters.contact_overflow_steps
-    # Time split of the window since the last row (the previous eval is not part of it).
-    for phase, share in status_lib.phase_shares(timing, sum(timing.values())).items():
+    # Time split of the window's wall clock since the last row (its evaluations and checkpoints included), as the
+    # status line's: the phases, and the rest as "other".
+    shares = status_lib.phase_shares(timing, now - window.clock)
+    for phase, share in shares.items():
         row[f"time_{phase}"] = round(share, 4)
+    row["time_other"] = round(max(0.0, 1.0 - sum(shares.values())), 4)
     row["decisions_per_s"] = round(status_lib.rate(counters.decisions - window.decisions, now - window.clock), 1)
     for name in LOSS_FIELDS:
         row[name] = float(getattr(last_metrics, name, float("nan"))) if last_metrics is not None else float("nan")

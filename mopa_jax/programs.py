@@ -33,8 +33,9 @@ from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax.agents import AGENTS
 from mopa_jax.metrics import Counters
-from mopa_jax.rollout import (EpisodeStats, RolloutSpec, StepOutput, compile_reset, compile_step_envs, finish_step,
-                              receive_plans, rollout_of, route_decisions, sample_actions, step_envs, step_targets)
+from mopa_jax.rollout import (IDLE, EpisodeStats, RolloutSpec, StepOutput, compile_reset, compile_step_envs,
+                              finish_step, idle_from, receive_plans, rollout_of, route_decisions, sample_actions,
+                              sample_policy_groups, step_envs, step_targets)
 from mopa_jax.train_config import TrainConfig
 
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
@@ -42,7 +43,7 @@ from mopa_jax.train_config import TrainConfig
 # `updates_per_transition` reach the device as data (`RunStats.start_steps`, `.updates_per_transition`),
 # `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
-                    "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes",
+                    "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes", "eval_batch",
                     "ckpt_interval", "start_steps", "updates_per_transition", "max_minutes", "resume", "progress",
                     "profile", "video_every", "status_interval_s", "iterations_per_call")
 
@@ -118,11 +119,15 @@ def finish_and_store(env, spec: RolloutSpec, rs, replay, stats: RunStats, env_st
     return rs, replay, count_step(stats, out), out
 
 
-def finish_episodes(env, spec: RolloutSpec, rs, env_state, stepped, key) -> tuple[Any, EpisodeStats, jax.Array]:
-    """Evaluation's finish: `rollout.finish_step` without reuse or replay; returns (rollout state, the episodes
-    that ended, the stepping envs whose step may have dropped a contact: `StepOutput.contact_overflow`)."""
+def finish_episodes(env, spec: RolloutSpec, rs, env_state, stepped, key
+                    ) -> tuple[Any, EpisodeStats, jax.Array, jax.Array]:
+    """Evaluation's finish: `rollout.finish_step` without reuse or replay, and an env whose episode ended goes
+    `IDLE` (an evaluation keeps each env's first episode: it neither decides nor steps again). Returns (rollout
+    state, the episodes that ended, the stepping envs whose step may have dropped a contact:
+    `StepOutput.contact_overflow`, and the env steps taken: `StepOutput.env_steps`)."""
     rs, out = finish_step(env, dataclasses.replace(spec, reuse_m=0), rs, env_state, stepped, key)
-    return rs, out.episodes, out.contact_overflow
+    rs = rs.replace(mode=jnp.where(out.episodes.mask, IDLE, rs.mode))
+    return rs, out.episodes, out.contact_overflow, out.env_steps
 
 
 def pay_debt(update_many: Callable[..., tuple[Any, Any]], chunk: int, agent, replay, stats: RunStats, key: jax.Array
@@ -181,7 +186,8 @@ class DeviceSteps:
 
     `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is decide;
     `step_targets` -> `step_envs` -> `finish_and_store` (training: the replay insert and `RunStats`) or
-    `finish_episodes` (evaluation: no replay) is advance; `receive` installs planner paths;
+    `finish_episodes` (evaluation: no replay) is advance; evaluation decides with `sample_policy_groups` (K
+    policies, one per group of rows) and leaves unused rows `idle_from` an index; `receive` installs planner paths;
     `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (K static and
     positional) runs K whole iterations of a mode without the planner in one call.
     """
@@ -198,6 +204,8 @@ class DeviceSteps:
     eval_deterministic: bool
     update_chunk: int
     sample_actions: Callable[..., jax.Array]
+    sample_policy_groups: Callable[..., jax.Array]
+    idle_from: Callable[..., Any]
     route: Callable[..., Any]
     receive: Callable[..., Any]
     step_targets: Callable[..., Any]
@@ -302,6 +310,9 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
         sample_actions=jax.jit(functools.partial(sample_actions, spec, networks), static_argnames=("deterministic",),
                                out_shardings=env_split),
+        sample_policy_groups=jax.jit(functools.partial(sample_policy_groups, spec, networks),
+                                     static_argnames=("group_size", "deterministic"), out_shardings=env_split),
+        idle_from=jax.jit(idle_from, out_shardings=rs_sharding),
         route=jax.jit(functools.partial(route_decisions, env, spec), out_shardings=(rs_sharding, env_split)),
         receive=jax.jit(receive_plans, out_shardings=rs_sharding),
         # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
@@ -313,7 +324,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
                                  out_shardings=(rs_sharding, replay_sharding, replicated, None)),
         finish_episodes=jax.jit(functools.partial(finish_episodes, env, spec),
-                                out_shardings=(rs_sharding, None, None)),
+                                out_shardings=(rs_sharding, None, None, None)),
         # `init_rollout` as the task's reset (`compile_reset`: through the physics step, shared by every algorithm)
         # and this configuration's rollout zeros around it.
         init_rollout=functools.partial(

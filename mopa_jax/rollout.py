@@ -1,7 +1,8 @@
 """The batched MoPA collector on the device (paper Alg. 1, Sec. 3.2 and 3.4).
 
 Every env is in one of three modes: `ACT` (waiting for a policy decision), `WAIT` (a planner request
-is out on the host pool) or `FOLLOW` (executing a path, one waypoint per env step). A direct action
+is out on the host pool) or `FOLLOW` (executing a path, one waypoint per env step); an evaluation env whose
+first episode has ended, or that evaluates no policy, is `IDLE`: it neither decides nor steps. A direct action
 is a path of one waypoint computed on the device; a planner action gets its path from the host; a
 failed plan is a one-waypoint path that holds the current joints. So one mechanism covers all three
 kinds of decision: when a path ends (or the episode does) the option's semi-MDP transition is
@@ -64,7 +65,7 @@ from mopa_jax.envs.base import Env, EnvState, autoreset_step, batch_reset, expir
 from mopa_jax.parallel import split_leading
 from mopa_jax.replay import Transition, reuse_segments
 
-ACT, WAIT, FOLLOW = 0, 1, 2
+ACT, WAIT, FOLLOW, IDLE = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,7 @@ class RolloutState:
     """Per-env collector state; every field has a leading (num_envs,) axis except `key`."""
 
     env: EnvState
-    mode: jax.Array            # (N,) int32: ACT / WAIT / FOLLOW
+    mode: jax.Array            # (N,) int32: ACT / WAIT / FOLLOW / IDLE
     path: jax.Array            # (N, L + 1, dof): row 0 = start joints, rows 1.. = waypoints
     path_len: jax.Array        # (N,) int32 waypoints to execute (>= 1)
     path_pos: jax.Array        # (N,) int32 waypoints executed so far
@@ -279,6 +280,29 @@ def sample_actions(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, pol
     else:
         policy = networks.sample_action(policy_params, obs, key_policy)[0]
     return jnp.where(random_actions, spec.mode.random_action(key_random, obs.shape[0]), policy)
+
+
+def sample_policy_groups(spec: RolloutSpec, networks: SACNetworks, obs: jax.Array, stacked_params: Params,
+                         key: jax.Array, group_size: int, deterministic: bool = False) -> jax.Array:
+    """Policy outputs u (N, spec.action_size) of K policies at once: rows [k * group_size, (k + 1) * group_size)
+    act with policy k of `stacked_params` (every leaf with a leading (K,) axis), the rows past K * group_size get
+    zeros (they evaluate no policy: `IDLE`). `sample_actions` without warm-up, vmapped over the K groups; one
+    policy (K = 1) samples with `key` itself, so it draws what `sample_actions` draws for those rows.
+    """
+    num_policies = jax.tree.leaves(stacked_params)[0].shape[0]
+    used = num_policies * group_size
+    groups = obs[:used].reshape((num_policies, group_size) + obs.shape[1:])
+    keys = key[None] if num_policies == 1 else jax.random.split(key, num_policies)
+    u = jax.vmap(lambda p, o, k: sample_actions(spec, networks, o, p, k, deterministic=deterministic))(
+        stacked_params, groups, keys)
+    u = u.reshape((used,) + u.shape[2:])
+    return jnp.concatenate([u, jnp.zeros((obs.shape[0] - used,) + u.shape[1:], u.dtype)], axis=0)
+
+
+def idle_from(rs: RolloutState, first_idle: jax.Array) -> RolloutState:
+    """`rs` with the envs from index `first_idle` on set `IDLE` (an evaluation batch's unused rows)."""
+    n = rs.mode.shape[0]
+    return rs.replace(mode=jnp.where(jnp.arange(n) < first_idle, rs.mode, IDLE))
 
 
 def route_decisions(env: Env, spec: RolloutSpec, rs: RolloutState, u: jax.Array) -> tuple[RolloutState, PlanRequests]:

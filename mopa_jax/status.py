@@ -11,8 +11,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-# The loop phases `metrics.PhaseTimer` times (metrics.csv's time_* columns); the rest of a window is "other".
-PHASES = ("decide", "planner_wait", "env_step", "update")
+# The loop phases `metrics.PhaseTimer` times (metrics.csv's time_* columns): a training iteration's four, then the
+# evaluations and the checkpoints between iterations; the rest of a window is "other".
+PHASES = ("decide", "planner_wait", "env_step", "update", "eval", "checkpoint")
 
 
 @dataclass(frozen=True)

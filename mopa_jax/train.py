@@ -15,12 +15,15 @@ statistics only when it writes a metrics row, a status line or a checkpoint; a n
 run at the next of those (a MoPA run at the next iteration), with a checkpoint.
 
 Evaluation protocol (differs from the original): every `eval_interval` env steps (default 10,000) the
-trainer runs `eval_episodes` (default 8) fresh episodes, the first episode of each env, and logs their
-mean success rate, return, length, contact force and planner fraction. The original evaluated 1 episode
+trainer evaluates the agent on `eval_episodes` (default 8) fresh episodes, the first episode of each env, and logs
+their mean success rate, return, length, contact force and planner fraction. The original evaluated 1 episode
 every 10,000 *updates* (= stored transitions, which include reused segments); MoPA scripts evaluate the
 stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
-paper's x axis. The agent of the evaluation whose success rate beat every earlier one is kept in the log dir's
-`best/` (agent only), for `evaluate --checkpoint DIR/best`.
+paper's x axis. The agents of up to `eval_batch` evaluation points (default: as many as fit in `num_envs` envs at
+`eval_episodes` each) are evaluated together in one batch (`evaluator.Evaluator.run_many`): the point's
+metrics.csv row (its counters, rates and losses as they were at the point) is written once its batch has run,
+when the batch is full, before a checkpoint and at the end. The agent of the evaluation whose success rate beat
+every earlier one is kept in the log dir's `best/` (agent only), for `evaluate --checkpoint DIR/best`.
 
 Plan delivery (`planner_link.pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
 `receive_plans`, which also holds the gripper). The path buffer (`TrainConfig.path_buffer_len`) is by
@@ -46,7 +49,7 @@ import math
 import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -84,6 +87,18 @@ class RunLog:
     finite: bool = True  # every loss finite, as last read
     saved_at: int = -1  # env step of the last checkpoint written (nothing changes between iterations)
     best_success: float = -math.inf  # eval success of the agent in BEST_DIR
+    pending: list["PendingEval"] = field(default_factory=list)  # evaluation points waiting for their batch
+
+
+@dataclass(frozen=True)
+class PendingEval:
+    """An evaluation point whose episodes have not run yet: its metrics row without the evaluation's columns, its
+    agent (on the device), the counters to save with it in `best/` and the eval's index for `--video-every`."""
+
+    row: dict
+    agent: Any
+    counters: dict
+    next_eval: int
 
 
 class Trainer:
@@ -107,7 +122,7 @@ class Trainer:
             self.pool = start_pool(config, steps.env)
             self.link = PlannerLink(self.pool, steps.receive, steps.spec.max_path_len, steps.env.horizon,
                                     steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0)
-        self.evaluator = Evaluator(steps, self.link, config.num_envs, config.eval_episodes)
+        self.evaluator = Evaluator(steps, self.link, config.num_envs, config.eval_episodes, config.eval_batch)
 
     def run(self) -> Path:
         """Train until `total_steps` env steps (or Ctrl-C / `max_minutes`); returns the log dir."""
@@ -128,12 +143,14 @@ class Trainer:
                 state, stepped = self._step(state, log, ckpt_dir)  # decide -> plan -> advance -> store -> update
                 bar.update(_bar_steps(bar, stepped, cfg.steps))
                 if self._eval_due(log):
-                    state = self._log_eval(state, log, ckpt_dir, writer, bar)
+                    state = self._eval_point(state, log, ckpt_dir, writer, bar)
                 if log.counters.env_steps >= log.counters.next_ckpt:
+                    state = self._run_evals(state, log, writer, bar)
                     self._save(ckpt_dir, state, log)
                     log.counters.next_ckpt += cfg.ckpt_interval
                 if status_lib.due(time.perf_counter(), log.status_last, cfg.status_interval_s):
                     self._status(state, log, ckpt_dir, bar)
+            state = self._run_evals(state, log, writer, bar)  # Ctrl-C: the points taken so far
         if log.saved_at != log.counters.env_steps:  # else the loop's last checkpoint holds this very state
             self._save(ckpt_dir, state, log)
         steps = log.counters.env_steps
@@ -242,25 +259,47 @@ class Trainer:
         steps = log.counters.env_steps
         return steps >= log.counters.next_eval or steps >= self.config.steps or time.time() >= log.deadline
 
-    def _log_eval(self, state: TrainState, log: RunLog, ckpt_dir: Path, writer: TensorBoard, bar) -> TrainState:
-        """Evaluate (with a video every `video_every`-th time) and write the metrics row of the window."""
+    def _eval_point(self, state: TrainState, log: RunLog, ckpt_dir: Path, writer: TensorBoard, bar) -> TrainState:
+        """Take an evaluation point: the window's metrics row and the agent wait in `log.pending`; the evaluation
+        batch runs (`_run_evals`) once it is full, and at the run's last point."""
         self.read(ckpt_dir, state, log)
-        key, k = jax.random.split(state.key)
-        now = time.time()
-        recorder = self.videos.recorder(log.counters.next_eval)
-        ev = self.evaluator.run(state.agent, k, on_step=recorder)
-        if recorder is not None:
-            self.videos.write(recorder, log.counters.env_steps)
-        row = eval_row(log.counters, ev, now=now, start_wall=log.start_wall, window=log.window,
+        row = eval_row(log.counters, {}, now=time.time(), start_wall=log.start_wall, window=log.window,
                        timing=self.timer.window, last_metrics=log.losses)
         self.timer.window.clear()
         log.window = Window.now(log.counters)
-        append_csv(Path(self.config.log_dir) / "metrics.csv", row)
-        writer.write(row)
-        if row["success_rate"] > log.best_success:
-            self._save_best(state, log, row["success_rate"])
-        bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
+        log.pending.append(PendingEval(row=row, agent=state.agent, counters=log.counters.to_dict(),
+                                       next_eval=log.counters.next_eval))
         log.counters.next_eval += self.config.eval_interval
+        last = log.counters.env_steps >= self.config.steps or time.time() >= log.deadline
+        if len(log.pending) >= self.evaluator.policies or last:
+            state = self._run_evals(state, log, writer, bar)
+        return state
+
+    def _run_evals(self, state: TrainState, log: RunLog, writer: TensorBoard, bar) -> TrainState:
+        """Evaluate the pending points' agents in one batch (with a video of the first one due every `video_every`
+        evaluations), then write their metrics rows in order and keep a new best agent in `best/`."""
+        if not log.pending:
+            return state
+        pending, log.pending = log.pending, []
+        self.timer.start()
+        key, k = jax.random.split(state.key)
+        recorders = [self.videos.recorder(p.next_eval) for p in pending]
+        video = next((i for i, r in enumerate(recorders) if r is not None), None)
+        recorder = None
+        if video is not None:
+            recorder = recorders[video]
+            recorder.index = video * min(self.config.eval_episodes, self.config.num_envs)  # its policy's first env
+        results = self.evaluator.run_many([p.agent for p in pending], k, on_step=recorder)
+        if recorder is not None:
+            self.videos.write(recorder, pending[video].row["env_steps"])
+        self.timer.lap("eval")
+        for p, ev in zip(pending, results):
+            row = {**p.row, **ev}
+            append_csv(Path(self.config.log_dir) / "metrics.csv", row)
+            writer.write(row)
+            if row["success_rate"] > log.best_success:
+                self._save_best(p, log, row["success_rate"])
+            bar.set_postfix(success=f"{row['success_rate']:.2f}", sps=f"{row['steps_per_s']:.0f}")
         return state.replace(key=key)
 
     def _status(self, state: TrainState, log: RunLog, ckpt_dir: Path, bar) -> None:
@@ -273,21 +312,25 @@ class Trainer:
         log.status_prev, log.status_last = now, now.clock
 
     def _save(self, ckpt_dir: Path, state: TrainState, log: RunLog) -> None:
+        self.timer.start()
         self._read(state, log)
         log.counters.wall_s = time.time() - log.start_wall
         log.saved_at = log.counters.env_steps
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: state.agent, "replay": state.replay, "key": state.key},
-                      meta=self._meta(log))
+                      meta=self._meta(log.counters.to_dict()))
+        self.timer.lap("checkpoint")
 
-    def _save_best(self, state: TrainState, log: RunLog, success: float) -> None:
-        """Keep the agent of this evaluation in BEST_DIR: its success beat every earlier one of the run."""
+    def _save_best(self, point: PendingEval, log: RunLog, success: float) -> None:
+        """Keep the agent of evaluation `point` in BEST_DIR, with its counters: its success beat every earlier one
+        of the run."""
         log.best_success = success
-        ckpt_lib.save(Path(self.config.log_dir) / BEST_DIR, {AGENT_KEY: state.agent},
-                      meta=self._meta(log, best={"env_steps": log.counters.env_steps, "success_rate": success}))
+        ckpt_lib.save(Path(self.config.log_dir) / BEST_DIR, {AGENT_KEY: point.agent},
+                      meta=self._meta(point.counters, best={"env_steps": point.row["env_steps"],
+                                                            "success_rate": success}))
 
-    def _meta(self, log: RunLog, **extra: Any) -> dict:
-        """A checkpoint's meta: the run's counters and config (plus `extra`)."""
-        return {"counters": log.counters.to_dict(), "config": json.loads(self.config.to_json()), **extra}
+    def _meta(self, counters: dict, **extra: Any) -> dict:
+        """A checkpoint's meta: the run's `counters` (`Counters.to_dict`) and config (plus `extra`)."""
+        return {"counters": counters, "config": json.loads(self.config.to_json()), **extra}
 
     def close(self) -> None:
         if self.pool is not None:

@@ -133,7 +133,11 @@ class TrainConfig:
       sac_large_h1: sac_large stores H = 1 for a split action, as the original did (clvrai/mopa-rl,
         `rl/rollouts.py`); by default it stores the true number of sub-steps H (discount gamma^H).
       eval_interval: env steps between evaluations.
-      eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
+      eval_episodes: episodes per evaluation: the first episode of each of eval_episodes fresh envs of a batch of
+        num_envs (in rounds of num_envs if more; `evaluator.Evaluator`).
+      eval_batch: evaluation points evaluated together in one batch of num_envs envs, eval_episodes envs each
+        (0 = as many as fit: num_envs // eval_episodes, at least 1). The agents of the points wait on the device
+        until the batch is full, the run ends or a checkpoint is due; their metrics.csv rows are then written.
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
       start_steps: random-action transitions stored before the first update (the original's 10,000).
       updates_per_transition: gradient updates per stored transition (the original: 1).
@@ -176,6 +180,7 @@ class TrainConfig:
     sac_large_h1: bool = False
     eval_interval: int = 10_000
     eval_episodes: int = 8
+    eval_batch: int = 0
     ckpt_interval: int = 50_000
     start_steps: int = 10_000
     updates_per_transition: float = 1.0
@@ -228,7 +233,7 @@ class TrainConfig:
                             ("replay_capacity", self.replay_capacity)):
             if self.devices and value >= 1 and value % self.devices:
                 raise ValueError(f"devices = {self.devices} must divide {name} = {value}")
-        for name in ("total_steps", "start_steps", "video_every", "max_path_len"):
+        for name in ("total_steps", "start_steps", "video_every", "max_path_len", "eval_batch"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations_per_call > 1 and algo.mode.uses_planner:

@@ -115,7 +115,7 @@ def test_every_system_traces_on_every_task(task):
         assert out.reused_mask.shape == (2 * steps.spec.reused_per_path,)
         assert steps.spec.reused_per_path == (steps.spec.reuse_m if steps.spec.mode.uses_planner else 0)
         assert _signature(rs3) == _signature(rs) and _signature(stats3) == _signature(stats)
-        rs4, episodes, _ = jax.eval_shape(steps.finish_episodes, rs, env_state, stepped, key)
+        rs4, episodes, _, _ = jax.eval_shape(steps.finish_episodes, rs, env_state, stepped, key)
         assert _signature(rs4) == _signature(rs) and episodes.mask.shape == (2,)
         new_agent, stats4 = jax.eval_shape(steps.pay_debt, agent, replay3, stats3, key)
         assert _signature(new_agent) == _signature(agent) and _signature(stats4) == _signature(stats)

@@ -12,7 +12,7 @@ from mopa_jax.evaluator import record_first, summarize
 from mopa_jax.metrics import METRIC_FIELDS, Counters, Window, append_csv, eval_row
 
 EVAL = {"success_rate": 0.5, "return": 1.5, "contact_force": 0.25, "episode_length": 40.0, "mp_fraction": 0.1,
-        "eval_contact_overflow_steps": 2}
+        "eval_contact_overflow_steps": 2, "eval_env_steps": 160}
 
 
 def test_eval_row_from_counters_window_and_timing(tmp_path):
@@ -29,7 +29,9 @@ def test_eval_row_from_counters_window_and_timing(tmp_path):
     assert row["plans"] == 42 and row["mean_path_len"] == 10.0
     assert (row["plan_planned"], row["plan_failed"], row["plan_interpolated"], row["plan_goal_adjusted"]) == (30, 10, 0, 0)
     assert row["plan_too_long"] == 3 and row["contact_overflow_steps"] == 5 and row["eval_contact_overflow_steps"] == 2
-    assert row["time_decide"] == 0.25 and row["time_env_step"] == 0.75 and row["time_update"] == 0.0
+    # Shares of the window's 10 s of wall clock; the rest is other.
+    assert row["time_decide"] == 0.1 and row["time_env_step"] == 0.3 and row["time_update"] == 0.0
+    assert row["time_eval"] == 0.0 and row["time_other"] == 0.6
     assert row["train_success_rate"] == 0.5 and row["critic_loss"] == 2.0 and row["entropy"] == -3.0
     assert {k: row[k] for k in EVAL} == EVAL
     # Before any update and without finished training episodes: nan; no plans: a mean length of 0.

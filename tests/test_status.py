@@ -11,7 +11,7 @@ def test_format_status_with_a_planner():
     line = format_status(elapsed_s=62.7, env_steps=40_960, total_steps=1_500_000, steps_per_s=650.4, success=0.125,
                          planner_fraction=0.3125, plans_per_s=45.2, updates=30_720, shares=SHARES)
     assert line == ("[  1:02] 40,960/1,500,000 env steps  650 steps/s  success 0.12  planner 0.31 (45 plans/s)  "
-                    "updates 30,720  time: decide 5% planner_wait 20% env_step 60% update 10% other 5%")
+                    "updates 30,720  time: decide 5% planner_wait 20% env_step 60% update 10% eval 0% checkpoint 0% other 5%")
 
 
 def test_format_status_without_episodes_decisions_or_planner():
@@ -19,13 +19,13 @@ def test_format_status_without_episodes_decisions_or_planner():
     line = format_status(elapsed_s=3725.0, env_steps=4, total_steps=800, steps_per_s=0.04, success=None,
                          planner_fraction=None, plans_per_s=2.25, updates=0, shares={})
     assert line == ("[ 62:05] 4/800 env steps  0.0 steps/s  success -  planner - (2.2 plans/s)  updates 0  "
-                    "time: decide 0% planner_wait 0% env_step 0% update 0% other 100%")
+                    "time: decide 0% planner_wait 0% env_step 0% update 0% eval 0% checkpoint 0% other 100%")
     # An algo without a planner shows none; phases that overrun the window (clock skew) leave other at 0%.
     line = format_status(elapsed_s=5.0, env_steps=12_345, total_steps=1_000_000, steps_per_s=12_345.6, success=1.0,
                          planner_fraction=None, plans_per_s=None, updates=1_024,
                          shares={"decide": 0.5, "env_step": 0.6})
     assert line == ("[  0:05] 12,345/1,000,000 env steps  12,346 steps/s  success 1.00  updates 1,024  "
-                    "time: decide 50% planner_wait 0% env_step 60% update 0% other 0%")
+                    "time: decide 50% planner_wait 0% env_step 60% update 0% eval 0% checkpoint 0% other 0%")
 
 
 def test_status_line_describes_the_window_between_two_snapshots():
@@ -38,13 +38,13 @@ def test_status_line_describes_the_window_between_two_snapshots():
     # 6,500 steps / 10 s; 2 of 8 episodes succeeded; 250 of 1,000 decisions planned; 450 plans / 10 s;
     # phases 0.5 + 2 + 6 + 1 of 10 s, the other 0.5 s.
     assert line == ("[  2:10] 7,500/10,000 env steps  650 steps/s  success 0.25  planner 0.25 (45 plans/s)  "
-                    "updates 6,464  time: decide 5% planner_wait 20% env_step 60% update 10% other 5%")
+                    "updates 6,464  time: decide 5% planner_wait 20% env_step 60% update 10% eval 0% checkpoint 0% other 5%")
     assert "planner" not in status_line(prev, now, elapsed_s=130.0, total_steps=10_000, planner=False).split("time:")[0]
     # The first window of a run (nothing finished yet) does not divide by zero.
     start = Snapshot(clock=5.0)
     assert status_line(start, start, elapsed_s=0.0, total_steps=10, planner=True) == (
         "[  0:00] 0/10 env steps  0.0 steps/s  success -  planner - (0.0 plans/s)  updates 0  "
-        "time: decide 0% planner_wait 0% env_step 0% update 0% other 100%")
+        "time: decide 0% planner_wait 0% env_step 0% update 0% eval 0% checkpoint 0% other 100%")
 
 
 def test_a_status_line_is_due_first_at_once_then_every_interval_and_never_when_off():
@@ -55,6 +55,7 @@ def test_a_status_line_is_due_first_at_once_then_every_interval_and_never_when_o
 
 def test_rates_and_shares():
     assert rate(650, 1.0) == 650.0 and math.isclose(rate(1, 0.0), 1e9)
-    assert phase_shares({"decide": 1.0, "update": 3.0, "unknown": 9.0}, 4.0) == {
-        "decide": 0.25, "planner_wait": 0.0, "env_step": 0.0, "update": 0.75}
-    assert phase_shares({}, 0.0) == {"decide": 0.0, "planner_wait": 0.0, "env_step": 0.0, "update": 0.0}
+    assert phase_shares({"decide": 1.0, "update": 3.0, "unknown": 9.0, "eval": 2.0}, 8.0) == {
+        "decide": 0.125, "planner_wait": 0.0, "env_step": 0.0, "update": 0.375, "eval": 0.25, "checkpoint": 0.0}
+    assert phase_shares({}, 0.0) == dict.fromkeys(("decide", "planner_wait", "env_step", "update", "eval",
+                                                   "checkpoint"), 0.0)

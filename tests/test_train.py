@@ -443,7 +443,7 @@ def _status_steps(stdout: str, total: int) -> list[int]:
     """The env step counts of the status lines in `stdout` (`mopa_jax.status.format_status`)."""
     pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  success (-|[01]\.\d\d)  "
                          rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  time: decide \d+% "
-                         rf"planner_wait \d+% env_step \d+% update \d+% other \d+%$")
+                         rf"planner_wait \d+% env_step \d+% update \d+% eval \d+% checkpoint \d+% other \d+%$")
     matches = [pattern.match(line) for line in stdout.splitlines() if line.startswith("[")]  # not "done: ..."
     assert matches and all(matches), stdout[-2000:]
     return [int(m.group(1).replace(",", "")) for m in matches]
@@ -520,7 +520,8 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     scripted = iter([0.0, 0.25, 0.5, 0.5])
     metrics = {"return": 0.0, "contact_force": 0.0, "episode_length": 60.0, "mp_fraction": 0.0,
                "eval_contact_overflow_steps": 0}
-    trainer.evaluator.run = lambda agent, key, on_step=None: {"success_rate": next(scripted), **metrics}
+    trainer.evaluator.run_many = lambda agents, key, on_step=None: [{"success_rate": next(scripted), **metrics}
+                                                                    for _ in agents]
     try:
         trainer.run()
     finally:
@@ -534,6 +535,40 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     final, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / "checkpoint")
     assert 0 < int(jax.device_get(best.step)) < int(jax.device_get(final.step))
     assert evaluate.find_run(tmp_path / "run" / train.BEST_DIR) == (tmp_path / "run", tmp_path / "run" / "best")
+
+
+def test_evaluation_points_wait_for_a_full_batch_and_keep_their_own_counters(tmp_path):
+    """Two episodes per evaluation in TINY's 4-env batch: two points a batch. The four points of a 200-step run are
+    evaluated two at a time, after the second and the fourth; each row holds its point's env steps, and `best/` the
+    agent and counters of the third point (scripted 0.0, 0.25, 0.5, 0.5), not of the fourth it was evaluated with."""
+    import jax
+
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "200", "--eval-interval",
+                                                            "50", "--start-steps", "50", "--eval-episodes", "2",
+                                                            "--log-dir", str(tmp_path / "run")]))
+    trainer = train.Trainer(config)
+    assert trainer.evaluator.policies == 2
+    scripted, batches = iter([0.0, 0.25, 0.5, 0.5]), []
+    metrics = {"return": 0.0, "contact_force": 0.0, "episode_length": 60.0, "mp_fraction": 0.0,
+               "eval_contact_overflow_steps": 0, "eval_env_steps": 240}
+
+    def run_many(agents, key, on_step=None):
+        batches.append([int(jax.device_get(a.step)) for a in agents])
+        return [{"success_rate": next(scripted), **metrics} for _ in agents]
+
+    trainer.evaluator.run_many = run_many
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    rows = _rows(tmp_path / "run")
+    assert [int(r["env_steps"]) for r in rows] == [52, 100, 152, 200]  # 4 envs a step: the first step past 50 ...
+    assert [len(b) for b in batches] == [2, 2] and batches[0][0] < batches[0][1] < batches[1][0] < batches[1][1]
+    meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
+    assert meta["best"] == {"env_steps": 152, "success_rate": 0.5} and meta["counters"]["env_steps"] == 152
+    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
+    assert int(jax.device_get(best.step)) == batches[1][0]
+    assert float(rows[0]["time_eval"]) == 0.0 and "time_other" in rows[0]  # no evaluation ran in the first window
 
 
 @pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
