@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 from mopa_jax import checkpoint as ckpt_lib
-from mopa_jax.train_config import FIXED_ON_RESUME, TrainConfig, fixed_on_resume
+from mopa_jax.train_config import DERIVED, FIXED_ON_RESUME, TrainConfig, fixed_on_resume
 
 
 class TrainingError(RuntimeError):
@@ -21,10 +21,12 @@ class TrainingError(RuntimeError):
 
 
 def _write_config(log_dir: Path, config: TrainConfig) -> None:
-    """Write config.json (atomically: a crash mid-write leaves the old one); `resume` is saved off."""
+    """Write config.json (atomically: a crash mid-write leaves the old one); `resume` is saved off. Beside the
+    settings, its `derived` section holds what follows from them (`TrainConfig.derived`: the Q bound)."""
     path = log_dir / "config.json"
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(dataclasses.replace(config, resume=False).to_json())
+    raw = {**json.loads(dataclasses.replace(config, resume=False).to_json()), DERIVED: config.derived()}
+    tmp.write_text(json.dumps(raw, indent=2, sort_keys=True))
     os.replace(tmp, path)
 
 

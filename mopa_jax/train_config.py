@@ -34,6 +34,7 @@ from mopa_jax.action_modes import (ActionMode, DirectJoint, DiscreteJoint, EndEf
                                    MopaEndEffector, MopaJoint)
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.agents.td3 import TD3Settings
+from mopa_jax import envs
 from mopa_jax.config import TASK_PRESETS, PlannerConfig, TaskPreset, check, flag, flag_of
 from mopa_jax.paths import absolute
 
@@ -273,9 +274,28 @@ class TrainConfig:
         """The env-step budget (the preset's when `total_steps` is 0)."""
         return self.total_steps or (self.preset.total_steps if self.preset else TASK_PRESETS[self.env]().total_steps)
 
+    @property
+    def q_bound(self) -> float | None:
+        """The largest Q the task's shaped rewards allow before any success bonus: `Env.max_step_reward` x
+        `sac.reward_scale` / (1 - `sac.gamma`) (paper Alg. 1's semi-MDP target: an option's discounted reward
+        sum plus gamma^H times the next value stays under it for every H >= 1). None for gamma = 1 (no bound).
+        The entropy bonus of SAC's soft Q (alpha x entropy per decision) comes on top of it."""
+        if self.sac.gamma >= 1.0:
+            return None
+        return envs.max_step_reward(self.env) * self.sac.reward_scale / (1.0 - self.sac.gamma)
+
+    def derived(self) -> dict[str, Any]:
+        """Facts that follow from the settings, saved in config.json's `DERIVED` section (not settings: loading
+        a config ignores them): the task's `max_step_reward` and the critic's `q_bound`."""
+        bound = self.q_bound
+        return {"max_step_reward": envs.max_step_reward(self.env), "q_bound": None if bound is None else round(bound, 6)}
+
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
 
+
+# config.json's section of `TrainConfig.derived` facts (written beside the settings by `run_dir`, ignored on load).
+DERIVED = "derived"
 
 # The preset's `total_steps` is reached through TrainConfig.total_steps (0 = the preset's budget); its planner
 # group's fields have flags of their own (`flag_of`).
@@ -422,8 +442,9 @@ def _legacy_message(path: Path, legacy: list[str]) -> str:
 
 def _config_from_dict(raw: dict) -> TrainConfig:
     """The TrainConfig of a dict laid out as `TrainConfig.to_json` writes it (TypeError if a section is missing
-    or a field unknown)."""
+    or a field unknown); a `DERIVED` section (config.json's) is ignored."""
     raw = dict(raw)
+    raw.pop(DERIVED, None)
     missing = [s for s in _SECTIONS if not isinstance(raw.get(s), dict)]
     if missing:
         raise TypeError(f"no {', '.join(missing)} section(s)")

@@ -87,6 +87,16 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
                                                                                                  simplify=True)))
 
 
+def test_config_json_holds_the_q_bound_beside_the_settings_and_loading_ignores_it(tmp_path):
+    log_dir = tmp_path / "assembly"
+    saved = run_dir.prepare_log_dir(resolve_config(["--env", "sawyer_assembly", "--log-dir", str(log_dir)]))
+    raw = json.loads((log_dir / "config.json").read_text())
+    # Sawyer Assembly's shaping peaks at 0.4 per step; reward scale 1.0, gamma 0.99: Q <= 40 before any success.
+    assert raw["derived"] == {"max_step_reward": 0.4, "q_bound": 40.0}
+    assert config_from_json(log_dir / "config.json") == dataclasses.replace(saved, resume=False)
+    assert resolve_config(["--log-dir", str(log_dir), "--resume"]) == dataclasses.replace(saved, resume=True)
+
+
 def test_an_old_flat_config_json_is_a_one_line_error(tmp_path, capsys):
     log_dir = tmp_path / "run"
     run_dir.prepare_log_dir(resolve_config(TINY + ["--log-dir", str(log_dir)]))

@@ -52,6 +52,12 @@ def default_preset(name: str) -> TaskPreset:
     return TASK_PRESETS[name]()
 
 
+def max_step_reward(name: str) -> float:
+    """Task `name`'s largest shaped reward of one env step before the success bonus (`Env.MAX_STEP_REWARD` of the
+    class its builder returns), without building the task."""
+    return float(inspect.signature(_builder(name), eval_str=True).return_annotation.MAX_STEP_REWARD)
+
+
 def make(name: str, **overrides: Any) -> Env:
     """Build task `name` ("push2d", "reach2d", "sawyer_push", "sawyer_lift", "sawyer_assembly").
 
@@ -105,4 +111,4 @@ def _build(name: str, preset: TaskPreset, options: tuple) -> Env:
 
 
 __all__ = ["Env", "EnvState", "TASK_NAMES", "autoreset_step", "batch_reset", "batch_step",
-           "default_preset", "make"]
+           "default_preset", "make", "max_step_reward"]

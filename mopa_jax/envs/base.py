@@ -122,6 +122,10 @@ class Env:
     RENDER_CAMERA = "frontview"
     IK_BOX = None  # ((lo, ...), (hi, ...)) in subclasses
     IK_ROT_DIMS = 0
+    # The largest shaped reward of one env step before any success bonus (the task's `_reward` without its
+    # success term): the Q bound `max_step_reward * reward_scale / (1 - gamma)` of a run that has not succeeded
+    # yet (`train_config.TrainConfig.q_bound`). Each task sets it from its reward's formula.
+    MAX_STEP_REWARD = float("nan")
 
     name: str
     mj_model: mujoco.MjModel
@@ -153,6 +157,11 @@ class Env:
     @property
     def horizon(self) -> int:
         return self.preset.horizon
+
+    @property
+    def max_step_reward(self) -> float:
+        """The task's largest shaped reward of one env step before the success bonus (`MAX_STEP_REWARD`)."""
+        return float(self.MAX_STEP_REWARD)
 
     @property
     def physics_env(self) -> "Env":

@@ -81,6 +81,10 @@ class Push2D(PlanarArmEnv):
     """The 2D Push task; build it with `make_push2d` or `mopa_jax.envs.make("push2d")`."""
 
     PLAN_INCREMENT_CLIP = False  # the original's 2D env adds w_k - q to the previous desired state unclipped
+    # reach 0.1 (1 - tanh(5 d_eb)) <= 0.1 plus push 0.3 (1 - tanh(5 d_bg)) <= 0.3, both at distance 0
+    # (clvrai/mopa-rl, `env/pusher/pusher_obstacle.py`, `compute_reward`); the box's 1.5 cm offset above the
+    # target keeps the push term below 0.3 (0.278), so 0.4 is a bound, not reached.
+    MAX_STEP_REWARD = 0.4
 
     box_body: int = -1
     target_body: int = -1

@@ -65,6 +65,9 @@ LEAN_PHYSICS = LeanPhysics(timestep=0.05, iterations=4, ls_iterations=4, toleran
 class Reach2D(PlanarArmEnv):
     """The 2D Reach task; build it with `make_reach2d` or `mopa_jax.envs.make("reach2d")`."""
 
+    # The shaping -0.1 d is <= 0 (equal at d = 0): no step earns more than 0 before the success bonus.
+    MAX_STEP_REWARD = 0.0
+
     target_qpos: tuple[int, int] = (4, 5)
 
     def _init_qpos_qvel(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -131,6 +131,10 @@ EXCLUDES: tuple[tuple[str, str], ...] = (("table", "right_l1"), ("4_part4", "rig
 class SawyerAssembly(SawyerEnv):
     """The Sawyer Assembly task; build it with `make_sawyer_assembly` or `make("sawyer_assembly")`."""
 
+    # 0.4 (1 - tanh(15 d_h)) <= 0.4, at d_h = 0 (clvrai/mopa-rl, `env/sawyer/sawyer_assembly_obstacle.py`,
+    # `compute_reward`).
+    MAX_STEP_REWARD = 0.4
+
     peg_body: int = -1
     peg_head: int = -1
     peg_end: int = -1

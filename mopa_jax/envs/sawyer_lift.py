@@ -107,6 +107,10 @@ EXCLUDES: tuple[tuple[str, str], ...] = (("bin1", "right_l1"), ("table", "right_
 class SawyerLift(SawyerEnv):
     """The Sawyer Lift task; build it with `make_sawyer_lift` or `mopa_jax.envs.make("sawyer_lift")`."""
 
+    # max(reach <= 0.1, grasp 0.35, lift <= 0.35 + 0.15): the grasped can at (or above) z_target earns 0.5
+    # (clvrai/mopa-rl, `env/sawyer/sawyer_lift_obstacle.py`, `compute_reward`).
+    MAX_STEP_REWARD = 0.5
+
     can_body: int = -1
     can_geom: int = -1
     left_finger_geoms: tuple[int, ...] = ()

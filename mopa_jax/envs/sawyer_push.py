@@ -90,6 +90,10 @@ EXCLUDES: tuple[tuple[str, str], ...] = (("bin1", "right_l1"), ("bin1", "right_l
 class SawyerPush(SawyerEnv):
     """The Sawyer Push task; build it with `make_sawyer_push` or `mopa_jax.envs.make("sawyer_push")`."""
 
+    # reach 0.1 (1 - tanh(10 d_ec)) <= 0.1 plus push 0.5 (1 - tanh(5 d_ct)) <= 0.5, both at distance 0
+    # (clvrai/mopa-rl, `env/sawyer/sawyer_push_obstacle.py`, `compute_reward`).
+    MAX_STEP_REWARD = 0.6
+
     cube_body: int = -1
     target_body: int = -1
     right_eef: int = -1
