@@ -25,9 +25,15 @@ METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "r
                  "critic_loss", "actor_loss", "alpha", "entropy", "train_success_rate", "plans", "plan_interpolated",
                  "plan_planned", "plan_goal_adjusted", "plan_failed", "plan_too_long", "contact_overflow_steps",
                  "eval_contact_overflow_steps",
-                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update")
+                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update",
+                 # learning diagnostics (`diagnostic_columns`, `LOSS_FIELDS`)
+                 "q_mean", "target_q_mean", "direct_transitions", "direct_fraction", "planner_h_mean",
+                 "planner_h_max", "train_return")
 PLAN_STATUSES = ("interpolated", "planned", "goal_adjusted", "failed")  # metrics.csv's plan_* columns
-LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy")  # TD3 has no alpha / entropy: those stay nan
+# The last update chunk's metrics (`agents.sac.SACMetrics`, `agents.td3.TD3Metrics`): q_mean is the mean of both
+# critics on the batch, target_q_mean the mean semi-MDP target y; compare them with config.json's
+# derived.q_bound (`TrainConfig.q_bound`). TD3 has no alpha / entropy: those stay nan.
+LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "target_q_mean")
 
 
 @dataclass
@@ -50,6 +56,9 @@ class Counters:
     path_len_sum: int = 0
     episodes: int = 0  # training episodes finished
     successes: int = 0  # of which succeeded
+    planner_steps: int = 0  # sum of H over the stored planner options
+    planner_steps_max: int = 0  # their largest H
+    episode_return_sum: float = 0.0  # summed returns of the finished training episodes
 
     @property
     def decisions(self) -> int:
@@ -68,6 +77,7 @@ class Counters:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Counters":
+        """The counters of `to_dict`'s dict; fields it lacks (a checkpoint of an older version) start at 0."""
         d = dict(d)
         d["plan_status"] = Counter(d.get("plan_status", {}))
         return cls(**d)
@@ -97,17 +107,22 @@ class PhaseTimer:
 
 @dataclass(frozen=True)
 class Window:
-    """Where the window of the next metrics row started: wall clock, env steps, decisions and training episodes."""
+    """Where the window of the next metrics row started: wall clock, env steps, decisions, training episodes (and
+    their returns) and the planner options (and their H)."""
 
     clock: float
     env_steps: int
     decisions: int
     episodes: int = 0
     successes: int = 0
+    planner_transitions: int = 0
+    planner_steps: int = 0
+    episode_return_sum: float = 0.0
 
     @classmethod
     def now(cls, counters: Counters) -> "Window":
-        return cls(time.time(), counters.env_steps, counters.decisions, counters.episodes, counters.successes)
+        return cls(time.time(), counters.env_steps, counters.decisions, counters.episodes, counters.successes,
+                   counters.planner_transitions, counters.planner_steps, counters.episode_return_sum)
 
 
 def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float, start_wall: float,
@@ -133,7 +148,31 @@ def eval_row(counters: Counters, evaluation: Mapping[str, float], *, now: float,
     row["decisions_per_s"] = round(status_lib.rate(counters.decisions - window.decisions, now - window.clock), 1)
     for name in LOSS_FIELDS:
         row[name] = float(getattr(last_metrics, name, float("nan"))) if last_metrics is not None else float("nan")
+    row.update(diagnostic_columns(counters, window))
     return row
+
+
+def diagnostic_columns(counters: Counters, window: Window) -> dict[str, float]:
+    """The training side's learning diagnostics of a metrics.csv row (the window from `window` to `counters`).
+
+    - direct_transitions: stored direct decisions so far (planner_transitions and reused_transitions are the
+      other two kinds; the three sum to transitions).
+    - direct_fraction: the window's share of decisions executed directly (1 - the share sent to the planner).
+    - planner_h_mean: the window's mean H (env steps) of the stored planner options (a failed plan: H = 1);
+      planner_h_max: the largest H of the run so far.
+    - train_return: the mean return of the training episodes that ended in the window.
+    Like train_success_rate, a column whose window holds none of what it averages (no decision, no planner
+    option, no ended episode: with 1,024 envs and a 250-step horizon no episode ends in the first ~256k env
+    steps unless it succeeds) is nan, written "nan".
+    """
+    decisions = counters.decisions - window.decisions
+    planned = counters.planner_transitions - window.planner_transitions
+    return {"direct_transitions": counters.transitions - counters.planner_transitions - counters.reused_transitions,
+            "direct_fraction": _ratio(decisions - planned, decisions),
+            "planner_h_mean": _ratio(counters.planner_steps - window.planner_steps, planned),
+            "planner_h_max": counters.planner_steps_max if counters.planner_transitions else float("nan"),
+            "train_return": _ratio(counters.episode_return_sum - window.episode_return_sum,
+                                   counters.episodes - window.episodes)}
 
 
 def _ratio(part: int, whole: int) -> float:

@@ -7,7 +7,8 @@ none of those. The steps are the collector's pure functions compiled apart (deci
 `route_decisions`, advance = `step_targets` -> `step_envs` -> `finish_step`, all in `rollout`) so that the physics
 (`rollout.compile_step_envs`) and the reset compile once per task and batch, whatever the algorithm.
 
-Training counts on the device (env steps, stored transitions by kind, episodes, successes, contact overflows, updates):
+Training counts on the device (env steps, stored transitions by kind, the H of the planner options, episodes, their
+successes and returns, contact overflows, updates):
 `finish_and_store` inserts an advance's transitions and adds them to `RunStats`, which also keeps the update
 debt (one gradient update per stored transition after the warm-up, as clvrai/mopa-rl, `rl/trainer.py`), and
 `pay_debt` runs every update chunk the debt allows in one compiled call (a `lax.while_loop` of `lax.scan` chunks),
@@ -70,9 +71,12 @@ class RunStats:
     warmup: jax.Array
     finite: jax.Array
     losses: Any
+    planner_steps: jax.Array  # sum of H over the stored planner options (failed plans: H = 1)
+    planner_steps_max: jax.Array  # the largest H of a stored planner option
+    episode_return_sum: jax.Array  # f32: summed (undiscounted) returns of the finished training episodes
 
     COUNTS = ("env_steps", "transitions", "planner_transitions", "reused_transitions", "contact_overflow_steps",
-              "episodes", "successes", "updates")
+              "episodes", "successes", "updates", "planner_steps", "planner_steps_max")
 
     @classmethod
     def of_counters(cls, counters: Counters, losses: Any, start_steps: int, updates_per_transition: float
@@ -83,6 +87,7 @@ class RunStats:
         nan = jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype) if jnp.issubdtype(s.dtype, jnp.floating)
                            else jnp.ones(s.shape, s.dtype), losses)
         return cls(**counts, update_debt=jnp.float32(counters.update_debt), start_steps=jnp.int32(start_steps),
+                   episode_return_sum=jnp.float32(counters.episode_return_sum),
                    updates_per_transition=jnp.float32(updates_per_transition),
                    warmup=jnp.bool_(counters.transitions < start_steps), finite=jnp.bool_(True), losses=nan)
 
@@ -91,19 +96,25 @@ class RunStats:
         for name in self.COUNTS:
             setattr(counters, name, int(getattr(self, name)))
         counters.update_debt = float(self.update_debt)
+        counters.episode_return_sum = float(self.episode_return_sum)
 
 
 def count_step(stats: RunStats, out: StepOutput) -> RunStats:
-    """`stats` after one `advance` (`out`): its env steps, stored transitions, episodes and contact overflows, and
-    `updates_per_transition` updates of debt per stored transition once `start_steps` are stored."""
+    """`stats` after one `advance` (`out`): its env steps, stored transitions (and the H of the planner options),
+    episodes (and their returns) and contact overflows, and `updates_per_transition` updates of debt per stored
+    transition once `start_steps` are stored."""
     transitions = stats.transitions + out.stored
     warm = transitions >= stats.start_steps
+    planner_h = jnp.where(out.option_planner, out.option.steps, 0.0).astype(jnp.int32)
     return stats.replace(
         env_steps=stats.env_steps + out.env_steps, transitions=transitions,
         planner_transitions=stats.planner_transitions + out.stored_planner,
         reused_transitions=stats.reused_transitions + out.stored_reused,
         contact_overflow_steps=stats.contact_overflow_steps + out.contact_overflow,
         episodes=stats.episodes + jnp.sum(out.episodes.mask), successes=stats.successes + jnp.sum(out.episodes.success),
+        planner_steps=stats.planner_steps + jnp.sum(planner_h),
+        planner_steps_max=jnp.maximum(stats.planner_steps_max, jnp.max(planner_h, initial=0)),
+        episode_return_sum=stats.episode_return_sum + jnp.sum(jnp.where(out.episodes.mask, out.episodes.ret, 0.0)),
         update_debt=stats.update_debt + jnp.where(warm, stats.updates_per_transition * out.stored, 0.0),
         warmup=~warm)
 

@@ -164,6 +164,7 @@ class StepOutput:
     stored_planner: jax.Array   # () of which planner options (successful or failed plans)
     stored_reused: jax.Array    # () of which reused sub-segments
     contact_overflow: jax.Array  # () stepping envs whose step may have dropped a contact (lean model's budget full)
+    option_planner: jax.Array   # (N,) option_mask rows whose option came from the planner (H = option.steps)
 
 
 def init_rollout(env: Env, spec: RolloutSpec, key: jax.Array, num_envs: int) -> RolloutState:
@@ -470,4 +471,5 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
     return rs, StepOutput(option=option, option_mask=option_mask, reused=reused, reused_mask=reused_mask,
                           episodes=episodes, env_steps=jnp.sum(stepping), stored=stored,
                           stored_planner=jnp.sum(option_mask & rs_from_planner), stored_reused=jnp.sum(reused_mask),
-                          contact_overflow=jnp.sum(stepping & stepped.contact_overflow))
+                          contact_overflow=jnp.sum(stepping & stepped.contact_overflow),
+                          option_planner=option_mask & rs_from_planner)

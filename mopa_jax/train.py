@@ -269,7 +269,7 @@ class Trainer:
         now = _snapshot(log, self.timer)
         _print_status(bar, self.config.progress, status_lib.status_line(
             log.status_prev, now, elapsed_s=time.time() - log.start_wall, total_steps=self.config.steps,
-            planner=self.steps.spec.mode.uses_planner))
+            planner=self.steps.spec.mode.uses_planner, q_bound=self.config.q_bound))
         log.status_prev, log.status_last = now, now.clock
 
     def _save(self, ckpt_dir: Path, state: TrainState, log: RunLog) -> None:
@@ -308,7 +308,10 @@ def _snapshot(log: RunLog, timer: PhaseTimer) -> status_lib.Snapshot:
     c = log.counters
     return status_lib.Snapshot(clock=time.perf_counter(), env_steps=c.env_steps, updates=c.updates,
                                decisions=c.decisions, planner_decisions=c.planner_transitions, plans=c.plans,
-                               episodes=c.episodes, successes=c.successes, phase_s=dict(timer.total))
+                               episodes=c.episodes, successes=c.successes, phase_s=dict(timer.total),
+                               planner_steps=c.planner_steps, planner_steps_max=c.planner_steps_max,
+                               episode_return_sum=c.episode_return_sum,
+                               q_mean=float(getattr(log.losses, "q_mean", math.nan)))
 
 
 @contextlib.contextmanager

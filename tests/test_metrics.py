@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from mopa_jax.evaluator import record_first, summarize
-from mopa_jax.metrics import METRIC_FIELDS, Counters, Window, append_csv, eval_row
+from mopa_jax.metrics import METRIC_FIELDS, Counters, Window, append_csv, diagnostic_columns, eval_row
 
 EVAL = {"success_rate": 0.5, "return": 1.5, "contact_force": 0.25, "episode_length": 40.0, "mp_fraction": 0.1,
         "eval_contact_overflow_steps": 2}
@@ -59,3 +59,39 @@ def test_evaluation_keeps_each_envs_first_episode():
     metrics = summarize(stats, take=2)
     assert metrics == {"success_rate": 1.0, "return": 1.5, "contact_force": 0.0, "episode_length": 5.0,
                        "mp_fraction": 0.5}
+
+
+def test_diagnostic_columns_of_the_window():
+    # Since the window began: 80 decisions (200 - 120) of which 30 planned (40 - 10) with H summing to 150 - 30;
+    # 4 episodes ended (14 - 10) returning 26.0 - 10.0 in all.
+    counters = Counters(transitions=300, planner_transitions=40, reused_transitions=100, episodes=14,
+                        planner_steps=150, planner_steps_max=23, episode_return_sum=26.0)
+    window = Window(clock=0.0, env_steps=0, decisions=120, episodes=10, planner_transitions=10, planner_steps=30,
+                    episode_return_sum=10.0)
+    cols = diagnostic_columns(counters, window)
+    assert cols == {"direct_transitions": 160, "direct_fraction": 50 / 80, "planner_h_mean": 4.0,
+                    "planner_h_max": 23, "train_return": 4.0}
+    assert set(cols) <= set(METRIC_FIELDS) and METRIC_FIELDS[-len(cols):] == tuple(cols)
+    # Nothing in the window (no decision, no planner option, no ended episode; no planner option ever): nan.
+    idle = Counters(transitions=5, reused_transitions=0, planner_transitions=0)
+    cols = diagnostic_columns(idle, Window.now(idle))
+    assert cols["direct_transitions"] == 5
+    assert all(math.isnan(cols[k]) for k in ("direct_fraction", "planner_h_mean", "planner_h_max", "train_return"))
+    # The critics' means come from the last update chunk's metrics, nan before the first update.
+    losses = SimpleNamespace(critic_loss=1.0, actor_loss=-2.0, alpha=0.1, entropy=1.0, q_mean=np.float32(12.5),
+                             target_q_mean=12.0)
+    row = eval_row(counters, EVAL, now=1.0, start_wall=0.0, window=window, timing={}, last_metrics=losses)
+    assert row["q_mean"] == 12.5 and row["target_q_mean"] == 12.0 and row["planner_h_mean"] == 4.0
+    assert math.isnan(eval_row(counters, EVAL, now=1.0, start_wall=0.0, window=window, timing={},
+                               last_metrics=None)["q_mean"])
+
+
+def test_counters_of_an_older_checkpoint_start_the_new_counts_at_zero():
+    new = Counters(env_steps=7, planner_steps=9, planner_steps_max=4, episode_return_sum=-2.5,
+                   plan_status=Counter(planned=2))
+    assert Counters.from_dict(new.to_dict()) == new
+    old = {k: v for k, v in new.to_dict().items()
+           if k not in ("planner_steps", "planner_steps_max", "episode_return_sum")}
+    restored = Counters.from_dict(old)
+    assert restored.env_steps == 7 and restored.plan_status == Counter(planned=2)
+    assert (restored.planner_steps, restored.planner_steps_max, restored.episode_return_sum) == (0, 0, 0.0)

@@ -15,10 +15,12 @@ def test_format_status_with_a_planner():
 
 
 def test_format_status_without_episodes_decisions_or_planner():
-    # No episode and no decision finished in the window: "-"; slow rates keep one decimal; hours stay minutes.
+    # No episode finished in the window: said in words; no decision: "-"; slow rates keep one decimal; hours stay
+    # minutes.
     line = format_status(elapsed_s=3725.0, env_steps=4, total_steps=800, steps_per_s=0.04, success=None,
                          planner_fraction=None, plans_per_s=2.25, updates=0, shares={})
-    assert line == ("[ 62:05] 4/800 env steps  0.0 steps/s  success -  planner - (2.2 plans/s)  updates 0  "
+    assert line == ("[ 62:05] 4/800 env steps  0.0 steps/s  success (no episode ended yet)  planner - (2.2 plans/s)  "
+                    "updates 0  "
                     "time: decide 0% planner_wait 0% env_step 0% update 0% other 100%")
     # An algo without a planner shows none; phases that overrun the window (clock skew) leave other at 0%.
     line = format_status(elapsed_s=5.0, env_steps=12_345, total_steps=1_000_000, steps_per_s=12_345.6, success=1.0,
@@ -30,21 +32,25 @@ def test_format_status_without_episodes_decisions_or_planner():
 
 def test_status_line_describes_the_window_between_two_snapshots():
     prev = Snapshot(clock=100.0, env_steps=1_000, updates=64, decisions=900, planner_decisions=100, plans=90,
-                    episodes=10, successes=1, phase_s={"decide": 1.0, "planner_wait": 2.0, "env_step": 3.0})
+                    episodes=10, successes=1, phase_s={"decide": 1.0, "planner_wait": 2.0, "env_step": 3.0},
+                    planner_steps=400, planner_steps_max=9, episode_return_sum=-5.0)
     now = Snapshot(clock=110.0, env_steps=7_500, updates=6_464, decisions=1_900, planner_decisions=350, plans=540,
                    episodes=18, successes=3, phase_s={"decide": 1.5, "planner_wait": 4.0, "env_step": 9.0,
-                                                      "update": 1.0})
-    line = status_line(prev, now, elapsed_s=130.0, total_steps=10_000, planner=True)
-    # 6,500 steps / 10 s; 2 of 8 episodes succeeded; 250 of 1,000 decisions planned; 450 plans / 10 s;
-    # phases 0.5 + 2 + 6 + 1 of 10 s, the other 0.5 s.
+                                                      "update": 1.0},
+                   planner_steps=1_400, planner_steps_max=17, episode_return_sum=7.0, q_mean=88.04)
+    line = status_line(prev, now, elapsed_s=130.0, total_steps=10_000, planner=True, q_bound=40.0)
+    # 6,500 steps / 10 s; 2 of 8 episodes succeeded, returning 12 / 8; 250 of 1,000 decisions planned, their H
+    # 1,000 / 250, the longest 17; 450 plans / 10 s; phases 0.5 + 2 + 6 + 1 of 10 s, the other 0.5 s.
     assert line == ("[  2:10] 7,500/10,000 env steps  650 steps/s  success 0.25  planner 0.25 (45 plans/s)  "
-                    "updates 6,464  time: decide 5% planner_wait 20% env_step 60% update 10% other 5%")
+                    "updates 6,464  return 1.50  H 4.0 (max 17)  Q 88.0 (bound 40.0)  "
+                    "time: decide 5% planner_wait 20% env_step 60% update 10% other 5%")
     assert "planner" not in status_line(prev, now, elapsed_s=130.0, total_steps=10_000, planner=False).split("time:")[0]
     # The first window of a run (nothing finished yet) does not divide by zero.
     start = Snapshot(clock=5.0)
-    assert status_line(start, start, elapsed_s=0.0, total_steps=10, planner=True) == (
-        "[  0:00] 0/10 env steps  0.0 steps/s  success -  planner - (0.0 plans/s)  updates 0  "
-        "time: decide 0% planner_wait 0% env_step 0% update 0% other 100%")
+    # No ended episode: no return; no planner option: "H -"; no update yet (Q nan): no Q.
+    assert status_line(start, start, elapsed_s=0.0, total_steps=10, planner=True, q_bound=40.0) == (
+        "[  0:00] 0/10 env steps  0.0 steps/s  success (no episode ended yet)  planner - (0.0 plans/s)  updates 0  "
+        "H -  time: decide 0% planner_wait 0% env_step 0% update 0% other 100%")
 
 
 def test_a_status_line_is_due_first_at_once_then_every_interval_and_never_when_off():
