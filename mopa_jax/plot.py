@@ -5,6 +5,11 @@ labelled `algo (env, seed)` unless `--labels` is given. With `--mean` the runs o
 without the seed, `algo (env)`, or the same `--labels` entry) are drawn as one curve: the mean over seeds with the
 band between the lowest and the highest seed, as in the paper's Figure 4 (mean and spread over seeds). `--csv`
 writes the drawn values (per method and env-step count: mean, min, max and each seed's value).
+
+`python -m mopa_jax.plot LOGDIR --diagnostics --out diag.png` draws one run's learning diagnostics instead, in one
+figure (`plot_diagnostics`): evaluation and training success, the critics' Q against the bound of the task's
+rewards (config.json's derived.q_bound) and the soft bound with SAC's entropy bonus (`soft_q_bound`), the share of
+direct decisions, alpha, the policy entropy, and the H of the planner options.
 """
 
 from __future__ import annotations
@@ -121,6 +126,97 @@ def plot_runs(log_dirs: list[str | Path], out: str | Path, labels: list[str] | N
     return out
 
 
+def mean_decision_h(direct_fraction: np.ndarray, planner_h_mean: np.ndarray) -> np.ndarray:
+    """The mean H of a decision: a direct one takes 1 env step, a planner option `planner_h_mean` (nan where no
+    option was planned: then every decision was direct)."""
+    planned_h = np.where(np.isnan(planner_h_mean), 1.0, planner_h_mean)
+    return direct_fraction + (1.0 - direct_fraction) * planned_h
+
+
+def soft_q_bound(q_bound: float, gamma: float, alpha: np.ndarray, entropy: np.ndarray, mean_h: np.ndarray
+                 ) -> np.ndarray:
+    """The Q bound with SAC's entropy bonus: the soft Q adds alpha x entropy (= -alpha E[log pi]) at every later
+    decision (`agents.sac.smdp_target`), decisions `mean_h` env steps apart, so on top of the reward bound
+    `q_bound` comes alpha x entropy x sum_{j >= 1} gamma^(j H) = alpha x entropy x gamma^H / (1 - gamma^H).
+    A negative bonus (entropy below 0) is left out: the bound stays at least `q_bound`. With the logged alpha
+    and entropy (batch means) and the mean H this is an estimate, not a strict bound: a strict one takes H = 1."""
+    discount = np.power(gamma, mean_h)
+    return q_bound + np.maximum(alpha * entropy, 0.0) * discount / (1.0 - discount)
+
+
+def plot_diagnostics(log_dir: str | Path, out: str | Path, title: str | None = None) -> Path:
+    """Draw the learning diagnostics of the run in `log_dir` (metrics.csv, and config.json's bound and gamma when
+    it has them) into the PNG `out`: six panels against env steps. Columns the CSV lacks (an older run's) are
+    left out; Q at the policy's actions is recovered from the actor loss (-actor_loss - alpha x entropy)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
+
+    log_dir = absolute(log_dir)
+    m = {k: np.asarray(v, float) for k, v in read_metrics(log_dir).items()}
+    cfg = _config(log_dir) or {}
+    bound = (cfg.get("derived") or {}).get("q_bound")
+    gamma = float((cfg.get("sac") or {}).get("gamma", 0.99))
+    steps = m["env_steps"]
+    nan = np.full_like(steps, np.nan)
+    col = lambda name: m.get(name, nan)  # noqa: E731
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7.5), sharex=True)
+    (ax_s, ax_q, ax_d), (ax_a, ax_e, ax_h) = axes
+
+    def draw(ax, name, label, **kw):
+        if name in m and np.any(np.isfinite(m[name])):
+            ax.plot(steps, m[name], label=label, marker="o", markersize=3, **kw)
+
+    draw(ax_s, "success_rate", "evaluation")
+    draw(ax_s, "train_success_rate", "training (ended episodes)")
+    ax_s.set_ylim(-0.05, 1.05)
+    ax_s.set_title("success rate")
+    draw(ax_q, "q_mean", "Q (replay batch)")
+    draw(ax_q, "target_q_mean", "target y")
+    if "actor_loss" in m:
+        policy_q = -m["actor_loss"] - np.nan_to_num(col("alpha")) * np.nan_to_num(col("entropy"))
+        ax_q.plot(steps, policy_q, label="Q(s, pi(s)) from the actor loss", marker=".", linestyle="--")
+    if bound is not None:
+        ax_q.axhline(bound, color="k", linewidth=1, label=f"reward bound {bound:g}")
+        if "alpha" in m and "entropy" in m:
+            h = mean_decision_h(col("direct_fraction"), col("planner_h_mean")) if "direct_fraction" in m else (
+                np.where(np.isfinite(col("mean_path_len")), col("mean_path_len"), 1.0))
+            ax_q.plot(steps, soft_q_bound(bound, gamma, m["alpha"], m["entropy"], h), color="k", linestyle=":",
+                      label="bound + entropy bonus (mean H)")
+    ax_q.set_title("critic Q vs its bound (before any success)")
+    draw(ax_d, "direct_fraction", "training decisions")
+    if "mp_fraction" in m:
+        ax_d.plot(steps, 1.0 - m["mp_fraction"], label="evaluation decisions", marker="o", markersize=3)
+    ax_d.set_ylim(-0.05, 1.05)
+    ax_d.set_title("direct fraction")
+    draw(ax_a, "alpha", "alpha")
+    if "alpha" in m and np.all(m["alpha"][np.isfinite(m["alpha"])] > 0):
+        ax_a.set_yscale("log")
+    ax_a.set_title("temperature alpha")
+    draw(ax_e, "entropy", "-E[log pi]")
+    ax_e.set_title("policy entropy")
+    draw(ax_h, "planner_h_mean", "mean (window)")
+    draw(ax_h, "planner_h_max", "max (run)")
+    draw(ax_h, "mean_path_len", "planned path length (mean)", linestyle="--")
+    ax_h.set_title("H of the planner options (env steps)")
+    for ax in axes.flat:
+        ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("environment steps")
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))  # 20k, 1.5M: no overlapping labels
+    fig.suptitle(title or _label(log_dir))
+    fig.tight_layout()
+    out = absolute(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mopa_jax.plot", description=__doc__.splitlines()[0])
     parser.add_argument("log_dirs", nargs="+")
@@ -131,11 +227,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mean", action="store_true",
                         help="one curve per method: mean over its seeds, band from the lowest to the highest")
     parser.add_argument("--csv", help="also write the drawn values to this CSV file")
+    parser.add_argument("--diagnostics", action="store_true",
+                        help="one run's learning diagnostics (success, Q vs its bound, direct fraction, alpha, "
+                             "entropy, H) in one figure")
     args = parser.parse_args(argv)
     if args.labels and len(args.labels) != len(args.log_dirs):
         parser.error("--labels needs one label per log dir")
+    if args.diagnostics and len(args.log_dirs) != 1:
+        parser.error("--diagnostics draws one run: give one log dir")
     try:
-        out = plot_runs(args.log_dirs, args.out, args.labels, args.metric, args.title, args.mean, args.csv)
+        if args.diagnostics:
+            out = plot_diagnostics(args.log_dirs[0], args.out, args.title)
+        else:
+            out = plot_runs(args.log_dirs, args.out, args.labels, args.metric, args.title, args.mean, args.csv)
     except (FileNotFoundError, KeyError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -6,6 +6,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 
 from mopa_jax import plot
 
@@ -52,3 +53,41 @@ def test_cli_per_run_curves(tmp_path):
     assert plot.main([str(r) for r in runs] + ["--out", str(tmp_path / "c.png"), "--labels", "A", "B"]) == 0
     assert (tmp_path / "c.png").exists()
     assert plot.main([str(tmp_path / "missing"), "--out", str(tmp_path / "d.png")]) == 2
+
+
+DIAG_COLUMNS = ["env_steps", "success_rate", "train_success_rate", "mp_fraction", "actor_loss", "alpha", "entropy",
+                "q_mean", "target_q_mean", "direct_fraction", "planner_h_mean", "planner_h_max", "mean_path_len"]
+
+
+def test_diagnostics_figure_of_one_run(tmp_path):
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"algo": "mopa_sac", "env": "sawyer_assembly", "seed": 0,
+                                               "sac": {"gamma": 0.99}, "derived": {"q_bound": 40.0}}))
+    with (d / "metrics.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(DIAG_COLUMNS)
+        w.writerow([20000, 0.0, "nan", 0.9, -23.1, 0.66, 4.8, 19.0, 19.5, 0.1, 7.5, 30, 7.6])
+        w.writerow([40000, 0.0, "nan", 1.0, -29.6, 0.014, -6.2, 29.0, 29.4, 0.02, 4.2, 41, 4.2])
+        w.writerow([60000, 0.25, 0.5, 1.0, -87.1, 0.1, -7.0, 88.0, 87.0, 0.0, 4.3, 41, 4.3])
+    out = tmp_path / "diag.png"
+    assert plot.main([str(d), "--diagnostics", "--out", str(out)]) == 0
+    assert out.stat().st_size > 20_000
+    # An older run's CSV without the diagnostic columns and a run dir without config.json still draw.
+    old = _run(tmp_path, "old", "sac", 0, [10, 20], [0.0, 0.5])
+    (old / "config.json").unlink()
+    assert plot.plot_diagnostics(old, tmp_path / "old.png").stat().st_size > 10_000
+    with pytest.raises(SystemExit):  # one run only
+        plot.main([str(d), str(old), "--diagnostics"])
+
+
+def test_the_soft_bound_adds_the_entropy_bonus_of_later_decisions():
+    # 90% planned decisions of mean H 7.5 and 10% direct ones (H = 1): a decision takes 6.85 env steps.
+    h = plot.mean_decision_h(np.array([0.1, 1.0]), np.array([7.5, np.nan]))
+    np.testing.assert_allclose(h, [6.85, 1.0])
+    # alpha 0.66 x entropy 4.8 = 3.168 per later decision, discounted gamma^H per decision:
+    # 40 + 3.168 x 0.99^H / (1 - 0.99^H); a negative bonus (entropy < 0) leaves the reward bound.
+    bound = plot.soft_q_bound(40.0, 0.99, np.array([0.66, 0.66, 0.1]), np.array([4.8, 4.8, -7.0]),
+                              np.array([7.5, 1.0, 4.2]))
+    g = 0.99 ** 7.5
+    np.testing.assert_allclose(bound, [40.0 + 3.168 * g / (1 - g), 40.0 + 3.168 * 99.0, 40.0], rtol=1e-9)
