@@ -431,6 +431,14 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert 0 <= int(last["contact_overflow_steps"]) <= int(last["env_steps"])
     for key in ("success_rate", "return", "contact_force", "mp_fraction", "critic_loss"):
         assert rows[-1][key] not in ("", "nan"), key
+    # The learning diagnostics: the three kinds of stored transitions, the planner options' H, the critics' Q;
+    # reach2d's shaping is <= 0, so its Q bound before any success is 0 (config.json's derived section).
+    kinds = int(last["direct_transitions"]) + planner + int(last["reused_transitions"])
+    assert int(last["direct_transitions"]) > 0 and kinds == int(last["transitions"])
+    assert 0.0 <= float(last["direct_fraction"]) <= 1.0
+    assert 1.0 <= float(last["planner_h_mean"]) <= float(last["planner_h_max"]) <= 60
+    assert np.isfinite(float(last["q_mean"])) and np.isfinite(float(last["target_q_mean"]))
+    assert json.loads((log_dir / "config.json").read_text())["derived"] == {"max_step_reward": 0.0, "q_bound": 0.0}
     assert (log_dir / "checkpoint" / "meta.json").exists()
     assert (log_dir / "config.json").exists()
     assert any((log_dir / "tb").iterdir())
@@ -441,8 +449,10 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
 
 def _status_steps(stdout: str, total: int) -> list[int]:
     """The env step counts of the status lines in `stdout` (`mopa_jax.status.format_status`)."""
-    pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  success (-|[01]\.\d\d)  "
-                         rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  time: decide \d+% "
+    pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  "
+                         rf"success (\(no episode ended yet\)|[01]\.\d\d)  "
+                         rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  (return -?\d+\.\d\d  )?"
+                         rf"(H (-|\d+\.\d \(max \d+\))  )?(Q -?\d+\.\d \(bound -?\d+\.\d\)  )?time: decide \d+% "
                          rf"planner_wait \d+% env_step \d+% update \d+% other \d+%$")
     matches = [pattern.match(line) for line in stdout.splitlines() if line.startswith("[")]  # not "done: ..."
     assert matches and all(matches), stdout[-2000:]
@@ -458,6 +468,7 @@ def test_status_lines_report_the_run_from_the_first_iteration_on(mopa_run):
     assert len(first) >= 20 and 0 < first[0] <= 4 and first[-1] >= 400  # 4 envs: at most 4 steps an iteration
     assert all(a <= b for a, b in zip(first, first[1:])) and first[-1] > first[0]
     assert "planner " in interrupted["stdout"]  # MoPA-SAC: the planner's share and plans/s
+    assert " H " in interrupted["stdout"] and "(bound 0.0)" in interrupted["stdout"]  # planner H, Q vs its bound
     steps = interrupted["meta"]["counters"]["env_steps"]
     second = _status_steps(resumed["stdout"], 800)
     assert steps < second[0] <= steps + 4 and second[-1] >= 800
