@@ -1,11 +1,12 @@
 """Evaluation episodes on fresh envs with the training loop's collector (`collect`).
 
 An evaluation of a policy is the first episode of each of `episodes` fresh envs. `Evaluator.run_many` evaluates up
-to `policies` policies (the agents of several evaluation points) in one batch of the training's `num_envs` rows:
+to `policies` policies (the agents of several evaluation points) in one batch of `num_envs` rows (by default the
+training's batch, `TrainConfig.eval_envs`):
 rows [k E, (k + 1) E) play policy k's E episodes (`rollout.sample_policy_groups`), the rows past them are `IDLE`
 from the start, and an env whose first episode ended goes `IDLE` (`programs.finish_episodes`): nothing steps
 twice, so an evaluation costs the env steps of its episodes (`eval_env_steps`), and K policies share every
-physics call. The batch is the training's, so evaluation compiles no physics of its own. With more episodes than
+physics call. The training's batch size compiles no physics of its own for evaluation. With more episodes than
 envs, one policy is evaluated in rounds of `num_envs` envs and the first `episodes` episodes are kept.
 
 It uses the training's compiled decide and physics and evaluation's own finish (`collect.advance_episodes`: no
@@ -111,7 +112,7 @@ class Evaluator:
         budget may have dropped a contact: `rollout.StepOutput.contact_overflow`, env steps of the round)."""
         n, steps = self.num_envs, self.steps
         key, init_key = jax.random.split(key)
-        rs = steps.init_rollout(init_key)
+        rs = steps.init_rollout(init_key, n)
         if active < n:
             rs = steps.idle_from(rs, active)
         done = np.arange(n) >= active

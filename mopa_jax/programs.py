@@ -45,6 +45,7 @@ from mopa_jax.train_config import TrainConfig
 # `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
                     "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes", "eval_batch",
+                    "eval_envs",
                     "ckpt_interval", "start_steps", "updates_per_transition", "max_minutes", "resume", "progress",
                     "profile", "video_every", "status_interval_s", "iterations_per_call")
 
@@ -354,7 +355,8 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
 
 
 def _init_rollout(reset: Callable[[jax.Array], Any], rollout_of_batch: Callable[..., Any], num_envs: int,
-                  key: jax.Array):
-    """`rollout.init_rollout` (the same keys and values) from a compiled batch reset and `rollout_of`."""
+                  key: jax.Array, envs: int | None = None):
+    """`rollout.init_rollout` (the same keys and values) from a compiled batch reset and `rollout_of`: `num_envs`
+    envs, or `envs` (another batch shape: its programs compile apart)."""
     key, reset_key = jax.random.split(key)
-    return rollout_of_batch(reset(jax.random.split(reset_key, num_envs)), key)
+    return rollout_of_batch(reset(jax.random.split(reset_key, envs or num_envs)), key)

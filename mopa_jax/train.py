@@ -122,7 +122,8 @@ class Trainer:
             self.pool = start_pool(config, steps.env)
             self.link = PlannerLink(self.pool, steps.receive, steps.spec.max_path_len, steps.env.horizon,
                                     steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0)
-        self.evaluator = Evaluator(steps, self.link, config.num_envs, config.eval_episodes, config.eval_batch)
+        self.evaluator = Evaluator(steps, self.link, config.eval_envs or config.num_envs, config.eval_episodes,
+                                   config.eval_batch)
 
     def run(self) -> Path:
         """Train until `total_steps` env steps (or Ctrl-C / `max_minutes`); returns the log dir."""
@@ -288,7 +289,7 @@ class Trainer:
         recorder = None
         if video is not None:
             recorder = recorders[video]
-            recorder.index = video * min(self.config.eval_episodes, self.config.num_envs)  # its policy's first env
+            recorder.index = video * min(self.config.eval_episodes, self.evaluator.num_envs)  # its policy's first env
         results = self.evaluator.run_many([p.agent for p in pending], k, on_step=recorder)
         if recorder is not None:
             self.videos.write(recorder, pending[video].row["env_steps"])

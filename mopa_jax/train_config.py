@@ -136,9 +136,12 @@ class TrainConfig:
       eval_interval: env steps between evaluations.
       eval_episodes: episodes per evaluation: the first episode of each of eval_episodes fresh envs of a batch of
         num_envs (in rounds of num_envs if more; `evaluator.Evaluator`).
-      eval_batch: evaluation points evaluated together in one batch of num_envs envs, eval_episodes envs each
-        (0 = as many as fit: num_envs // eval_episodes, at least 1). The agents of the points wait on the device
+      eval_batch: evaluation points evaluated together in one batch of eval_envs envs, eval_episodes envs each
+        (0 = as many as fit: eval_envs // eval_episodes, at least 1). The agents of the points wait on the device
         until the batch is full, the run ends or a checkpoint is due; their metrics.csv rows are then written.
+      eval_envs: envs of the evaluation batch (0 = num_envs: the training's compiled programs; another size
+        compiles the physics for it once per process, and on a GPU, where a step's cost is mostly per call,
+        lets more points share one batch).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
       start_steps: random-action transitions stored before the first update (the original's 10,000).
       updates_per_transition: gradient updates per stored transition (the original: 1).
@@ -182,6 +185,7 @@ class TrainConfig:
     eval_interval: int = 10_000
     eval_episodes: int = 8
     eval_batch: int = 0
+    eval_envs: int = 0
     ckpt_interval: int = 50_000
     start_steps: int = 10_000
     updates_per_transition: float = 1.0
@@ -231,10 +235,10 @@ class TrainConfig:
         if self.devices < 0:
             raise ValueError(f"devices must be >= 0 (0 = all visible devices), got {self.devices}")
         for name, value in (("num_envs", self.num_envs), ("batch_size", self.sac.batch_size),
-                            ("replay_capacity", self.replay_capacity)):
+                            ("replay_capacity", self.replay_capacity), ("eval_envs", self.eval_envs)):
             if self.devices and value >= 1 and value % self.devices:
                 raise ValueError(f"devices = {self.devices} must divide {name} = {value}")
-        for name in ("total_steps", "start_steps", "video_every", "max_path_len", "eval_batch"):
+        for name in ("total_steps", "start_steps", "video_every", "max_path_len", "eval_batch", "eval_envs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations_per_call > 1 and algo.mode.uses_planner:

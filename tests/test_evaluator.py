@@ -100,3 +100,19 @@ def test_a_mopa_evaluation_steps_each_env_through_its_first_episode_only(tmp_pat
     lengths = sum(2 * r["episode_length"] for r in results)  # 2 episodes per policy
     assert results[0]["eval_env_steps"] == lengths <= 1.25 * lengths
     assert all(r["mp_fraction"] > 0 for r in results)  # the random policy plans
+
+
+def test_an_evaluation_batch_of_its_own_size_holds_more_policies(tmp_path):
+    """`--eval-envs 8` beside TINY's 4 training envs: a batch of 8 rows, two policies of 4 episodes each, the
+    physics compiled for 8 envs (the README quick start's batch)."""
+    cfg = resolve_config(TINY + ["--algo", "sac", "--eval-envs", "8", "--log-dir", str(tmp_path / "run")])
+    t = train.Trainer(cfg, planner_pool=False)
+    try:
+        assert t.evaluator.num_envs == 8 and t.evaluator.policies == 2
+        base = t.steps.init_agent(jax.random.PRNGKey(0))
+        first, second = t.evaluator.run_many([fixed_policy(base, 0.3), fixed_policy(base, -0.6)],
+                                             jax.random.PRNGKey(3))
+    finally:
+        t.close()
+    assert first["eval_env_steps"] == 2 * 4 * 60 and first["episode_length"] == second["episode_length"] == 60.0
+    assert second["contact_force"] > 5 * first["contact_force"]
