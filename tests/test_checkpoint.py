@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -74,13 +75,28 @@ def test_a_relative_directory_is_taken_against_the_working_directory(tmp_path, m
     _assert_same(ckpt_lib.load("a/runs/x/checkpoint", _tree(0))["tree"], _tree(1))
 
 
-def test_a_new_save_replaces_the_old_one_and_leaves_one_arrays_folder(tmp_path):
-    ckpt_lib.save(tmp_path / "ckpt", _tree(1), {"n": 1})
-    ckpt_lib.save(tmp_path / "ckpt", _tree(2), {"n": 2})
+def _kept(directory: Path) -> dict[str, int]:
+    """{arrays folder: meta "n"} of the checkpoints kept in `directory` (each a folder beside its meta file)."""
+    names = {p.name for p in directory.iterdir()}
+    folders = sorted(n for n in names if n.startswith("arrays-") and not n.endswith(".json"))
+    assert names == {"meta.json", *folders, *(f + ".json" for f in folders)}, names  # nothing else is left
+    return {f: json.loads((directory / f"{f}.json").read_text())["n"] for f in folders}
+
+
+def test_a_save_keeps_the_newest_checkpoints_and_removes_older_ones(tmp_path):
+    """The default keeps 2 (each an arrays folder with its own meta file), `keep=1` one; the newest is read."""
+    for n in (1, 2, 3):
+        ckpt_lib.save(tmp_path / "ckpt", _tree(n), {"n": n})
     restored = ckpt_lib.load(tmp_path / "ckpt", _tree(0))
-    _assert_same(restored["tree"], _tree(2))
-    assert restored["meta"]["n"] == 2
-    assert {p.name for p in (tmp_path / "ckpt").iterdir()} == {"meta.json", restored["meta"]["checkpoint"]["arrays"]}
+    _assert_same(restored["tree"], _tree(3))
+    assert restored["meta"]["n"] == 3 and not restored.skipped
+    assert restored.path.name == restored["meta"]["checkpoint"]["arrays"]
+    assert sorted(_kept(tmp_path / "ckpt").values()) == [2, 3]
+    assert [meta["n"] for _, meta in ckpt_lib.list_checkpoints(tmp_path / "ckpt")] == [3, 2]
+    ckpt_lib.save(tmp_path / "ckpt", _tree(4), {"n": 4}, keep=1)
+    assert list(_kept(tmp_path / "ckpt").values()) == [4]
+    with pytest.raises(ValueError, match="keep must be >= 1"):
+        ckpt_lib.save(tmp_path / "ckpt", _tree(5), {"n": 5}, keep=0)
 
 
 def test_a_template_of_another_structure_shape_or_dtype_is_a_one_line_error(tmp_path):
@@ -115,6 +131,129 @@ def test_missing_and_unreadable_checkpoints_are_errors_naming_the_file(tmp_path)
     (tmp_path / "ckpt" / "meta.json").write_text(json.dumps({"counters": {}}))
     with pytest.raises(ckpt_lib.CheckpointError, match="is not a checkpoint's meta file"):
         ckpt_lib.read_meta(tmp_path / "ckpt")
+
+
+def flip_bytes(path: Path, count: int = 4000) -> None:
+    """XOR `count` bytes in the middle of the file at `path` with 0xFF (all of them in a shorter file)."""
+    data = bytearray(path.read_bytes())
+    start = max(0, len(data) // 2 - count // 2)
+    for i in range(start, min(len(data), start + count)):
+        data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def damage(arrays: Path, how: str) -> None:
+    """Damage the checkpoint whose arrays folder is `arrays` as a disk or a user may: "flipped" (4,000 bytes of
+    each file of its array data and b-tree), "no_metadata" (orbax's `_METADATA` deleted), "truncated" (each data
+    file cut to half), "no_folder" (the folder gone)."""
+    data = sorted(p for p in arrays.rglob("*") if p.is_file() and p.parent.name == "d")
+    if how == "flipped":
+        for path in data:
+            flip_bytes(path)
+    elif how == "no_metadata":
+        (arrays / "_METADATA").unlink()
+    elif how == "truncated":
+        for path in data:
+            path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif how == "no_folder":
+        shutil.rmtree(arrays)
+    else:
+        raise ValueError(how)
+
+
+@pytest.mark.parametrize("how, reason", [
+    ("flipped", r"file (ocdbt\.process_0/)?d/\w+ fails its crc32c? checksum \(its bytes changed since the save\)"),
+    ("no_metadata", "file _METADATA is missing"),
+    ("truncated", r"file (ocdbt\.process_0/)?d/\w+ is \d+ bytes, \d+ when saved \(truncated or overwritten\)"),
+    ("no_folder", "the arrays folder that its meta file names is missing")])
+def test_a_damaged_newest_checkpoint_is_passed_over_for_the_previous_one(tmp_path, how, reason):
+    directory = tmp_path / "ckpt"
+    for n in (1, 2):
+        ckpt_lib.save(directory, _tree(n), {"n": n})
+    (newest, _), (previous, _) = ckpt_lib.list_checkpoints(directory)
+    damage(newest, how)
+    restored = ckpt_lib.load(directory, _tree(0))
+    assert restored.meta["n"] == 1 and restored.path == previous
+    _assert_same(restored.tree, _tree(1))
+    [skipped] = restored.skipped
+    assert skipped.path == newest and skipped.meta["n"] == 2
+    assert re.fullmatch(f"cannot read {newest}: {reason}", skipped.reason), skipped.reason
+    ckpt_lib.save(directory, _tree(3), {"n": 3})  # the next save keeps the newest two: the damaged one goes later
+    assert [meta["n"] for _, meta in ckpt_lib.list_checkpoints(directory)] == [3, 2]
+
+
+NONE_READABLE = """
+import json, sys
+from pathlib import Path
+import jax.numpy as jnp, numpy as np
+from mopa_jax import checkpoint as ckpt_lib
+sys.path.insert(0, sys.argv[3])
+from test_checkpoint import damage
+
+directory = Path(sys.argv[1])
+tree = {f"leaf{i}": jnp.arange(1000.0 * (i + 1)) for i in range(60)}  # many arrays: many reads in flight
+tree["big"] = np.random.default_rng(0).normal(size=(100_000, 10)).astype(np.float32)
+for n in (1, 2):
+    ckpt_lib.save(directory, tree, {"n": n})
+for arrays, meta in ckpt_lib.list_checkpoints(directory):
+    damage(arrays, sys.argv[2])
+    if "unchecked" in sys.argv:  # a checkpoint without the file list (before it had one): orbax finds the damage
+        for path in (directory / "meta.json", arrays.with_name(arrays.name + ".json")):
+            data = json.loads(path.read_text()) if path.exists() else None
+            if data and data["checkpoint"]["arrays"] == arrays.name:
+                del data["checkpoint"]["files"]
+                path.write_text(json.dumps(data))
+try:
+    ckpt_lib.load(directory, tree)
+except ckpt_lib.CheckpointError as err:
+    print(f"error: {err}")
+"""
+
+
+@pytest.mark.parametrize("how, checked", [("flipped", True), ("truncated", False), ("flipped", False)])
+def test_when_no_checkpoint_can_be_read_the_error_is_one_line_and_nothing_else(tmp_path, how, checked):
+    """Every checkpoint damaged: one line naming each and why; nothing on stderr. Without the file list (older
+    checkpoints) orbax meets the damage itself, with dozens of reads in flight: TensorStore used to complete them
+    into orbax's closed event loop, a `RuntimeError: Event loop is closed` traceback each (`_DrainingLoop`)."""
+    proc = subprocess.run([sys.executable, "-c", NONE_READABLE, str(tmp_path / "ckpt"), how, str(ROOT / "tests"),
+                           *([] if checked else ["unchecked"])], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.startswith(f"error: no readable checkpoint in {tmp_path / 'ckpt'}: cannot read ")
+    assert proc.stdout.count("\n") == 1 and proc.stdout.count("; cannot read ") == 1, proc.stdout
+    assert "Traceback" not in proc.stderr and "Event loop is closed" not in proc.stderr, proc.stderr[-3000:]
+    assert "NoneType" not in proc.stdout
+    if checked:
+        assert "checksum" in proc.stdout
+    else:  # TensorStore's own reason, without its spec
+        assert re.search(r"(DATA_LOSS|OUT_OF_RANGE|FAILED_PRECONDITION): ", proc.stdout) and "tensorstore_spec" \
+            not in proc.stdout, proc.stdout
+
+
+def test_a_save_interrupted_before_meta_json_moved_is_not_a_checkpoint(tmp_path, monkeypatch):
+    """The arrays and their own meta file written, meta.json not yet replaced: load reads the one meta.json
+    names (no fallback: nothing it names is damaged); once a later save commits, the complete orphan is the
+    previous checkpoint (it is a whole snapshot)."""
+    directory = tmp_path / "ckpt"
+    for n in (1, 2):
+        ckpt_lib.save(directory, _tree(n), {"n": n})
+    real = ckpt_lib._write_json
+
+    def stop_at_meta_json(path, data):
+        if path.name == "meta.json":
+            raise KeyboardInterrupt
+        real(path, data)
+
+    monkeypatch.setattr(ckpt_lib, "_write_json", stop_at_meta_json)
+    with pytest.raises(KeyboardInterrupt):
+        ckpt_lib.save(directory, _tree(3), {"n": 3})
+    monkeypatch.undo()
+    assert len(list(directory.glob("arrays-*.json"))) == 3
+    restored = ckpt_lib.load(directory, _tree(0))
+    assert restored.meta["n"] == 2 and not restored.skipped
+    _assert_same(restored.tree, _tree(2))
+    ckpt_lib.save(directory, _tree(4), {"n": 4})
+    assert sorted(_kept(directory).values()) == [3, 4]
 
 
 def test_an_npz_checkpoint_of_an_older_version_is_refused_clearly(tmp_path):
@@ -157,7 +296,7 @@ def test_an_interrupted_save_leaves_the_previous_checkpoint(tmp_path, monkeypatc
     ckpt_lib.save(directory, _tree(3), {"n": 3})  # the next save clears what the interrupted ones left
     restored = ckpt_lib.load(directory, _tree(0))
     assert restored["meta"]["n"] == 3
-    assert {p.name for p in directory.iterdir()} == {"meta.json", restored["meta"]["checkpoint"]["arrays"]}
+    assert sorted(_kept(directory).values()) == [1, 3]  # the interrupted saves' folders and files are gone
 
 
 def _env(devices: int = 1) -> dict:
