@@ -1,7 +1,8 @@
 """Evaluate a trained agent: `python -m mopa_jax.evaluate --checkpoint runs/x[/best] [--episodes N] [--video out.mp4]`.
 
 Loads the run's `config.json` and the agent alone from its checkpoint (written by the trainer; the replay is not
-read): the final one (`runs/x` or `runs/x/checkpoint`) or the agent of the run's best evaluation (`runs/x/best`).
+read): the final one (`runs/x` or `runs/x/checkpoint`) or the agent of the run's best evaluation (`runs/x/best`);
+if the newest there cannot be read, the previous one kept (`--keep-checkpoints`), with one line saying so.
 Rebuilds the trainer's env, jitted rollout steps and planner pool from the config, and runs its
 `evaluator.Evaluator` (the same code as the evaluation rows of metrics.csv: the first episode of each of
 `num_envs` fresh envs, in rounds; MoPA-SAC samples the stochastic policy and routes large actions to the planner,
@@ -64,12 +65,14 @@ def load_config(run_dir: Path, **overrides):
     return with_flags(config, **overrides)
 
 
-def load_agent(steps, ckpt_dir: Path):
-    """(agent state, meta) restored from `ckpt_dir` in the structure of `steps` (`programs.DeviceSteps`); the
-    checkpoint's replay is not read."""
+def load_agent(steps, ckpt_dir: Path, log=None):
+    """(agent state, meta) restored from `ckpt_dir` in the structure of `steps` (`programs.DeviceSteps`): of its
+    newest checkpoint that can be read (`log`, if given, gets one line naming the newer ones that could not, and
+    why); the checkpoint's replay is not read."""
     import jax
 
     from mopa_jax import checkpoint as ckpt_lib
+    from mopa_jax.run_dir import fallback_line
     from mopa_jax.train import AGENT_KEY
 
     template = {AGENT_KEY: jax.eval_shape(steps.init_agent, jax.random.PRNGKey(0))}
@@ -78,7 +81,9 @@ def load_agent(steps, ckpt_dir: Path):
     except (ValueError, KeyError, OSError) as err:
         # checkpoint.CheckpointError (a ValueError): another config's shapes, missing, old-format or corrupt arrays
         raise CheckpointError(f"cannot load the checkpoint in {ckpt_dir}: {type(err).__name__}: {err}") from err
-    return restored["tree"][AGENT_KEY], restored["meta"]
+    if restored.skipped and log is not None:
+        log(f"warning: {fallback_line('evaluate', restored, action='evaluating', cost='env steps older')}")
+    return restored.tree[AGENT_KEY], restored.meta
 
 
 def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | Path | None = None, seed: int = 0,
@@ -121,7 +126,7 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
 
     trainer = Trainer(config)
     try:
-        agent, meta = load_agent(trainer.steps, ckpt_dir)
+        agent, meta = load_agent(trainer.steps, ckpt_dir, log=log)
         steps = meta.get("counters", {}).get("env_steps", "?")
         log(f"evaluating {config.algo} on {config.env} from {ckpt_dir} (env step {steps}): "
             f"{config.eval_episodes} episodes, {config.num_envs} envs")

@@ -43,8 +43,8 @@ from mopa_jax.train_config import TrainConfig
 # `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
                     "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes",
-                    "ckpt_interval", "start_steps", "updates_per_transition", "max_minutes", "resume", "progress",
-                    "profile", "video_every", "status_interval_s", "iterations_per_call")
+                    "ckpt_interval", "keep_checkpoints", "start_steps", "updates_per_transition", "max_minutes",
+                    "resume", "progress", "profile", "video_every", "status_interval_s", "iterations_per_call")
 
 
 @struct.dataclass

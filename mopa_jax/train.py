@@ -20,7 +20,9 @@ mean success rate, return, length, contact force and planner fraction. The origi
 every 10,000 *updates* (= stored transitions, which include reused segments); MoPA scripts evaluate the
 stochastic policy in both. More episodes per point give smoother curves; counting env steps matches the
 paper's x axis. The agent of the evaluation whose success rate beat every earlier one is kept in the log dir's
-`best/` (agent only), for `evaluate --checkpoint DIR/best`.
+`best/` (agent only), for `evaluate --checkpoint DIR/best`. `checkpoint/` and `best/` keep their last
+`keep_checkpoints` checkpoints (`checkpoint.save`); `--resume` restores the newest readable one, with one line
+if that is not the newest (`run_dir.fallback_line`). `main` owns the log dir while it runs (`run_dir.claim`).
 
 Plan delivery (`planner_link.pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
 `receive_plans`, which also holds the gripper). The path buffer (`TrainConfig.path_buffer_len`) is by
@@ -31,7 +33,8 @@ plan fails instead of being cut. Either way it is counted as `plan_too_long` in 
 The parts, each below this module: `programs.device_steps` compiles a config's steps (`DeviceSteps`) and counts
 on the device; `collect` is one decide -> plan -> advance iteration on them; `planner_link.PlannerLink` is the
 planner round trip; `evaluator.Evaluator` plays the evaluation episodes; `metrics` holds the counters, the rows,
-CSV / TensorBoard and the eval videos; `run_dir` checks the log dir. `Trainer` builds them and runs the loop.
+CSV / TensorBoard and the eval videos; `run_dir` checks the log dir and locks it. `Trainer` builds them and runs the
+loop.
 
 Every `--algo` (`train_config.ALGORITHMS`) runs this same loop: the algo picks the agent (SAC or TD3) and the
 action mode (`action_modes`, held by the collector's `RolloutSpec`); a mode without the planner gets no pool.
@@ -61,7 +64,7 @@ from mopa_jax.evaluator import Evaluator
 from mopa_jax.metrics import Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv, eval_row
 from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, PlannerLink, start_pool
 from mopa_jax.programs import TrainState, device_steps
-from mopa_jax.run_dir import TrainingError, prepare_log_dir
+from mopa_jax.run_dir import TrainingError, fallback_line, prepare_log_dir, release
 from mopa_jax.train_config import TrainConfig, resolve_config
 
 AGENT_KEY = "agent"  # the agent state's key in the checkpoint tree
@@ -154,15 +157,17 @@ class Trainer:
         replay = steps.init_replay()
         counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
         if cfg.resume:
-            try:
+            try:  # the newest checkpoint that can be read, with one line if that is not the newest
                 restored = ckpt_lib.load(ckpt_dir, {AGENT_KEY: agent, "replay": replay, "key": key})
-                counters = Counters.from_dict(restored["meta"]["counters"])
+                counters = Counters.from_dict(restored.meta["counters"])
             except ckpt_lib.CheckpointError as err:
                 raise TrainingError(f"--resume: {err}") from err
             except (KeyError, TypeError) as err:  # counters of another version
                 raise TrainingError(f"--resume: the counters in {ckpt_dir / 'meta.json'} do not fit this version "
                                     f"({err!r})") from err
-            agent, replay, key = restored["tree"][AGENT_KEY], restored["tree"]["replay"], restored["tree"]["key"]
+            if restored.skipped:
+                print(f"warning: {fallback_line('--resume', restored)}", file=sys.stderr)
+            agent, replay, key = restored.tree[AGENT_KEY], restored.tree["replay"], restored.tree["key"]
             agent = jax.device_put(agent, steps.replicated)
             replay = jax.device_put(replay, steps.replay_sharding)
         rs = steps.init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
@@ -277,13 +282,14 @@ class Trainer:
         log.counters.wall_s = time.time() - log.start_wall
         log.saved_at = log.counters.env_steps
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: state.agent, "replay": state.replay, "key": state.key},
-                      meta=self._meta(log))
+                      meta=self._meta(log), keep=self.config.keep_checkpoints)
 
     def _save_best(self, state: TrainState, log: RunLog, success: float) -> None:
         """Keep the agent of this evaluation in BEST_DIR: its success beat every earlier one of the run."""
         log.best_success = success
         ckpt_lib.save(Path(self.config.log_dir) / BEST_DIR, {AGENT_KEY: state.agent},
-                      meta=self._meta(log, best={"env_steps": log.counters.env_steps, "success_rate": success}))
+                      meta=self._meta(log, best={"env_steps": log.counters.env_steps, "success_rate": success}),
+                      keep=self.config.keep_checkpoints)
 
     def _meta(self, log: RunLog, **extra: Any) -> dict:
         """A checkpoint's meta: the run's counters and config (plus `extra`)."""
@@ -356,10 +362,18 @@ def main(argv: list[str] | None = None) -> int:
         config = resolve_config(sys.argv[1:] if argv is None else argv)
         num_devices = parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
                                                config.replay_capacity)
-        config = prepare_log_dir(config)
+        config = prepare_log_dir(config)  # from here on this process owns the log dir (released below)
     except (ValueError, TrainingError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    try:
+        return _train(config, num_devices)
+    finally:
+        release(config.log_dir)
+
+
+def _train(config: TrainConfig, num_devices: int) -> int:
+    """`main` in the log dir it owns: train, print the last row; the exit code."""
     start = ckpt_lib.read_meta(Path(config.log_dir) / "checkpoint")["counters"]["env_steps"] if config.resume else 0
     where = f"at env step {start} of {config.steps}" if config.resume else f"for {config.steps} env steps"
     print(f"{'resuming' if config.resume else 'training'} {config.algo} on {config.env} {where} with "

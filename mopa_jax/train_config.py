@@ -135,6 +135,8 @@ class TrainConfig:
       eval_interval: env steps between evaluations.
       eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
+      keep_checkpoints: checkpoints kept in `log_dir/checkpoint` (and agents in `log_dir/best`), the newest
+        first: `--resume` and `evaluate` fall back to an older one when the newest cannot be read.
       start_steps: random-action transitions stored before the first update (the original's 10,000).
       updates_per_transition: gradient updates per stored transition (the original: 1).
       update_chunk: updates run per jitted `lax.scan` call.
@@ -177,6 +179,7 @@ class TrainConfig:
     eval_interval: int = 10_000
     eval_episodes: int = 8
     ckpt_interval: int = 50_000
+    keep_checkpoints: int = 2
     start_steps: int = 10_000
     updates_per_transition: float = 1.0
     update_chunk: int = 64
@@ -233,8 +236,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations_per_call > 1 and algo.mode.uses_planner:
             raise ValueError(f"iterations_per_call > 1 needs an algo without the planner, not {self.algo}")
-        for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "update_chunk",
-                     "replay_capacity", "iterations_per_call"):
+        for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "keep_checkpoints",
+                     "update_chunk", "replay_capacity", "iterations_per_call"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.replay_capacity < max(self.sac.batch_size, self.start_steps):

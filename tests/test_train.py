@@ -8,7 +8,11 @@ import json
 import multiprocessing as mp
 import os
 import re
+import shutil
 import signal
+import socket
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -25,6 +29,7 @@ from mopa_jax import train
 from mopa_jax.metrics import Counters
 from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, pack_plans
 from mopa_jax.train_config import resolve_config
+from tests.test_checkpoint import damage
 
 # Small and fast: reach2d (its MJX step is ~4 ms at 4 envs on a 2-core CPU, 2D Push's 100 substeps ~50-100 ms),
 # 4 envs, 60-step episodes, a short warm-up, one planner worker.
@@ -534,6 +539,18 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     final, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / "checkpoint")
     assert 0 < int(jax.device_get(best.step)) < int(jax.device_get(final.step))
     assert evaluate.find_run(tmp_path / "run" / train.BEST_DIR) == (tmp_path / "run", tmp_path / "run" / "best")
+    # best/ keeps its last two agents too (0.5 and 0.25); with the newest damaged, evaluate takes the other, in a line.
+    kept = ckpt_lib.list_checkpoints(tmp_path / "run" / train.BEST_DIR)
+    assert [m["best"]["success_rate"] for _, m in kept] == [0.5, 0.25]
+    damage(kept[0][0], "no_metadata")
+    lines = []
+    older, meta = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR, log=lines.append)
+    assert meta["best"] == {"env_steps": int(rows[1]["env_steps"]), "success_rate": 0.25}
+    assert 0 < int(jax.device_get(older.step)) < int(jax.device_get(best.step))
+    assert lines == [f"warning: evaluate: skipped the checkpoint of env step {rows[2]['env_steps']}: cannot read "
+                     f"{kept[0][0]}: file _METADATA is missing; evaluating the previous checkpoint {kept[1][0]} "
+                     f"(env step {rows[1]['env_steps']}) ({int(rows[2]['env_steps']) - int(rows[1]['env_steps'])} "
+                     f"env steps older)"]
 
 
 @pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
@@ -745,6 +762,143 @@ def test_a_checkpoint_that_does_not_fit_names_the_array(tmp_path):
     (tmp_path / "ckpt" / "arrays.npz").write_bytes(b"truncated")
     with pytest.raises(ckpt_lib.CheckpointError, match="cannot read .*arrays.npz"):
         ckpt_lib.load(tmp_path / "ckpt", tree)
+
+
+INTRUDER = """
+import sys
+from mopa_jax import train
+log_dir = sys.argv[1]
+print("resume", train.main(["--log-dir", log_dir, "--resume"]), flush=True)
+print("fresh", train.main(["--log-dir", log_dir, "--env", "reach2d"]), flush=True)
+"""
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory):
+    """A 1200-step SAC run (TINY shapes) with checkpoints at env steps 400, 800 and 1200, of which it keeps the last
+    two (`--keep-checkpoints` 2, the default). Right after its first save, with the run live, another process
+    tries `--resume` and a fresh run in its log dir (the trainer waits for it). Returns the log dir, the run's
+    exit code and output, and the intruder's."""
+    log_dir = tmp_path_factory.mktemp("live") / "run"
+    real_save, intruder = ckpt_lib.save, {}
+
+    def save_then_intrude(directory, tree, meta=None, keep=2):
+        result = real_save(directory, tree, meta, keep)
+        if not intruder and Path(directory).name == "checkpoint":
+            env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=str(Path(__file__).resolve().parent.parent))
+            intruder["proc"] = subprocess.run([sys.executable, "-c", INTRUDER, str(log_dir)], env=env,
+                                              capture_output=True, text=True, timeout=300)
+        return result
+
+    err, out = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        patch.setattr(ckpt_lib, "save", save_then_intrude)
+        rc = train.main(TINY + ["--algo", "sac", "--total-steps", "1200", "--log-dir", str(log_dir)])
+    return log_dir, rc, out.getvalue() + err.getvalue(), intruder["proc"]
+
+
+def test_a_live_run_has_one_owner_and_finishes_unharmed(live_run):
+    log_dir, rc, output, intruder = live_run
+    owner = rf"the trainer of PID {os.getpid()} on host {re.escape(socket.gethostname())} \(since [^)]+\)"
+    refused = rf"error: log dir {re.escape(str(log_dir))} is in use by {owner}, which holds " \
+              rf"{re.escape(str(log_dir / run_dir.LOCK_FILE))}; wait for it to finish or stop it, or choose another " \
+              rf"--log-dir"
+    assert intruder.returncode == 0, intruder.stderr[-3000:]
+    assert intruder.stdout.split() == ["resume", "2", "fresh", "2"]  # the exit code of the other refusals
+    assert re.fullmatch(rf"{refused}\n{refused}\n", intruder.stderr), intruder.stderr
+    # The live run went on: every row and checkpoint, the last two checkpoints kept, the lock released.
+    assert rc == 0, output[-3000:]
+    assert "Traceback" not in output and "done: 1200 env steps" in output
+    assert [int(r["env_steps"]) for r in _rows(log_dir)] == [400, 800, 1200]
+    assert [m["counters"]["env_steps"] for _, m in ckpt_lib.list_checkpoints(log_dir / "checkpoint")] == [1200, 800]
+    assert not (log_dir / run_dir.LOCK_FILE).exists()
+
+
+def _copy_run(live_run, tmp_path) -> tuple[Path, Path, Path]:
+    """A copy of the live run's log dir: (log dir, newest checkpoint's arrays folder, the previous one's)."""
+    log_dir = tmp_path / "run"
+    shutil.copytree(live_run[0], log_dir, ignore=shutil.ignore_patterns("tb"))
+    (newest, _), (previous, _) = ckpt_lib.list_checkpoints(log_dir / "checkpoint")
+    return log_dir, newest, previous
+
+
+@pytest.mark.parametrize("how, reason", [
+    ("flipped", r"file (ocdbt\.process_0/)?d/\w+ fails its crc32c? checksum \(its bytes changed since the save\)"),
+    ("no_metadata", "file _METADATA is missing")])
+def test_resume_passes_over_a_damaged_newest_checkpoint_in_one_line(live_run, tmp_path, capfd, how, reason):
+    """4,000 bytes flipped in each array data file of the newest checkpoint, or its `_METADATA` deleted: the resume
+    goes on from the previous checkpoint (env step 800: its counters, so its first status line is at 804), with one
+    line naming the damaged one, why, and the 400 env steps lost."""
+    log_dir, newest, previous = _copy_run(live_run, tmp_path)
+    damage(newest, how)
+    rc = train.main(["--log-dir", str(log_dir), "--resume", "--total-steps", "1204"])
+    out, err = capfd.readouterr()
+    assert rc == 0, err[-3000:]
+    assert "Traceback" not in out + err
+    [warning] = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert re.fullmatch(rf"warning: --resume: skipped the checkpoint of env step 1200: cannot read "
+                        rf"{re.escape(str(newest))}: {reason}; resuming from the previous checkpoint "
+                        rf"{re.escape(str(previous))} \(env step 800\) \(400 env steps lost\)", warning), warning
+    assert _status_steps(out, 1204)[0] == 804
+    assert ckpt_lib.read_meta(log_dir / "checkpoint")["counters"]["env_steps"] == 1204
+
+
+def test_resume_ignores_a_save_interrupted_before_meta_json_moved(live_run, tmp_path, capfd):
+    """A later save cut off after its arrays were written (here: a copy of the newest, its data files then cut to
+    half), before meta.json named it: the resume reads the checkpoint meta.json names (env step 1200), says
+    nothing about the orphan, and its next save removes it."""
+    log_dir, newest, _ = _copy_run(live_run, tmp_path)
+    orphan = newest.with_name(f"arrays-{int(newest.name.split('-')[1]) + 1}")
+    shutil.copytree(newest, orphan)
+    damage(orphan, "truncated")
+    rc = train.main(["--log-dir", str(log_dir), "--resume", "--total-steps", "1204"])
+    out, err = capfd.readouterr()
+    assert rc == 0, err[-3000:]
+    assert "Traceback" not in out + err and "warning:" not in err
+    assert _status_steps(out, 1204)[0] == 1204
+    assert not orphan.exists()
+    assert [m["counters"]["env_steps"] for _, m in ckpt_lib.list_checkpoints(log_dir / "checkpoint")] == [1204, 1200]
+
+
+def test_evaluate_falls_back_too_and_no_readable_checkpoint_is_one_error_line(live_run, tmp_path, capfd):
+    """`evaluate` on the newest damaged evaluates the previous one with one line; with every checkpoint damaged
+    `--resume` fails with one error line (exit code 1) and `evaluate` with one (its exit code 2), no traceback."""
+    log_dir, newest, previous = _copy_run(live_run, tmp_path)
+    damage(newest, "flipped")
+    assert evaluate.main(["--checkpoint", str(log_dir), "--episodes", "2"]) == 0
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err and out.startswith("success_rate")
+    [warning] = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert warning.startswith(f"warning: evaluate: skipped the checkpoint of env step 1200: cannot read {newest}: ")
+    assert warning.endswith(f"; evaluating the previous checkpoint {previous} (env step 800) (400 env steps older)")
+    damage(previous, "flipped")
+    assert train.main(["--log-dir", str(log_dir), "--resume", "--total-steps", "1204"]) == 1
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err
+    [error] = [line for line in err.splitlines() if line.startswith("error")]
+    assert error.startswith(f"error: --resume: no readable checkpoint in {log_dir / 'checkpoint'}: cannot read "
+                            f"{newest}: file ") and f"; cannot read {previous}: file " in error
+    assert err.splitlines()[-1] == error and "checksum" in error
+    assert evaluate.main(["--checkpoint", str(log_dir), "--episodes", "2"]) == 2
+    out, err = capfd.readouterr()
+    assert "Traceback" not in out + err and err.count("\n") == 1
+    assert err.startswith(f"error: cannot load the checkpoint in {log_dir / 'checkpoint'}: CheckpointError: no "
+                          f"readable checkpoint in ")
+
+
+def test_a_stale_lock_of_a_gone_trainer_is_taken_over_with_one_line(tmp_path, capsys):
+    """What a killed trainer leaves: its lock file naming it, unlocked (the kernel drops the lock of a dead
+    process). The next run takes it over and says so; it then names this process, and `release` removes it."""
+    log_dir = _saved_run(tmp_path, steps=400)
+    run_dir.release(log_dir)
+    (log_dir / run_dir.LOCK_FILE).write_text(json.dumps({"pid": 4194305, "host": "gpu-7", "since": "2026-12-24T01:02:03"}))
+    capsys.readouterr()
+    run_dir.prepare_log_dir(resolve_config(["--log-dir", str(log_dir), "--resume"]))
+    assert capsys.readouterr().err == (f"log dir {log_dir}: taking over the lock of the trainer of PID 4194305 on host "
+                                       f"gpu-7 (since 2026-12-24T01:02:03): it is gone without releasing it (killed?)\n")
+    assert json.loads((log_dir / run_dir.LOCK_FILE).read_text())["pid"] == os.getpid()
+    run_dir.release(log_dir)
+    assert not (log_dir / run_dir.LOCK_FILE).exists()
 
 
 def test_progress_bar_keeps_the_total_after_a_resume(capsys):
