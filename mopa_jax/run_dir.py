@@ -56,7 +56,7 @@ def refuse_if_owned(log_dir: Path) -> None:
         return
     try:
         fd = os.open(path, os.O_RDONLY)
-    except FileNotFoundError:  # released meanwhile
+    except OSError:  # released meanwhile, or not ours to read: `claim` says why
         return
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

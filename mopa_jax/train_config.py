@@ -308,7 +308,9 @@ def _flag_paths() -> dict[str, str]:
 FLAG_PATHS: dict[str, str] = _flag_paths()
 _PATH_FLAGS = {path: flat for flat, path in FLAG_PATHS.items()}
 # --help text of a run setting, before its default (the other fields' docs are in TrainConfig's docstring).
-_HELP = {"status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
+_HELP = {"keep_checkpoints": "checkpoints kept in LOG_DIR/checkpoint and LOG_DIR/best, the newest first: --resume and "
+                             "evaluate fall back to an older one when the newest cannot be read",
+         "status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
                               "success, planner use, updates, time split); the first comes after the first loop "
                               "iteration; 0 = off"}
 _GROUP_TITLES = {"td3": "TD3 settings (mopa_td3)", "ik": "end-effector settings (sac_ik, mopa_sac_ik)"}
