@@ -891,11 +891,13 @@ def test_a_stale_lock_of_a_gone_trainer_is_taken_over_with_one_line(tmp_path, ca
     process). The next run takes it over and says so; it then names this process, and `release` removes it."""
     log_dir = _saved_run(tmp_path, steps=400)
     run_dir.release(log_dir)
-    (log_dir / run_dir.LOCK_FILE).write_text(json.dumps({"pid": 4194305, "host": "gpu-7", "since": "2026-12-24T01:02:03"}))
+    gone = {"pid": 4194305, "host": "gpu-7", "since": "2026-12-24T01:02:03"}  # a PID above Linux's maximum
+    (log_dir / run_dir.LOCK_FILE).write_text(json.dumps(gone))
     capsys.readouterr()
     run_dir.prepare_log_dir(resolve_config(["--log-dir", str(log_dir), "--resume"]))
-    assert capsys.readouterr().err == (f"log dir {log_dir}: taking over the lock of the trainer of PID 4194305 on host "
-                                       f"gpu-7 (since 2026-12-24T01:02:03): it is gone without releasing it (killed?)\n")
+    assert capsys.readouterr().err == (f"log dir {log_dir}: taking over the lock of the trainer of PID 4194305 on "
+                                       f"host gpu-7 (since 2026-12-24T01:02:03): it is gone without releasing it "
+                                       f"(killed?)\n")
     assert json.loads((log_dir / run_dir.LOCK_FILE).read_text())["pid"] == os.getpid()
     run_dir.release(log_dir)
     assert not (log_dir / run_dir.LOCK_FILE).exists()
