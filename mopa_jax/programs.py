@@ -7,7 +7,8 @@ none of those. The steps are the collector's pure functions compiled apart (deci
 `route_decisions`, advance = `step_targets` -> `step_envs` -> `finish_step`, all in `rollout`) so that the physics
 (`rollout.compile_step_envs`) and the reset compile once per task and batch, whatever the algorithm.
 
-Training counts on the device (env steps, stored transitions by kind, episodes, successes, contact overflows, updates):
+Training counts on the device (env steps, stored transitions by kind, the H of the planner options, episodes, their
+successes and returns, contact overflows, updates):
 `finish_and_store` inserts an advance's transitions and adds them to `RunStats`, which also keeps the update
 debt (one gradient update per stored transition after the warm-up, as clvrai/mopa-rl, `rl/trainer.py`), and
 `pay_debt` runs every update chunk the debt allows in one compiled call (a `lax.while_loop` of `lax.scan` chunks),
@@ -33,8 +34,9 @@ from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax.agents import AGENTS
 from mopa_jax.metrics import Counters
-from mopa_jax.rollout import (EpisodeStats, RolloutSpec, StepOutput, compile_reset, compile_step_envs, finish_step,
-                              receive_plans, rollout_of, route_decisions, sample_actions, step_envs, step_targets)
+from mopa_jax.rollout import (IDLE, EpisodeStats, RolloutSpec, StepOutput, compile_reset, compile_step_envs,
+                              finish_step, idle_from, receive_plans, rollout_of, route_decisions, sample_actions,
+                              sample_policy_groups, step_envs, step_targets)
 from mopa_jax.train_config import TrainConfig
 
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
@@ -43,8 +45,9 @@ from mopa_jax.train_config import TrainConfig
 # `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
                     "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes",
-                    "ckpt_interval", "keep_checkpoints", "start_steps", "updates_per_transition", "max_minutes",
-                    "resume", "progress", "profile", "video_every", "status_interval_s", "iterations_per_call")
+                    "eval_batch", "eval_envs", "ckpt_interval", "keep_checkpoints", "start_steps",
+                    "updates_per_transition", "max_minutes", "resume", "progress", "profile", "video_every",
+                    "status_interval_s", "iterations_per_call")
 
 
 @struct.dataclass
@@ -70,9 +73,12 @@ class RunStats:
     warmup: jax.Array
     finite: jax.Array
     losses: Any
+    planner_steps: jax.Array  # sum of H over the stored planner options (failed plans: H = 1)
+    planner_steps_max: jax.Array  # the largest H of a stored planner option
+    episode_return_sum: jax.Array  # f32: summed (undiscounted) returns of the finished training episodes
 
     COUNTS = ("env_steps", "transitions", "planner_transitions", "reused_transitions", "contact_overflow_steps",
-              "episodes", "successes", "updates")
+              "episodes", "successes", "updates", "planner_steps", "planner_steps_max")
 
     @classmethod
     def of_counters(cls, counters: Counters, losses: Any, start_steps: int, updates_per_transition: float
@@ -83,6 +89,7 @@ class RunStats:
         nan = jax.tree.map(lambda s: jnp.full(s.shape, jnp.nan, s.dtype) if jnp.issubdtype(s.dtype, jnp.floating)
                            else jnp.ones(s.shape, s.dtype), losses)
         return cls(**counts, update_debt=jnp.float32(counters.update_debt), start_steps=jnp.int32(start_steps),
+                   episode_return_sum=jnp.float32(counters.episode_return_sum),
                    updates_per_transition=jnp.float32(updates_per_transition),
                    warmup=jnp.bool_(counters.transitions < start_steps), finite=jnp.bool_(True), losses=nan)
 
@@ -91,19 +98,25 @@ class RunStats:
         for name in self.COUNTS:
             setattr(counters, name, int(getattr(self, name)))
         counters.update_debt = float(self.update_debt)
+        counters.episode_return_sum = float(self.episode_return_sum)
 
 
 def count_step(stats: RunStats, out: StepOutput) -> RunStats:
-    """`stats` after one `advance` (`out`): its env steps, stored transitions, episodes and contact overflows, and
-    `updates_per_transition` updates of debt per stored transition once `start_steps` are stored."""
+    """`stats` after one `advance` (`out`): its env steps, stored transitions (and the H of the planner options),
+    episodes (and their returns) and contact overflows, and `updates_per_transition` updates of debt per stored
+    transition once `start_steps` are stored."""
     transitions = stats.transitions + out.stored
     warm = transitions >= stats.start_steps
+    planner_h = jnp.where(out.option_planner, out.option.steps, 0.0).astype(jnp.int32)
     return stats.replace(
         env_steps=stats.env_steps + out.env_steps, transitions=transitions,
         planner_transitions=stats.planner_transitions + out.stored_planner,
         reused_transitions=stats.reused_transitions + out.stored_reused,
         contact_overflow_steps=stats.contact_overflow_steps + out.contact_overflow,
         episodes=stats.episodes + jnp.sum(out.episodes.mask), successes=stats.successes + jnp.sum(out.episodes.success),
+        planner_steps=stats.planner_steps + jnp.sum(planner_h),
+        planner_steps_max=jnp.maximum(stats.planner_steps_max, jnp.max(planner_h, initial=0)),
+        episode_return_sum=stats.episode_return_sum + jnp.sum(jnp.where(out.episodes.mask, out.episodes.ret, 0.0)),
         update_debt=stats.update_debt + jnp.where(warm, stats.updates_per_transition * out.stored, 0.0),
         warmup=~warm)
 
@@ -118,11 +131,15 @@ def finish_and_store(env, spec: RolloutSpec, rs, replay, stats: RunStats, env_st
     return rs, replay, count_step(stats, out), out
 
 
-def finish_episodes(env, spec: RolloutSpec, rs, env_state, stepped, key) -> tuple[Any, EpisodeStats, jax.Array]:
-    """Evaluation's finish: `rollout.finish_step` without reuse or replay; returns (rollout state, the episodes
-    that ended, the stepping envs whose step may have dropped a contact: `StepOutput.contact_overflow`)."""
+def finish_episodes(env, spec: RolloutSpec, rs, env_state, stepped, key
+                    ) -> tuple[Any, EpisodeStats, jax.Array, jax.Array]:
+    """Evaluation's finish: `rollout.finish_step` without reuse or replay, and an env whose episode ended goes
+    `IDLE` (an evaluation keeps each env's first episode: it neither decides nor steps again). Returns (rollout
+    state, the episodes that ended, the stepping envs whose step may have dropped a contact:
+    `StepOutput.contact_overflow`, and the env steps taken: `StepOutput.env_steps`)."""
     rs, out = finish_step(env, dataclasses.replace(spec, reuse_m=0), rs, env_state, stepped, key)
-    return rs, out.episodes, out.contact_overflow
+    rs = rs.replace(mode=jnp.where(out.episodes.mask, IDLE, rs.mode))
+    return rs, out.episodes, out.contact_overflow, out.env_steps
 
 
 def pay_debt(update_many: Callable[..., tuple[Any, Any]], chunk: int, agent, replay, stats: RunStats, key: jax.Array
@@ -181,7 +198,8 @@ class DeviceSteps:
 
     `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is decide;
     `step_targets` -> `step_envs` -> `finish_and_store` (training: the replay insert and `RunStats`) or
-    `finish_episodes` (evaluation: no replay) is advance; `receive` installs planner paths;
+    `finish_episodes` (evaluation: no replay) is advance; evaluation decides with `sample_policy_groups` (K
+    policies, one per group of rows) and leaves unused rows `idle_from` an index; `receive` installs planner paths;
     `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (K static and
     positional) runs K whole iterations of a mode without the planner in one call.
     """
@@ -198,6 +216,8 @@ class DeviceSteps:
     eval_deterministic: bool
     update_chunk: int
     sample_actions: Callable[..., jax.Array]
+    sample_policy_groups: Callable[..., jax.Array]
+    idle_from: Callable[..., Any]
     route: Callable[..., Any]
     receive: Callable[..., Any]
     step_targets: Callable[..., Any]
@@ -302,6 +322,9 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
         sample_actions=jax.jit(functools.partial(sample_actions, spec, networks), static_argnames=("deterministic",),
                                out_shardings=env_split),
+        sample_policy_groups=jax.jit(functools.partial(sample_policy_groups, spec, networks),
+                                     static_argnames=("group_size", "deterministic"), out_shardings=env_split),
+        idle_from=jax.jit(idle_from, out_shardings=rs_sharding),
         route=jax.jit(functools.partial(route_decisions, env, spec), out_shardings=(rs_sharding, env_split)),
         receive=jax.jit(receive_plans, out_shardings=rs_sharding),
         # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
@@ -313,7 +336,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
         finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
                                  out_shardings=(rs_sharding, replay_sharding, replicated, None)),
         finish_episodes=jax.jit(functools.partial(finish_episodes, env, spec),
-                                out_shardings=(rs_sharding, None, None)),
+                                out_shardings=(rs_sharding, None, None, None)),
         # `init_rollout` as the task's reset (`compile_reset`: through the physics step, shared by every algorithm)
         # and this configuration's rollout zeros around it.
         init_rollout=functools.partial(
@@ -332,7 +355,8 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
 
 
 def _init_rollout(reset: Callable[[jax.Array], Any], rollout_of_batch: Callable[..., Any], num_envs: int,
-                  key: jax.Array):
-    """`rollout.init_rollout` (the same keys and values) from a compiled batch reset and `rollout_of`."""
+                  key: jax.Array, envs: int | None = None):
+    """`rollout.init_rollout` (the same keys and values) from a compiled batch reset and `rollout_of`: `num_envs`
+    envs, or `envs` (another batch shape: its programs compile apart)."""
     key, reset_key = jax.random.split(key)
-    return rollout_of_batch(reset(jax.random.split(reset_key, num_envs)), key)
+    return rollout_of_batch(reset(jax.random.split(reset_key, envs or num_envs)), key)

@@ -34,6 +34,7 @@ from mopa_jax.action_modes import (ActionMode, DirectJoint, DiscreteJoint, EndEf
                                    MopaEndEffector, MopaJoint)
 from mopa_jax.agents.sac import SACConfig
 from mopa_jax.agents.td3 import TD3Settings
+from mopa_jax import envs
 from mopa_jax.config import TASK_PRESETS, PlannerConfig, TaskPreset, check, flag, flag_of
 from mopa_jax.paths import absolute
 
@@ -133,7 +134,14 @@ class TrainConfig:
       sac_large_h1: sac_large stores H = 1 for a split action, as the original did (clvrai/mopa-rl,
         `rl/rollouts.py`); by default it stores the true number of sub-steps H (discount gamma^H).
       eval_interval: env steps between evaluations.
-      eval_episodes: episodes per evaluation (the first episode of each of num_envs fresh envs, in rounds).
+      eval_episodes: episodes per evaluation: the first episode of each of eval_episodes fresh envs of a batch of
+        num_envs (in rounds of num_envs if more; `evaluator.Evaluator`).
+      eval_batch: evaluation points evaluated together in one batch of eval_envs envs, eval_episodes envs each
+        (0 = as many as fit: eval_envs // eval_episodes, at least 1). The agents of the points wait on the device
+        until the batch is full, the run ends or a checkpoint is due; their metrics.csv rows are then written.
+      eval_envs: envs of the evaluation batch (0 = num_envs: the training's compiled programs; another size
+        compiles the physics for it once per process, and on a GPU, where a step's cost is mostly per call,
+        lets more points share one batch).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
       keep_checkpoints: checkpoints kept in `log_dir/checkpoint` (and agents in `log_dir/best`), the newest
         first: `--resume` and `evaluate` fall back to an older one when the newest cannot be read.
@@ -178,6 +186,8 @@ class TrainConfig:
     sac_large_h1: bool = False
     eval_interval: int = 10_000
     eval_episodes: int = 8
+    eval_batch: int = 0
+    eval_envs: int = 0
     ckpt_interval: int = 50_000
     keep_checkpoints: int = 2
     start_steps: int = 10_000
@@ -228,10 +238,10 @@ class TrainConfig:
         if self.devices < 0:
             raise ValueError(f"devices must be >= 0 (0 = all visible devices), got {self.devices}")
         for name, value in (("num_envs", self.num_envs), ("batch_size", self.sac.batch_size),
-                            ("replay_capacity", self.replay_capacity)):
+                            ("replay_capacity", self.replay_capacity), ("eval_envs", self.eval_envs)):
             if self.devices and value >= 1 and value % self.devices:
                 raise ValueError(f"devices = {self.devices} must divide {name} = {value}")
-        for name in ("total_steps", "start_steps", "video_every", "max_path_len"):
+        for name in ("total_steps", "start_steps", "video_every", "max_path_len", "eval_batch", "eval_envs"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations_per_call > 1 and algo.mode.uses_planner:
@@ -276,9 +286,28 @@ class TrainConfig:
         """The env-step budget (the preset's when `total_steps` is 0)."""
         return self.total_steps or (self.preset.total_steps if self.preset else TASK_PRESETS[self.env]().total_steps)
 
+    @property
+    def q_bound(self) -> float | None:
+        """The largest Q the task's shaped rewards allow before any success bonus: `Env.max_step_reward` x
+        `sac.reward_scale` / (1 - `sac.gamma`) (paper Alg. 1's semi-MDP target: an option's discounted reward
+        sum plus gamma^H times the next value stays under it for every H >= 1). None for gamma = 1 (no bound).
+        The entropy bonus of SAC's soft Q (alpha x entropy per decision) comes on top of it."""
+        if self.sac.gamma >= 1.0:
+            return None
+        return envs.max_step_reward(self.env) * self.sac.reward_scale / (1.0 - self.sac.gamma)
+
+    def derived(self) -> dict[str, Any]:
+        """Facts that follow from the settings, saved in config.json's `DERIVED` section (not settings: loading
+        a config ignores them): the task's `max_step_reward` and the critic's `q_bound`."""
+        bound = self.q_bound
+        return {"max_step_reward": envs.max_step_reward(self.env), "q_bound": None if bound is None else round(bound, 6)}
+
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)
 
+
+# config.json's section of `TrainConfig.derived` facts (written beside the settings by `run_dir`, ignored on load).
+DERIVED = "derived"
 
 # The preset's `total_steps` is reached through TrainConfig.total_steps (0 = the preset's budget); its planner
 # group's fields have flags of their own (`flag_of`).
@@ -427,8 +456,9 @@ def _legacy_message(path: Path, legacy: list[str]) -> str:
 
 def _config_from_dict(raw: dict) -> TrainConfig:
     """The TrainConfig of a dict laid out as `TrainConfig.to_json` writes it (TypeError if a section is missing
-    or a field unknown)."""
+    or a field unknown); a `DERIVED` section (config.json's) is ignored."""
     raw = dict(raw)
+    raw.pop(DERIVED, None)
     missing = [s for s in _SECTIONS if not isinstance(raw.get(s), dict)]
     if missing:
         raise TypeError(f"no {', '.join(missing)} section(s)")

@@ -436,6 +436,14 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert 0 <= int(last["contact_overflow_steps"]) <= int(last["env_steps"])
     for key in ("success_rate", "return", "contact_force", "mp_fraction", "critic_loss"):
         assert rows[-1][key] not in ("", "nan"), key
+    # The learning diagnostics: the three kinds of stored transitions, the planner options' H, the critics' Q;
+    # reach2d's shaping is <= 0, so its Q bound before any success is 0 (config.json's derived section).
+    kinds = int(last["direct_transitions"]) + planner + int(last["reused_transitions"])
+    assert int(last["direct_transitions"]) > 0 and kinds == int(last["transitions"])
+    assert 0.0 <= float(last["direct_fraction"]) <= 1.0
+    assert 1.0 <= float(last["planner_h_mean"]) <= float(last["planner_h_max"]) <= 60
+    assert np.isfinite(float(last["q_mean"])) and np.isfinite(float(last["target_q_mean"]))
+    assert json.loads((log_dir / "config.json").read_text())["derived"] == {"max_step_reward": 0.0, "q_bound": 0.0}
     assert (log_dir / "checkpoint" / "meta.json").exists()
     assert (log_dir / "config.json").exists()
     assert any((log_dir / "tb").iterdir())
@@ -446,9 +454,11 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
 
 def _status_steps(stdout: str, total: int) -> list[int]:
     """The env step counts of the status lines in `stdout` (`mopa_jax.status.format_status`)."""
-    pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  success (-|[01]\.\d\d)  "
-                         rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  time: decide \d+% "
-                         rf"planner_wait \d+% env_step \d+% update \d+% other \d+%$")
+    pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  "
+                         rf"success (\(no episode ended yet\)|[01]\.\d\d)  "
+                         rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  (return -?\d+\.\d\d  )?"
+                         rf"(H (-|\d+\.\d \(max \d+\))  )?(Q -?\d+\.\d \(bound -?\d+\.\d\)  )?time: decide \d+% "
+                         rf"planner_wait \d+% env_step \d+% update \d+% eval \d+% checkpoint \d+% other \d+%$")
     matches = [pattern.match(line) for line in stdout.splitlines() if line.startswith("[")]  # not "done: ..."
     assert matches and all(matches), stdout[-2000:]
     return [int(m.group(1).replace(",", "")) for m in matches]
@@ -463,6 +473,7 @@ def test_status_lines_report_the_run_from_the_first_iteration_on(mopa_run):
     assert len(first) >= 20 and 0 < first[0] <= 4 and first[-1] >= 400  # 4 envs: at most 4 steps an iteration
     assert all(a <= b for a, b in zip(first, first[1:])) and first[-1] > first[0]
     assert "planner " in interrupted["stdout"]  # MoPA-SAC: the planner's share and plans/s
+    assert " H " in interrupted["stdout"] and "(bound 0.0)" in interrupted["stdout"]  # planner H, Q vs its bound
     steps = interrupted["meta"]["counters"]["env_steps"]
     second = _status_steps(resumed["stdout"], 800)
     assert steps < second[0] <= steps + 4 and second[-1] >= 800
@@ -525,7 +536,8 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     scripted = iter([0.0, 0.25, 0.5, 0.5])
     metrics = {"return": 0.0, "contact_force": 0.0, "episode_length": 60.0, "mp_fraction": 0.0,
                "eval_contact_overflow_steps": 0}
-    trainer.evaluator.run = lambda agent, key, on_step=None: {"success_rate": next(scripted), **metrics}
+    trainer.evaluator.run_many = lambda agents, key, on_step=None: [{"success_rate": next(scripted), **metrics}
+                                                                    for _ in agents]
     try:
         trainer.run()
     finally:
@@ -551,6 +563,40 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
                      f"{kept[0][0]}: file _METADATA is missing; evaluating the previous checkpoint {kept[1][0]} "
                      f"(env step {rows[1]['env_steps']}) ({int(rows[2]['env_steps']) - int(rows[1]['env_steps'])} "
                      f"env steps older)"]
+
+
+def test_evaluation_points_wait_for_a_full_batch_and_keep_their_own_counters(tmp_path):
+    """Two episodes per evaluation in TINY's 4-env batch: two points a batch. The four points of a 200-step run are
+    evaluated two at a time, after the second and the fourth; each row holds its point's env steps, and `best/` the
+    agent and counters of the third point (scripted 0.0, 0.25, 0.5, 0.5), not of the fourth it was evaluated with."""
+    import jax
+
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "sac", "--total-steps", "200", "--eval-interval",
+                                                            "50", "--start-steps", "50", "--eval-episodes", "2",
+                                                            "--log-dir", str(tmp_path / "run")]))
+    trainer = train.Trainer(config)
+    assert trainer.evaluator.policies == 2
+    scripted, batches = iter([0.0, 0.25, 0.5, 0.5]), []
+    metrics = {"return": 0.0, "contact_force": 0.0, "episode_length": 60.0, "mp_fraction": 0.0,
+               "eval_contact_overflow_steps": 0, "eval_env_steps": 240}
+
+    def run_many(agents, key, on_step=None):
+        batches.append([int(jax.device_get(a.step)) for a in agents])
+        return [{"success_rate": next(scripted), **metrics} for _ in agents]
+
+    trainer.evaluator.run_many = run_many
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    rows = _rows(tmp_path / "run")
+    assert [int(r["env_steps"]) for r in rows] == [52, 100, 152, 200]  # 4 envs a step: the first step past 50 ...
+    assert [len(b) for b in batches] == [2, 2] and batches[0][0] < batches[0][1] < batches[1][0] < batches[1][1]
+    meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
+    assert meta["best"] == {"env_steps": 152, "success_rate": 0.5} and meta["counters"]["env_steps"] == 152
+    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
+    assert int(jax.device_get(best.step)) == batches[1][0]
+    assert float(rows[0]["time_eval"]) == 0.0 and "time_other" in rows[0]  # no evaluation ran in the first window
 
 
 @pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
