@@ -143,6 +143,8 @@ class TrainConfig:
         compiles the physics for it once per process, and on a GPU, where a step's cost is mostly per call,
         lets more points share one batch).
       ckpt_interval: env steps between checkpoints (and one at the end / on Ctrl-C).
+      keep_checkpoints: checkpoints kept in `log_dir/checkpoint` (and agents in `log_dir/best`), the newest
+        first: `--resume` and `evaluate` fall back to an older one when the newest cannot be read.
       start_steps: random-action transitions stored before the first update (the original's 10,000).
       updates_per_transition: gradient updates per stored transition (the original: 1).
       update_chunk: updates run per jitted `lax.scan` call.
@@ -187,6 +189,7 @@ class TrainConfig:
     eval_batch: int = 0
     eval_envs: int = 0
     ckpt_interval: int = 50_000
+    keep_checkpoints: int = 2
     start_steps: int = 10_000
     updates_per_transition: float = 1.0
     update_chunk: int = 64
@@ -243,8 +246,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.iterations_per_call > 1 and algo.mode.uses_planner:
             raise ValueError(f"iterations_per_call > 1 needs an algo without the planner, not {self.algo}")
-        for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "update_chunk",
-                     "replay_capacity", "iterations_per_call"):
+        for name in ("num_envs", "eval_interval", "eval_episodes", "ckpt_interval", "keep_checkpoints",
+                     "update_chunk", "replay_capacity", "iterations_per_call"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.replay_capacity < max(self.sac.batch_size, self.start_steps):
@@ -334,7 +337,9 @@ def _flag_paths() -> dict[str, str]:
 FLAG_PATHS: dict[str, str] = _flag_paths()
 _PATH_FLAGS = {path: flat for flat, path in FLAG_PATHS.items()}
 # --help text of a run setting, before its default (the other fields' docs are in TrainConfig's docstring).
-_HELP = {"status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
+_HELP = {"keep_checkpoints": "checkpoints kept in LOG_DIR/checkpoint and LOG_DIR/best, the newest first: --resume and "
+                             "evaluate fall back to an older one when the newest cannot be read",
+         "status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
                               "success, planner use, updates, time split); the first comes after the first loop "
                               "iteration; 0 = off"}
 _GROUP_TITLES = {"td3": "TD3 settings (mopa_td3)", "ik": "end-effector settings (sac_ik, mopa_sac_ik)"}
