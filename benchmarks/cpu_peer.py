@@ -6,7 +6,8 @@ task's own controller and substeps (`Env.twin_step`: `sawyer.cpu_step` / `push2d
 step as the MJX `batch_step`) under random direct actions q + dq_step u, resetting at the horizon, and prints the summed env
 steps/s. `--physics` picks the model(s) simulated ("lean": what `make(name)` simulates; "full": the
 planner's full model, the original design's choice; or `LeanPhysics` overrides as in env_throughput).
-`run()` returns the figures with each model's MJX contact budget for `benchmarks.run`.
+`run()` returns the figures with each model's MJX contact budget for `benchmarks.run`. The processes keep JAX (which
+`make` imports) on the CPU, off a GPU's memory (`mopa_jax.cpu_children`).
 """
 
 from __future__ import annotations
@@ -19,11 +20,14 @@ import time
 import numpy as np
 
 from benchmarks.env_throughput import parse_physics, physics_label
+from mopa_jax.cpu_children import cpu_only_children
 
 
-def _worker(args: tuple) -> tuple[float, int]:
-    """(env steps/s, steps) of one process stepping task `name` for `seconds` after a short warm-up."""
+def _worker(args: tuple) -> tuple[float, int, str]:
+    """(env steps/s, steps, the platforms JAX may use in this process: `jax.config.jax_platforms`, "None" for any)
+    of one process stepping task `name` for `seconds` after a short warm-up."""
     name, physics, seconds, seed = args
+    import jax
     import mujoco
 
     from mopa_jax.envs import make
@@ -58,17 +62,21 @@ def _worker(args: tuple) -> tuple[float, int]:
         return n / (time.perf_counter() - t0), n
 
     run_for(min(1.0, seconds / 4))
-    return run_for(seconds)
+    return (*run_for(seconds), str(jax.config.jax_platforms))
 
 
 def measure(name: str, physics="lean", procs: int | None = None, seconds: float = 5.0) -> dict:
-    """Summed env steps/s of `procs` CPU MuJoCo processes (default: all cores) on task `name`."""
+    """Summed env steps/s of `procs` CPU MuJoCo processes (default: all cores) on task `name`, and the JAX platforms
+    the processes were allowed (["cpu"]: `make` imports JAX, which must stay off a GPU's memory, `cpu_only_children`)."""
     procs = procs or os.cpu_count() or 1
-    with mp.get_context("spawn").Pool(procs) as pool:
+    with cpu_only_children():
+        pool = mp.get_context("spawn").Pool(procs)
+    with pool:
         out = pool.map(_worker, [(name, physics, seconds, i) for i in range(procs)])
-    rates = [r for r, _ in out]
+    rates = [r for r, _, _ in out]
     return {"env_steps_per_s": float(np.sum(rates)), "per_process": float(np.mean(rates)), "procs": procs,
-            "seconds": seconds, "steps": int(sum(n for _, n in out))}
+            "seconds": seconds, "steps": int(sum(n for _, n, _ in out)),
+            "jax_platforms": sorted({p for _, _, p in out})}
 
 
 def run(tasks: list[str], physics: list | None = None, procs: int | None = None, seconds: float = 5.0) -> dict:

@@ -16,10 +16,11 @@ PACKAGE = Path(__file__).resolve().parent.parent / "mopa_jax"
 # Lowest first; a module may import its own layer (without circles) and the layers below it.
 _M = "mopa_jax"
 LAYERS: list[set[str]] = [
-    # foundations: paths, names, presets, sharding, status text, checkpoints, the action map, network modules
+    # foundations: paths, names, presets, sharding, status text, checkpoints, the action map, network modules, the
+    # environment of spawned children
     {_M, f"{_M}.quiet_imports", f"{_M}.paths", f"{_M}.names", f"{_M}.config", f"{_M}.parallel", f"{_M}.status",
      f"{_M}.checkpoint", f"{_M}.action_space", f"{_M}.agents.agent", f"{_M}.agents.networks", f"{_M}.envs.lean",
-     f"{_M}.planner.spec"},
+     f"{_M}.planner.spec", f"{_M}.cpu_children"},
     # the motion planner (OMPL + CPU MuJoCo collision checks) and its process pool
     {f"{_M}.planner", f"{_M}.planner.collision", f"{_M}.planner.planner", f"{_M}.planner.pool"},
     # the tasks

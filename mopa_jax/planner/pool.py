@@ -1,6 +1,7 @@
 """PlannerPool: MoPA planner calls in worker processes, asynchronous submit / collect (docs/ARCHITECTURE.md).
 
-Each worker process (started with 'spawn': the parent runs JAX threads, so never 'fork') rebuilds its
+Each worker process (started with 'spawn': the parent runs JAX threads, so never 'fork'; with
+`JAX_PLATFORMS=cpu`, `mopa_jax.cpu_children`: a JAX that its imports bring in never takes GPU memory) rebuilds its
 own `MotionPlanner` from the picklable `PlannerSpec`; OMPL's bindings never release the GIL, so
 processes, not threads, give parallelism. Requests and results cross as numpy arrays and plain tuples (a
 `PlanResult` is rebuilt in the parent).
@@ -38,6 +39,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from mopa_jax.cpu_children import cpu_only_children
 from mopa_jax.planner.planner import MotionPlanner, PlanResult, PlanStatus, failed_result, request_seed
 from mopa_jax.planner.spec import PlannerSpec
 
@@ -419,7 +421,8 @@ class PlannerPool:
         parent_conn, child_conn = self._ctx.Pipe(duplex=True)
         proc = self._ctx.Process(target=_worker_main, args=(child_conn, self.spec, self._planner_kwargs),
                                  name=f"planner-worker-{index}", daemon=True)
-        proc.start()
+        with cpu_only_children():  # a worker never needs the GPU, though the parent's main module may import JAX
+            proc.start()
         child_conn.close()
         w = _Worker(index=index, process=proc, conn=parent_conn)
         w.busy_since = now  # startup clock, until "ready"

@@ -183,3 +183,34 @@ def test_worker_modules_do_not_import_jax():
             "sys.exit(int('jax' in sys.modules or 'mujoco.mjx' in sys.modules))")
     assert subprocess.run([sys.executable, "-c", code], cwd=os.path.dirname(os.path.dirname(os.path.dirname(
         os.path.abspath(__file__))))).returncode == 0
+
+
+def _jax_platforms_seen(queue) -> None:
+    """In a child: what JAX was told to use (`jax.config.jax_platforms`, read from the environment at import)."""
+    import jax
+
+    queue.put((os.environ.get("JAX_PLATFORMS"), jax.config.jax_platforms, jax.devices()[0].platform))
+
+
+def test_spawned_workers_keep_jax_on_the_cpu(push2d_spec, monkeypatch):
+    """With JAX_PLATFORMS unset in the parent (a GPU machine: JAX would take the GPU), a pool worker starts with
+    JAX_PLATFORMS=cpu in its environment (/proc), a child started the same way imports a JAX restricted to the CPU,
+    and the parent's environment is left as it was."""
+    from mopa_jax.cpu_children import cpu_only_children
+
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+    with PlannerPool(push2d_spec, num_workers=1) as p:
+        p.wait_ready(timeout=60)
+        assert [psutil.Process(pid).environ().get("JAX_PLATFORMS") for pid in p.worker_pids] == ["cpu"]
+    assert "JAX_PLATFORMS" not in os.environ
+    ctx = multiprocessing.get_context("spawn")
+    queue = ctx.Queue()
+    with cpu_only_children():
+        child = ctx.Process(target=_jax_platforms_seen, args=(queue,))
+        child.start()
+    assert queue.get(timeout=120) == ("cpu", "cpu", "cpu")
+    child.join(30)
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda,cpu")
+    with cpu_only_children():
+        assert os.environ["JAX_PLATFORMS"] == "cpu"
+    assert os.environ["JAX_PLATFORMS"] == "cuda,cpu"
