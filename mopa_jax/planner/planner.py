@@ -41,14 +41,21 @@ Design choices:
   `goal_adjusted` with `solver_calls == 1`.
 - Seeding: OMPL draws every RNG's seed from one process-wide generator. Before each OMPL solve the
   planner reseeds it (with the call's seed, or one derived from the planner's seed and a call counter)
-  and builds fresh OMPL objects, so a seeded query gives the same path in any process, as long as the
-  solve finishes well within its time limit.
+  and builds fresh OMPL objects (planner, samplers, path simplifier), so a seeded query gives the same path
+  in any process and after any other query (measured: 300 2D Reach queries planned in two processes, and
+  forwards vs backwards in one, gave identical paths).
+- Termination: by default the solve ends at `time_limit` and the shortcutting's rounds stop at its time
+  budget, so a query near either limit ends differently on a slower or busier CPU. With `max_iterations`
+  (the trainer's reproducible mode) the solve ends after that many RRT iterations (an OMPL termination
+  condition that counts its evaluations, one per iteration) and the shortcutting runs all its rounds, each
+  bounded by OMPL's step counts: the answer depends on the seed alone.
 """
 
 from __future__ import annotations
 
 import enum
 import functools
+import itertools
 import math
 import time
 import zlib
@@ -157,6 +164,13 @@ def _set_ompl_seed(seed: int) -> None:
     ou.setLogLevel(level)
 
 
+def _iteration_limit(iterations: int) -> ob.PlannerTerminationCondition:
+    """An OMPL termination condition that is met from its `iterations` + 1-th evaluation on (RRT-Connect evaluates
+    it once per iteration)."""
+    calls = itertools.count(1)
+    return ob.PlannerTerminationCondition(lambda: next(calls) > iterations)
+
+
 def resample_path(path: np.ndarray, dq_step: float) -> np.ndarray:
     """Subdivide each segment of `path` (n, dof) evenly so no step moves a joint more than `dq_step`.
 
@@ -204,11 +218,13 @@ class MotionPlanner:
       simplify_time: seconds budget of the shortcutting.
       seed: base seed of OMPL's RNG (None: OMPL's own random seed).
       invalid_target: "backoff" (the paper's invalid-target handling) or "naive" (fail on an invalid goal).
+      max_iterations: end a solve after this many RRT iterations instead of at `time_limit`, and shortcut
+        with no time budget (None: timed; module docstring, Termination).
     """
 
     def __init__(self, spec: PlannerSpec, algorithm: str = "rrt_connect", time_limit: float | None = None,
                  simplify: bool = True, simplify_time: float = 0.1, seed: int | None = None,
-                 invalid_target: str = "backoff"):
+                 invalid_target: str = "backoff", max_iterations: int | None = None):
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown planner algorithm {algorithm!r}; choices: {', '.join(ALGORITHMS)}")
         if invalid_target not in INVALID_TARGET_CHOICES:
@@ -220,6 +236,9 @@ class MotionPlanner:
             raise ValueError(f"time_limit must be > 0, got {self.time_limit}")
         self.simplify = simplify
         self.simplify_time = float(simplify_time)
+        if max_iterations is not None and max_iterations < 1:
+            raise ValueError(f"max_iterations must be >= 1 or None, got {max_iterations}")
+        self.max_iterations = max_iterations
         self.seed = seed
         self.invalid_target = invalid_target
         self.checker = CollisionChecker(spec)
@@ -329,15 +348,18 @@ class MotionPlanner:
 
         self.num_solves += 1
         t0 = time.perf_counter()
-        status = setup.solve(self.time_limit)
+        if self.max_iterations is None:
+            status, budget = setup.solve(self.time_limit), f"{self.time_limit:g} s"
+        else:
+            status, budget = setup.solve(_iteration_limit(self.max_iterations)), f"{self.max_iterations} iterations"
         solve_time = time.perf_counter() - t0
         if not setup.haveExactSolutionPath():
-            return None, solve_time, 0.0, f"no exact solution within {self.time_limit:g} s ({status.asString()})"
+            return None, solve_time, 0.0, f"no exact solution within {budget} ({status.asString()})"
         path = setup.getSolutionPath()
         simplify_time = 0.0
         if self.simplify:
             t1 = time.perf_counter()
-            self._shortcut(si, path, t1 + self.simplify_time)
+            self._shortcut(si, path, t1 + self.simplify_time if self.max_iterations is None else math.inf)
             simplify_time = time.perf_counter() - t1
         states = np.array([[s[i] for i in range(dof)] for s in path.getStates()], dtype=np.float64)
         del setup, planner, path

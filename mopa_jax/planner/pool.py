@@ -48,6 +48,7 @@ _JOIN_SECONDS = 2.0
 _FLUSH_SECONDS = 0.002  # a worker sends its finished answers at least this often while it has more queued
 _LINES_CHUNK = 128
 _LINES_MIN_CHUNK = 8
+_UNTIMED_DEADLINE_S = 60.0  # a hung worker's deadline when solves end on an iteration count, not a time limit
 
 
 # ---- worker process ------------------------------------------------------------------------------
@@ -163,14 +164,15 @@ class PlannerPool:
       num_workers: worker processes (default: os.cpu_count()).
       time_limit: OMPL solve limit per request (default spec.time_limit).
       deadline: seconds one request may run in a worker before the worker is declared hung, killed and
-        restarted (default 2 * (time_limit + simplify_time) + 2).
+        restarted (default 2 * (time_limit + simplify_time) + 2; with `max_iterations`, 60).
       seed: base seed; request `i` is planned with `request_seed(seed, i)` whichever worker takes it,
         so results match an in-process `MotionPlanner.plan(..., seed=request_seed(seed, i))`.
       max_inflight: requests a worker holds at once (its local queue; more hides the refill latency, fewer
         balances the end of a batch better).
       start_method: "spawn" or "forkserver" (never fork: the parent may run JAX threads).
       startup_timeout: seconds a new worker may take to build its planner.
-      **planner_kwargs: forwarded to `MotionPlanner` (algorithm, simplify, simplify_time, invalid_target).
+      **planner_kwargs: forwarded to `MotionPlanner` (algorithm, simplify, simplify_time, invalid_target,
+        max_iterations).
     """
 
     def __init__(self, spec: PlannerSpec, num_workers: int | None = None, time_limit: float | None = None,
@@ -185,7 +187,10 @@ class PlannerPool:
             raise ValueError(f"num_workers must be >= 1, got {num_workers}")
         self.time_limit = float(spec.time_limit if time_limit is None else time_limit)
         simplify_time = float(planner_kwargs.get("simplify_time", 0.1))
-        self.deadline = float(deadline if deadline is not None else 2.0 * (self.time_limit + simplify_time) + 2.0)
+        if deadline is None:  # iteration-limited solves (`max_iterations`) take as long as the CPU needs
+            timed = planner_kwargs.get("max_iterations") is None
+            deadline = 2.0 * (self.time_limit + simplify_time) + 2.0 if timed else _UNTIMED_DEADLINE_S
+        self.deadline = float(deadline)
         self.seed = seed
         self.max_inflight = max(1, int(max_inflight))
         self.startup_timeout = float(startup_timeout)

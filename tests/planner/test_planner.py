@@ -157,3 +157,18 @@ def test_resample_path_hand_computed():
     # Repeated vertices are dropped; a path that never moves keeps two rows.
     np.testing.assert_allclose(resample_path(np.array([[0.0], [0.0], [0.05]]), 0.1), [[0.0], [0.05]])
     np.testing.assert_allclose(resample_path(np.array([[0.3], [0.3]]), 0.1), [[0.3], [0.3]])
+
+
+def test_an_iteration_limited_solve_ends_on_its_count_not_the_clock(push2d_spec, push2d_qpos, push2d_queries):
+    """With `max_iterations` the solve ignores the time limit (the known planned query, ~0.4 s of RRT-Connect, is
+    solved under a 1 ms limit, with the path of a generous limit) and fails after its iterations, naming them."""
+    goal = push2d_queries.planned
+    timed = MotionPlanner(push2d_spec, time_limit=10.0).plan(push2d_qpos, goal, seed=11)
+    counted = MotionPlanner(push2d_spec, time_limit=1e-3, max_iterations=50_000).plan(push2d_qpos, goal, seed=11)
+    assert timed.status is counted.status is PlanStatus.PLANNED
+    assert counted.solve_time > 1e-3
+    np.testing.assert_array_equal(counted.path, timed.path)
+    short = MotionPlanner(push2d_spec, max_iterations=1).plan(push2d_qpos, goal, seed=11)
+    assert short.status is PlanStatus.FAILED and "within 1 iterations" in short.reason
+    with pytest.raises(ValueError, match="max_iterations"):
+        MotionPlanner(push2d_spec, max_iterations=0)

@@ -214,3 +214,23 @@ def test_spawned_workers_keep_jax_on_the_cpu(push2d_spec, monkeypatch):
     with cpu_only_children():
         assert os.environ["JAX_PLATFORMS"] == "cpu"
     assert os.environ["JAX_PLATFORMS"] == "cuda,cpu"
+
+
+def test_iteration_limited_plans_are_the_same_in_every_process(push2d_spec, push2d_qpos, push2d_queries):
+    """With `max_iterations` a request's answer depends on its id (seed) alone: the pool's two workers, asked twice in
+    opposite orders, and a planner in this process give the identical path for every request, RRT ones included,
+    under a time limit the planned query could not meet."""
+    qpos, goals = _batch(push2d_qpos, push2d_queries)
+    ids = np.arange(len(goals)) + 300
+    with PlannerPool(push2d_spec, num_workers=2, seed=SEED, time_limit=1e-3, max_iterations=50_000) as p:
+        p.submit(ids, qpos, goals)
+        first = dict(p.collect(timeout=120))
+        p.submit(ids[::-1], qpos[::-1], goals[::-1])
+        again = dict(p.collect(timeout=120))
+    planner = MotionPlanner(push2d_spec, time_limit=1e-3, max_iterations=50_000)
+    for rid, q, g in zip(ids, qpos, goals):
+        expected = planner.plan(q, g, seed=request_seed(SEED, int(rid)))
+        for result in (first[int(rid)], again[int(rid)]):
+            assert result.status is expected.status, (rid, result.reason, expected.reason)
+            np.testing.assert_array_equal(result.path, expected.path)
+    assert PlanStatus.PLANNED in {r.status for r in first.values()}  # an RRT solve, ~0.4 s: past the time limit
