@@ -76,6 +76,9 @@ class PlannerConfig:
       invalid_target: "backoff" (the paper's invalid-target handling, appendix B) or "naive" (an invalid goal
         fails and the robot stays in place, the paper's ablation).
       time_limit: seconds for one RRT-Connect solve.
+      iterations: RRT iterations of one solve in the trainer's reproducible mode (`--reproducible`), which counts
+        where the time limit would time (OMPL's termination condition evaluated once per iteration); on 2D Reach
+        on a 2-core CPU an iteration costs ~30 us (20,000 ~ 0.6 s) and the solved queries take at most ~1,100.
       range: RRT-Connect range (max edge length).
       ith_step_size: invalid-target back-off step (Euclidean, rad).
       ith_trials: maximum number of back-off steps.
@@ -90,6 +93,7 @@ class PlannerConfig:
     simplify: bool = True
     invalid_target: str = field(default="backoff", metadata={"flag": "invalid_target"})
     time_limit: float = 1.0
+    iterations: int = 20_000
     range: float = 0.1
     ith_step_size: float = field(default=0.02, metadata={"flag": "ith_step_size"})
     ith_trials: int = field(default=100, metadata={"flag": "ith_trials"})
@@ -101,6 +105,7 @@ class PlannerConfig:
         check_choice(self, "algorithm", PLANNER_ALGORITHMS)
         check_choice(self, "invalid_target", INVALID_TARGETS)
         check(self, "time_limit", self.time_limit > 0, "> 0")
+        check(self, "iterations", self.iterations >= 1, ">= 1")
         check(self, "range", self.range > 0, "> 0")
         check(self, "ith_step_size", self.ith_step_size > 0, "> 0")
         check(self, "ith_trials", self.ith_trials >= 0, ">= 0")

@@ -8,6 +8,13 @@ seed, `planner.request_seed`), with the env recoverable from it. Results collect
 to another (the training rollout's plans that finish during an evaluation) wait in the link's `stash` for
 their lane's next delivery.
 
+Delivery order: by default (`ordered=False`, the fast mode) a delivery installs whatever plans have finished when
+it looks, waiting only when every env of the lane waits, so an env's plan lands in an iteration that depends on
+the planner's timing (and envs that still wait for theirs skip the env step). `ordered=True` (the trainer's
+`--reproducible`) waits for every request of the lane and installs them at the iteration that sent them, in
+request order: the sequential behaviour of the original (clvrai/mopa-rl, `rl/mopa_rollouts.py`: one env, each
+decision planned before the env steps), so the run does not depend on how fast the planner answers.
+
 Plan delivery (`pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
 `rollout.receive_plans`, which also holds the gripper). A plan longer than the path buffer runs up to the
 buffer's end if the buffer holds the whole episode (`horizon`: the time limit ends the plan first), else it
@@ -112,15 +119,18 @@ class PlannerLink:
       receive: the compiled `rollout.receive_plans` (rs, ids, paths, lengths) -> rs.
       max_path_len / horizon / dof: the path buffer, the episode length and the robot joints (`pack_plans`).
       wait_s: the longest a blocking collect waits for one result.
+      ordered: every delivery waits for all of the lane's requests and installs them in request order (module
+        docstring); False: it installs what has finished.
     Attributes:
       serial: the last request serial handed out (shared by every lane).
       stash: {request id: PlanResult} collected for a lane other than the collecting one.
     """
 
     def __init__(self, pool: "PlannerPool", receive: Callable[..., Any], max_path_len: int, horizon: int, dof: int,
-                 wait_s: float):
+                 wait_s: float, ordered: bool = False):
         self.pool, self.receive = pool, receive
         self.max_path_len, self.horizon, self.dof, self.wait_s = max_path_len, horizon, dof, wait_s
+        self.ordered = ordered
         self.serial = 0
         self.stash: dict = {}
 
@@ -138,29 +148,35 @@ class PlannerLink:
             lane.waiting.add(rid)
         self.pool.submit(batch)
 
-    def collect(self, lane: Lane, block: bool) -> list:
-        """Finished `(request id, PlanResult)` pairs of `lane`: the stashed ones if any, else what the pool has
-        done (waiting up to `wait_s` for one if `block`), the other lanes' results going to the stash."""
+    def collect(self, lane: Lane, block: bool, every: bool = False) -> list:
+        """Finished `(request id, PlanResult)` pairs of `lane`: the stashed ones if any, else what the pool has done
+        (waiting up to `wait_s` for one if `block`), in completion order; with `every`, all of the lane's
+        outstanding requests (the pool answers each one, a failure at its deadline at the latest), in request
+        order. The other lanes' results go to the stash."""
         mine = [(i, self.stash.pop(i)) for i in list(self.stash) if i in lane.waiting]
-        if not mine:
+        if not mine or every:
             got = self.pool.collect(timeout=0.0)
-            if not got and block:
+            while True:
+                for i, result in got:
+                    if i in lane.waiting:
+                        mine.append((i, result))
+                    else:
+                        self.stash[i] = result
+                if not (len(mine) < len(lane.waiting) if every else block and not mine):
+                    break
                 got = self.pool.collect(timeout=self.wait_s, min_results=1)
-            for i, result in got:
-                if i in lane.waiting:
-                    mine.append((i, result))
-                else:
-                    self.stash[i] = result
-        return mine
+                block = every  # without `every`, one wait of up to wait_s
+        return sorted(mine, key=lambda pair: pair[0][1]) if every else mine  # by serial: the requests' order
 
     def deliver(self, lane: Lane, rs: "RolloutState", counters: PlanCounters | None = None,
                 block: bool | None = None) -> "RolloutState":
         """Collect `lane`'s finished plans and install them in `rs` (`receive`), counting them in `counters`
-        (if given). `block` (default: every env of the lane waits) waits for at least one plan."""
+        (if given). `block` (default: every env of the lane waits) waits for at least one plan; `ordered` waits
+        for all of them."""
         if not lane.waiting:
             return rs
         n = rs.mode.shape[0]
-        results = self.collect(lane, len(lane.waiting) == n if block is None else block)[:n]
+        results = self.collect(lane, len(lane.waiting) == n if block is None else block, every=self.ordered)[:n]
         if not results:
             return rs
         ids, paths, lens, statuses, too_long = pack_plans([(lane.env_index(rid), r) for rid, r in results], n,
@@ -177,10 +193,12 @@ class PlannerLink:
 
 
 def start_pool(config: "TrainConfig", env: "Env") -> "PlannerPool":
-    """The `PlannerPool` of a training config: `planner.workers` processes (0: one per CPU) on `env`'s scene."""
+    """The `PlannerPool` of a training config: `planner.workers` processes (0: one per CPU) on `env`'s scene, its
+    solves ending after `planner.iterations` RRT iterations in the reproducible mode, else at the time limit."""
     from mopa_jax.planner import PlannerPool
 
     planner = config.planner
     return PlannerPool(env.planner_spec(), num_workers=planner.workers or os.cpu_count() or 1,
                        algorithm=planner.algorithm, time_limit=planner.time_limit, seed=config.seed,
-                       invalid_target=planner.invalid_target, simplify=planner.simplify)
+                       invalid_target=planner.invalid_target, simplify=planner.simplify,
+                       max_iterations=planner.iterations if config.is_reproducible else None)

@@ -42,9 +42,10 @@ from mopa_jax.train_config import TrainConfig
 # `updates_per_transition` reach the device as data (`RunStats.start_steps`, `.updates_per_transition`),
 # `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
-                    "preset.planner.invalid_target", "preset.planner.simplify", "eval_interval", "eval_episodes",
-                    "ckpt_interval", "start_steps", "updates_per_transition", "max_minutes", "resume", "progress",
-                    "profile", "video_every", "status_interval_s", "iterations_per_call")
+                    "preset.planner.invalid_target", "preset.planner.simplify", "preset.planner.iterations",
+                    "eval_interval", "eval_episodes", "ckpt_interval", "start_steps", "updates_per_transition",
+                    "max_minutes", "resume", "progress", "profile", "reproducible", "video_every", "status_interval_s",
+                    "iterations_per_call")
 
 
 @struct.dataclass

@@ -4,7 +4,10 @@
 The loop (paper Alg. 1): `decide` on the device -> planner requests to the host `PlannerPool` (async) -> finished
 plans back to the device -> `advance` one env step for every executing env -> insert the transitions into the
 replay -> the SAC updates the stored transitions pay for. One gradient update per stored transition after
-`start_steps` random warm-up transitions, as the original (clvrai/mopa-rl, `rl/trainer.py`).
+`start_steps` random warm-up transitions, as the original (clvrai/mopa-rl, `rl/trainer.py`). In the reproducible
+mode (`--reproducible`, the default when JAX runs on the CPU) the plans come back at the iteration that asked for
+them and the planner counts its iterations instead of timing them, so a seed gives one run (docs/ARCHITECTURE.md,
+Reproducible runs); `--no-reproducible` (the default on a GPU) installs plans as they finish.
 
 Device reads: the run's statistics (env steps, stored transitions, episodes, updates, "every loss finite") are
 counted on the device (`programs.RunStats`) and the update debt is paid there (`programs.pay_debt`, one compiled
@@ -106,7 +109,8 @@ class Trainer:
         if steps.spec.mode.uses_planner and planner_pool:
             self.pool = start_pool(config, steps.env)
             self.link = PlannerLink(self.pool, steps.receive, steps.spec.max_path_len, steps.env.horizon,
-                                    steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0)
+                                    steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0,
+                                    ordered=config.is_reproducible)
         self.evaluator = Evaluator(steps, self.link, config.num_envs, config.eval_episodes)
 
     def run(self) -> Path:

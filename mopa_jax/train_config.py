@@ -154,6 +154,12 @@ class TrainConfig:
         the loop's time split) to stdout after the first loop iteration and then every this many seconds of wall
         clock (`mopa_jax.status`); 0 = off.
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
+      reproducible: the same seed and flags give the same run (metrics.csv equal but for its timing columns): every
+        plan is installed at the iteration that requested it, in request order (`planner_link.PlannerLink`,
+        `ordered`), and the planner ends its solves after `--planner-iterations` RRT iterations instead of
+        `--planner-time-limit` (`planner.MotionPlanner`, `max_iterations`). `--no-reproducible` is the fast mode:
+        plans are installed as they finish, so an env that waits for one skips env steps meanwhile. None (the
+        default): reproducible when JAX runs on the CPU, fast on an accelerator (`is_reproducible`).
       video_every: write an MP4 of one eval episode every this many evals to `log_dir/videos/` (0 = off;
         needs a headless GL backend, EGL or OSMesa; rendering costs CPU time).
       preset: the task preset after overrides (filled in by `resolve_config`), with the planner's settings.
@@ -189,6 +195,7 @@ class TrainConfig:
     progress: bool = True
     status_interval_s: float = 60.0
     profile: bool = False
+    reproducible: bool | None = None
     video_every: int = 0
     preset: TaskPreset | None = None
     sac: SACConfig = field(default_factory=SACConfig)
@@ -252,6 +259,15 @@ class TrainConfig:
         return (self.preset or TASK_PRESETS[self.env]()).planner
 
     @property
+    def is_reproducible(self) -> bool:
+        """`reproducible`, or when it is None whether JAX's default backend is the CPU."""
+        if self.reproducible is not None:
+            return self.reproducible
+        import jax
+
+        return jax.default_backend() == "cpu"
+
+    @property
     def algorithm(self) -> Algorithm:
         """The `Algorithm` of `algo`."""
         return ALGORITHMS[self.algo]
@@ -307,7 +323,12 @@ _PATH_FLAGS = {path: flat for flat, path in FLAG_PATHS.items()}
 # --help text of a run setting, before its default (the other fields' docs are in TrainConfig's docstring).
 _HELP = {"status_interval_s": "seconds of wall clock between status lines on stdout (env steps, steps/s, training "
                               "success, planner use, updates, time split); the first comes after the first loop "
-                              "iteration; 0 = off"}
+                              "iteration; 0 = off",
+         "reproducible": "the same seed and flags give the same metrics.csv (but its timing columns): plans are "
+                         "installed at the iteration that requested them and RRT solves end after "
+                         "--planner-iterations; --no-reproducible is the fast mode (plans installed as they "
+                         "finish, solves timed by --planner-time-limit); unset: reproducible when JAX runs on the "
+                         "CPU, fast on a GPU"}
 _GROUP_TITLES = {"td3": "TD3 settings (mopa_td3)", "ik": "end-effector settings (sac_ik, mopa_sac_ik)"}
 
 def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: Any, help_text: str,
@@ -315,7 +336,7 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, default: A
     """Add the flag of field `f` (named `--<name>`, default `--<f.name>`) to `parser`."""
     option = flag(name or f.name)
     kind = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
-    if kind == "bool":
+    if kind in ("bool", "bool | None"):
         parser.add_argument(option, action=argparse.BooleanOptionalAction, default=default, help=help_text)
     elif kind == "int":
         parser.add_argument(option, type=int, default=default, help=help_text)

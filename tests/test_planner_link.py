@@ -159,3 +159,30 @@ def test_fit_path():
     assert not long and failed and out.tolist() == [[0, 1], [0, 1]]
     out, long, failed = fit_path(path, None, cut=False)
     assert out is path and not long and not failed
+
+
+class SlowPool(FakePool):
+    """A FakePool whose finished results come out one per `collect` call (the planner answering over time)."""
+
+    def collect(self, timeout=None, min_results=None):
+        self.collects.append({"timeout": timeout, "min_results": min_results})
+        out, self.ready = self.ready[:1], self.ready[1:]
+        return out
+
+
+def test_an_ordered_delivery_waits_for_every_request_and_installs_them_in_request_order():
+    """`ordered` (the trainer's reproducible mode): a delivery waits until the lane's every request is answered, even
+    while other envs could step, and installs them in request order whatever order they finish in; another lane's
+    results go to the stash as before."""
+    link = PlannerLink(SlowPool(), fake_receive, LENGTH, HORIZON, DOF, wait_s=7.0, ordered=True)
+    train, ev = Lane(), Lane(EVAL_ID_OFFSET)
+    link.submit(ev, requests([True, False, False, False]))
+    link.submit(train, requests([False, True, False, True]))
+    link.pool.finish((3, 3), planned([0.3, 0.3], 3))
+    link.pool.finish((EVAL_ID_OFFSET, 1), planned([0.0, 0.0], 1))
+    link.pool.finish((1, 2), planned([0.1, 0.1], 2))
+    rs = link.deliver(train, rollout())  # 2 of 4 envs wait: the fast mode would poll once and install env 3 only
+    ids, _, lens = rs.received
+    assert ids.tolist() == [1, 3, N, N] and lens.tolist() == [2, 3, 1, 1]
+    assert not train.waiting and list(link.stash) == [(EVAL_ID_OFFSET, 1)]
+    assert [c["min_results"] for c in link.pool.collects] == [None, 1, 1]

@@ -439,6 +439,37 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert not left, f"planner workers left behind: {left}"
 
 
+TIMING_COLUMNS = {"wall_s", "steps_per_s", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step",
+                  "time_update"}
+
+
+def _run_rows(log_dir: Path, flags: list[str]) -> list[dict]:
+    """metrics.csv of a 1,200-step TINY MoPA-SAC run (its own pool of 2 planner workers), timing columns left out."""
+    config = run_dir.prepare_log_dir(resolve_config(TINY + ["--algo", "mopa_sac", "--total-steps", "1200",
+                                                            "--planner-workers", "2", "--log-dir", str(log_dir),
+                                                            *flags]))
+    t = train.Trainer(config)
+    try:
+        t.run()
+    finally:
+        t.close()
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in _rows(log_dir)]
+
+
+def test_the_same_seed_gives_the_same_run(tmp_path, trainer):
+    """Two MoPA-SAC runs of one seed in the reproducible mode (the default on the CPU) write the same metrics.csv but
+    for its timing columns: every plan is installed at the iteration that asked for it, and the planner's answers
+    do not depend on which worker gives them or when. Fast mode (--no-reproducible) installed plans as they
+    finished: two runs differed from the first row on (2026-12-24: 401 vs 403 env steps at the first eval)."""
+    assert trainer.config.is_reproducible  # JAX runs on the CPU here
+    first = _run_rows(tmp_path / "a", [])
+    again = _run_rows(tmp_path / "b", [])
+    assert len(first) == 3 and [int(r["env_steps"]) for r in first] == [400, 800, 1200]  # 4 envs step every iteration
+    assert int(first[-1]["plan_planned"]) > 0 and int(first[-1]["updates"]) > 0
+    for row, (a, b) in enumerate(zip(first, again)):
+        assert a == b, (row, {k: (a[k], b[k]) for k in a if a[k] != b[k]})
+
+
 def _status_steps(stdout: str, total: int) -> list[int]:
     """The env step counts of the status lines in `stdout` (`mopa_jax.status.format_status`)."""
     pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  success (-|[01]\.\d\d)  "
@@ -597,8 +628,10 @@ def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(alg
     if algo == "sac":  # 4 one-step options an iteration; debt from the 2nd (8 stored): 44 = one chunk of 32 + 12
         assert (stepped, c.transitions, c.updates, c.update_debt) == (48, 48, 32, 12.0)
         assert c.plans == 0
-    else:  # envs waiting for a plan do not step; plans came back (the upload) and were installed
-        assert 0 < stepped < 48 and c.plans > 0 and c.updates % 32 == 0
+    else:  # plans came back (the upload) and were installed: at once in the reproducible mode (the CPU default),
+        # so every env steps every iteration; in the fast mode envs waiting for a plan do not step
+        assert (stepped == 48 if config.is_reproducible else 0 < stepped < 48) and c.plans > 0
+        assert c.updates % 32 == 0
         assert c.updates + c.update_debt <= c.transitions
 
 

@@ -54,6 +54,7 @@ def test_the_old_flags_reach_the_nested_groups():
     (lambda: PlannerConfig(invalid_target="skip"), "unknown invalid_target 'skip' (--invalid-target)"),
     (lambda: PlannerConfig(time_limit=0.0), "planner_time_limit must be > 0 (--planner-time-limit), got 0.0"),
     (lambda: PlannerConfig(ith_step_size=-0.1), "ith_step_size must be > 0 (--ith-step-size)"),
+    (lambda: PlannerConfig(iterations=0), "planner_iterations must be >= 1 (--planner-iterations), got 0"),
 ])
 def test_group_validation_names_the_flag(make, flag):
     with pytest.raises(ValueError, match=flag.replace("(", r"\(").replace(")", r"\)")):
@@ -72,9 +73,9 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
     assert raw["td3"] == {"target_noise": 0.3, "noise_clip": 0.4, "action_noise": 0.2, "policy_delay": 3}
     assert raw["ik"] == {"action_range": 0.05}
     assert raw["preset"]["planner"] == {"workers": 2, "algorithm": "rrt_star", "simplify": False,
-                                        "invalid_target": "backoff", "time_limit": 0.5, "range": 0.3,
-                                        "ith_step_size": 0.05, "ith_trials": 100, "contact_threshold": -0.005,
-                                        "joint_margin": 0.0}  # reach2d's planning constants (TINY's task)
+                                        "invalid_target": "backoff", "time_limit": 0.5, "iterations": 20_000,
+                                        "range": 0.3, "ith_step_size": 0.05, "ith_trials": 100,
+                                        "contact_threshold": -0.005, "joint_margin": 0.0}  # reach2d's planning constants (TINY's task)
     assert not set(raw) & {"td3_target_noise", "planner_workers", "ik_action_range", "invalid_target", "planner"}
     assert config_from_json(log_dir / "config.json") == dataclasses.replace(saved, resume=False)
     resumed = resolve_config(["--log-dir", str(log_dir), "--resume"])
