@@ -25,6 +25,7 @@ from mopa_jax import evaluate
 from mopa_jax import programs
 from mopa_jax import replay as replay_lib
 from mopa_jax import run_dir
+from mopa_jax import status as status_lib
 from mopa_jax import train
 from mopa_jax.metrics import Counters
 from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, pack_plans
@@ -452,8 +453,7 @@ def test_mopa_sac_tiny_run_uses_the_planner_and_stores_both_kinds(mopa_run, trai
     assert not left, f"planner workers left behind: {left}"
 
 
-TIMING_COLUMNS = {"wall_s", "steps_per_s", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step",
-                  "time_update"}
+TIMING_COLUMNS = {"wall_s", "steps_per_s", "decisions_per_s"} | {f"time_{p}" for p in status_lib.PHASES + ("other",)}
 
 
 def _run_rows(log_dir: Path, flags: list[str]) -> list[dict]:
