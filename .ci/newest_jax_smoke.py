@@ -8,7 +8,7 @@ import os
 import sys
 import time
 
-import mopa_jax
+import mopa_jax  # noqa: F401  (first: the package's XLA flags before JAX initialises)
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,7 +25,8 @@ q1 = np.asarray(after.mjx_data.qpos[:, env.robot_qpos_ids])
 finite = all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(after) if jnp.issubdtype(x.dtype, jnp.floating))
 moved = np.all((q1 - np.asarray(q0)) > 0.01)
 print(f"python {sys.version.split()[0]} jax {jax.__version__} XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}: "
-      f"push2d batch step in {time.perf_counter() - t0:.0f} s, joint change {np.round(q1 - np.asarray(q0), 3).tolist()}")
+      f"push2d batch step in {time.perf_counter() - t0:.0f} s, "
+      f"joint change {np.round(q1 - np.asarray(q0), 3).tolist()}")
 if not (finite and moved):
     sys.exit("newest-jax smoke check failed: " + ("non-finite state" if not finite else "the arm did not move"))
 print("newest-jax smoke check passed")

@@ -35,7 +35,8 @@ def command(name: str, text: str) -> str:
     """The command of the one block marked `name` (ValueError if there is none or more than one)."""
     cmds = blocks(text).get(name, [])
     if len(cmds) != 1 or not cmds[0]:
-        raise ValueError(f"README needs exactly one non-empty code block after '<!-- ci: {name} -->', found {len(cmds)}")
+        raise ValueError(f"README needs exactly one non-empty code block after '<!-- ci: {name} -->', "
+                         f"found {len(cmds)}")
     return cmds[0]
 
 

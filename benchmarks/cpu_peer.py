@@ -3,7 +3,8 @@
 `python -m benchmarks.cpu_peer [--tasks ...] [--physics lean full] [--procs N] [--seconds S]` starts N
 processes (default: every core), each stepping one env of the task on CPU MuJoCo (`mujoco.MjData`) with the
 task's own controller and substeps (`Env.twin_step`: `sawyer.cpu_step` / `push2d.cpu_step`, the same control
-step as the MJX `batch_step`) under random direct actions q + dq_step u, resetting at the horizon, and prints the summed env
+step as the MJX `batch_step`) under random direct actions q + dq_step u, resetting at the horizon, and prints the
+summed env
 steps/s. `--physics` picks the model(s) simulated ("lean": what `make(name)` simulates; "full": the
 planner's full model, the original design's choice; or `LeanPhysics` overrides as in env_throughput).
 `run()` returns the figures with each model's MJX contact budget for `benchmarks.run`. The processes keep JAX (which
@@ -67,7 +68,8 @@ def _worker(args: tuple) -> tuple[float, int, str]:
 
 def measure(name: str, physics="lean", procs: int | None = None, seconds: float = 5.0) -> dict:
     """Summed env steps/s of `procs` CPU MuJoCo processes (default: all cores) on task `name`, and the JAX platforms
-    the processes were allowed (["cpu"]: `make` imports JAX, which must stay off a GPU's memory, `cpu_only_children`)."""
+    the processes were allowed (["cpu"]: `make` imports JAX, which must stay off a GPU's memory,
+    `cpu_only_children`)."""
     procs = procs or os.cpu_count() or 1
     with cpu_only_children():
         pool = mp.get_context("spawn").Pool(procs)

@@ -164,7 +164,8 @@ def _time_pool(pool, starts, goals, batch_n: int) -> dict:
     batch_s = time.perf_counter() - t0
     ok = [r for _, r in results if r.success]
     return {"stream_plans_per_s": len(starts) / stream_s, "stream_queries": len(starts),
-            "stream_success_rate": len(ok) / len(results), "stream_mean_steps": float(np.mean([r.num_steps for r in ok])),
+            "stream_success_rate": len(ok) / len(results),
+            "stream_mean_steps": float(np.mean([r.num_steps for r in ok])),
             "batch_plans_per_s": batch_n / batch_s, "batch_queries": batch_n}
 
 
@@ -234,7 +235,8 @@ def run(task: str = "push2d", quick: bool = False, seed: int = 0, num_queries: i
 
     probe = MotionPlanner(spec)
     out = {"task": task, "cpu_count": cores, "num_queries": n, "resolution_rad": spec.resolution,
-           "time_limit_s": probe.time_limit, "simplify_time_s": probe.simplify_time, "planner_range": spec.planner_range,
+           "time_limit_s": probe.time_limit, "simplify_time_s": probe.simplify_time,
+           "planner_range": spec.planner_range,
            "workers": workers, "new": _measure(spec, starts, goals, stream_q, workers, seed, quick, sweep)}
     return out
 
@@ -252,16 +254,19 @@ def _print_one(name: str, m: dict) -> None:
         print(f"  RRT-Connect + simplify: median {r['median_ms']:.1f} ms (solve {r['solve_median_ms']:.1f}, "
               f"simplify {r['simplify_median_ms']:.1f}), p90 {r['p90_ms']:.1f} ms")
     print("  pool: " + "; ".join(f"{w} worker{'s' if w > 1 else ''}: stream {p['stream_plans_per_s']:.1f}/s, "
-                                 f"{p['batch_queries']}-batch {p['batch_plans_per_s']:.1f}/s" for w, p in m["pool"].items()))
+                                 f"{p['batch_queries']}-batch {p['batch_plans_per_s']:.1f}/s"
+                                 for w, p in m["pool"].items()))
     for row in m.get("sweep", []):
         print(f"  range {row['planner_range']:g}, simplify {row['simplify_time_s']:g} s: RRT success "
               f"{row['rrt_success']}/{row['rrt_queries']}, RRT mean H {row['rrt_mean_steps']:.1f}, all-query mean H "
-              f"{row['all_mean_steps']:.2f} ({row['all_mean_steps_rel']:+.1%}), plan median {row.get('median_ms', 0):.1f} ms "
+              f"{row['all_mean_steps']:.2f} ({row['all_mean_steps_rel']:+.1%}), "
+              f"plan median {row.get('median_ms', 0):.1f} ms "
               f"(solve {row.get('solve_median_ms', 0):.1f}, simplify {row.get('simplify_median_ms', 0):.1f}), "
               f"{row['mean_checks']:.0f} checks")
     lines = m["straight_line_batch"]
     print(f"  straight-line check of {lines['num_requests']} requests ({lines['free_fraction']:.0%} free): "
-          f"in-process {lines['inprocess_ms']:.1f} ms, pool batch ({lines['workers']} workers) {lines['pool_batch_ms']:.1f} ms, "
+          f"in-process {lines['inprocess_ms']:.1f} ms, "
+          f"pool batch ({lines['workers']} workers) {lines['pool_batch_ms']:.1f} ms, "
           f"one request per round trip {lines['pool_one_by_one_ms']:.1f} ms")
 
 

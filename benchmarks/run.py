@@ -2,7 +2,8 @@
 
 `python -m benchmarks.run [--quick] [--only NAME ...] [--tasks ...]` runs, on whatever device JAX sees:
 `env_step` (batched env steps/s of the lean model and any `--physics` variants), `cpu_peer` (CPU MuJoCo,
-one process per core, same MJCF and env step: the alternative to beat), `planner` (collision checks/s, plans/s of the pool), `sac_update`
+one process per core, same MJCF and env step: the alternative to beat), `planner` (collision checks/s, plans/s of the
+pool), `sac_update`
 (updates/s, single vs scan), `train` (end-to-end env steps/s of mopa_sac and sac) and `reference`
 (the original unbatched design rebuilt from our parts), prints a summary and saves every figure
 with its spread over repeats. `--quick` uses tiny sizes (for the test suite).

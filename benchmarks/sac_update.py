@@ -25,7 +25,8 @@ def _filled_replay(obs_size: int, action_size: int, capacity: int, key: jax.Arra
     buffer = replay_lib.ReplayBuffer(capacity=capacity, obs_size=obs_size, action_size=action_size)
     k1, k2, k3 = jax.random.split(key, 3)
     data = replay_lib.Transition(
-        obs=jax.random.normal(k1, (capacity, obs_size)), action=jax.random.uniform(k2, (capacity, action_size), minval=-1, maxval=1),
+        obs=jax.random.normal(k1, (capacity, obs_size)),
+        action=jax.random.uniform(k2, (capacity, action_size), minval=-1, maxval=1),
         reward=jax.random.normal(k3, (capacity,)), next_obs=jax.random.normal(k1, (capacity, obs_size)),
         done=jnp.zeros((capacity,)), steps=jnp.ones((capacity,)))
     return replay_lib.insert(replay_lib.init(buffer), data)

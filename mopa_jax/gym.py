@@ -8,7 +8,8 @@ Importing this module registers the tasks with Gymnasium:
 task's preset overrides (`horizon=...`, `dq_step=...`) as keyword arguments.
 
 - `MopaEnv` (a `gymnasium.Env`) runs one episode on the task's CPU `mujoco.MjData` twin with the task's
-  own controller (`sawyer.cpu_step`, `push2d.cpu_step`, `reach2d.cpu_step`); observation and reward come from the task's own
+  own controller (`sawyer.cpu_step`, `push2d.cpu_step`, `reach2d.cpu_step`); observation and reward come from the
+  task's own
   `_observe` / `_reward` (jitted once per task), so they equal the MJX env's. The action is the policy
   output u in [-1, 1]^action_size, mapped by the trainer's action modes (`mopa_jax.action_modes`): joint
   entries become MoPA's direct step `clip(f(u), -dq_step, dq_step)` of Eq. (1) (paper Sec. 3.3, `MopaJoint`),

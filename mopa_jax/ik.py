@@ -169,7 +169,8 @@ def site_pose_at(env: Env, data: mjx.Data, q: jax.Array) -> tuple[jax.Array, jax
 
 def solve_ik(env: Env, data: mjx.Data, target_pos: jax.Array, target_quat: jax.Array | None,
              config: "IKConfig | IKNumbers", pos_dims: int = 3) -> IKResult:
-    """Robot joints that put the IK site at `target_pos` (pos_dims,) (and `target_quat` (4,) wxyz), from `data`'s joints.
+    """Robot joints that put the IK site at `target_pos` (pos_dims,) (and `target_quat` (4,) wxyz), from `data`'s
+    joints.
 
     Single env (vmap it); non-robot joints of `data` stay fixed. `config`: the solver settings, as Python
     numbers (`IKConfig`) or device data (`IKNumbers`).

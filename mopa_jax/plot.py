@@ -31,7 +31,8 @@ def read_metrics(log_dir: str | Path) -> dict[str, list[float]]:
     if not path.exists():
         raise FileNotFoundError(f"no metrics.csv in {log_dir}")
     rows = list(csv.DictReader(path.open()))
-    return {k: [float(r[k]) if r[k] not in ("", None) else float("nan") for r in rows] for k in (rows[0] if rows else {})}
+    return {k: [float(r[k]) if r[k] not in ("", None) else float("nan") for r in rows]
+            for k in (rows[0] if rows else {})}
 
 
 def _config(log_dir: Path) -> dict | None:

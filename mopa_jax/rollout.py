@@ -29,7 +29,8 @@ direct actions in the original) target their waypoint as given.
 
 Differences from the original, on purpose:
 - A failed plan (the planner found no path; or, with a path buffer shorter than the horizon, a path
-  longer than the buffer, see `planner_link.pack_plans`) executes one env step that holds the current joints and, on Sawyer Lift, the fingers (gripper command
+  longer than the buffer, see `planner_link.pack_plans`) executes one env step that holds the current joints and, on
+  Sawyer Lift, the fingers (gripper command
   0: "hold where they are"), where the original advanced the episode counter without simulating
   anything; the stored transition is the same (s, u, r, s', H = 1), u being the policy's action.
 - Sawyer Lift's gripper command of the decision is applied on every waypoint of a planned path (the

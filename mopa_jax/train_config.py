@@ -105,8 +105,8 @@ PHYSICS = ("lean", "full")
 # What a resumed run keeps (dotted paths of config fields, `FLAG_PATHS`): the task and the algorithm, and every
 # field that sets an array's shape (the checkpoint's agent and replay, the rollout's buffers, the sampled batch).
 # `--resume` refuses a flag that would change one of them.
-FIXED_ON_RESUME = ("env", "algo", "obstacles", "physics", "num_envs", "replay_capacity", "max_path_len", "preset.reuse_m",
-                   "sac.batch_size", "sac.hidden", "sac.policy_hidden")
+FIXED_ON_RESUME = ("env", "algo", "obstacles", "physics", "num_envs", "replay_capacity", "max_path_len",
+                   "preset.reuse_m", "sac.batch_size", "sac.hidden", "sac.policy_hidden")
 
 
 @dataclass(frozen=True)
@@ -316,7 +316,8 @@ class TrainConfig:
         """Facts that follow from the settings, saved in config.json's `DERIVED` section (not settings: loading
         a config ignores them): the task's `max_step_reward` and the critic's `q_bound`."""
         bound = self.q_bound
-        return {"max_step_reward": envs.max_step_reward(self.env), "q_bound": None if bound is None else round(bound, 6)}
+        return {"max_step_reward": envs.max_step_reward(self.env),
+                "q_bound": None if bound is None else round(bound, 6)}
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)

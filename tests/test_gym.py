@@ -120,7 +120,8 @@ def test_time_limit_truncates():
     assert flags == [False, False, True]
 
 
-@pytest.mark.filterwarnings("ignore:.*different from the unwrapped version:UserWarning")  # checking the wrapper is the point
+# Checking the wrapper is the point of this test.
+@pytest.mark.filterwarnings("ignore:.*different from the unwrapped version:UserWarning")
 def test_planner_wrapper_routes_large_actions_and_passes_the_checker():
     env = make_gym("push2d", use_planner=True)
     env.reset(seed=1)

@@ -190,8 +190,8 @@ def test_sawyer_segment_action_is_the_grip_site_displacement_and_rotation():
     action, calls_planner = jax.jit(jax.vmap(one))(states.mjx_data, jnp.asarray(path, jnp.float32), gripper)
     action = np.asarray(action)
     np.testing.assert_array_equal(np.asarray(calls_planner),
-                                  [[np.abs(path[i, k] - path[i, n]).max() > env.dq_step for n, k in ((0, 1), (0, 2), (1, 2))]
-                                   for i in range(len(path))])
+                                  [[np.abs(path[i, k] - path[i, n]).max() > env.dq_step
+                                    for n, k in ((0, 1), (0, 2), (1, 2))] for i in range(len(path))])
     # Gripper entries: the executed command (not 0, which on Lift means "hold the fingers").
     np.testing.assert_array_equal(action[..., 6:], np.broadcast_to(np.asarray(gripper)[:, None, :], (4, 3, 1)))
     qpos = np.asarray(states.mjx_data.qpos)

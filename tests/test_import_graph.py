@@ -9,8 +9,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
-
 PACKAGE = Path(__file__).resolve().parent.parent / "mopa_jax"
 
 # Lowest first; a module may import its own layer (without circles) and the layers below it.

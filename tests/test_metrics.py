@@ -27,7 +27,8 @@ def test_eval_row_from_counters_window_and_timing(tmp_path):
     assert set(row) == set(METRIC_FIELDS)
     assert row["wall_s"] == 60.0 and row["steps_per_s"] == 40.0 and row["decisions_per_s"] == 8.0
     assert row["plans"] == 42 and row["mean_path_len"] == 10.0
-    assert (row["plan_planned"], row["plan_failed"], row["plan_interpolated"], row["plan_goal_adjusted"]) == (30, 10, 0, 0)
+    assert (row["plan_planned"], row["plan_failed"], row["plan_interpolated"],
+            row["plan_goal_adjusted"]) == (30, 10, 0, 0)
     assert row["plan_too_long"] == 3 and row["contact_overflow_steps"] == 5 and row["eval_contact_overflow_steps"] == 2
     # Shares of the window's 10 s of wall clock; the rest is other.
     assert row["time_decide"] == 0.1 and row["time_env_step"] == 0.3 and row["time_update"] == 0.0

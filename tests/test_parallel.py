@@ -51,7 +51,8 @@ buffer = replay_lib.ReplayBuffer(capacity=capacity, obs_size=obs_size, action_si
 k = jax.random.split(jax.random.PRNGKey(0), 6)
 rows = 300
 batch = replay_lib.Transition(
-    obs=jax.random.normal(k[0], (rows, obs_size)), action=jax.random.uniform(k[1], (rows, action_size), minval=-1, maxval=1),
+    obs=jax.random.normal(k[0], (rows, obs_size)),
+    action=jax.random.uniform(k[1], (rows, action_size), minval=-1, maxval=1),
     reward=jax.random.normal(k[2], (rows,)), next_obs=jax.random.normal(k[3], (rows, obs_size)),
     done=(jax.random.uniform(k[4], (rows,)) < 0.1).astype(jnp.float32),
     steps=jax.random.randint(k[5], (rows,), 1, 10).astype(jnp.float32))
@@ -82,7 +83,8 @@ for name, init, update_many, config in (
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5, err_msg=name)
     for a, b in zip(jax.tree.leaves(m1), jax.tree.leaves(m4)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-5, err_msg=name)
-    moved = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(s1.q_params), jax.tree.leaves(state.q_params)))
+    moved = max(float(jnp.max(jnp.abs(a - b)))
+                for a, b in zip(jax.tree.leaves(s1.q_params), jax.tree.leaves(state.q_params)))
     assert moved > 1e-4, f"{name}: the update did not change the critics"
     print(name, "ok")
 """

@@ -11,7 +11,8 @@ def test_format_status_with_a_planner():
     line = format_status(elapsed_s=62.7, env_steps=40_960, total_steps=1_500_000, steps_per_s=650.4, success=0.125,
                          planner_fraction=0.3125, plans_per_s=45.2, updates=30_720, shares=SHARES)
     assert line == ("[  1:02] 40,960/1,500,000 env steps  650 steps/s  success 0.12  planner 0.31 (45 plans/s)  "
-                    "updates 30,720  time: decide 5% planner_wait 20% env_step 60% update 10% eval 0% checkpoint 0% other 5%")
+                    "updates 30,720  time: decide 5% planner_wait 20% env_step 60% update 10% eval 0% checkpoint 0% "
+                    "other 5%")
 
 
 def test_format_status_without_episodes_decisions_or_planner():

@@ -75,7 +75,8 @@ def test_nested_config_json_round_trips_through_resume(tmp_path):
     assert raw["preset"]["planner"] == {"workers": 2, "algorithm": "rrt_star", "simplify": False,
                                         "invalid_target": "backoff", "time_limit": 0.5, "iterations": 20_000,
                                         "range": 0.3, "ith_step_size": 0.05, "ith_trials": 100,
-                                        "contact_threshold": -0.005, "joint_margin": 0.0}  # reach2d's planning constants (TINY's task)
+                                        # reach2d's planning constants (TINY's task)
+                                        "contact_threshold": -0.005, "joint_margin": 0.0}
     assert not set(raw) & {"td3_target_noise", "planner_workers", "ik_action_range", "invalid_target", "planner"}
     assert config_from_json(log_dir / "config.json") == dataclasses.replace(saved, resume=False)
     resumed = resolve_config(["--log-dir", str(log_dir), "--resume"])

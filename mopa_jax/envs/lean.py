@@ -21,7 +21,8 @@ original's collision semantics for the planner; the lean model a task simulates 
   is 0.5 mm (Push), 0.8 mm (Lift) and 2.4 mm (Assembly) against 0.7 / 0.1 / 0.6 mm on the full model; on
   the MJX collision-heavy rows of tests/envs/test_lean.py 0.23 / 1.43 / 1.55 mm against 0.67 / 0.14 / 0.10,
   always below `SOFT_CONTACT_DEPTH`, and the episode-mean robot contact force there is within 8 % of the
-  full model's (30.8 / 30.3 N, 81.1 / 79.6 N, 3.99 / 3.71 N; the test allows 30 %). 2D Push's lean model runs at the full model's
+  full model's (30.8 / 30.3 N, 81.1 / 79.6 N, 3.99 / 3.71 N; the test allows 30 %). 2D Push's lean model runs at the
+  full model's
   0.01 s and is not softened.
 - `max_contact_points` (MJX keeps the deepest contacts of each condim group) and `max_geom_pairs` (MJX
   keeps the nearest pairs of each collision-function group by bounding-sphere distance) are MJX custom

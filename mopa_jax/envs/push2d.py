@@ -28,7 +28,8 @@ produced the paper's curves):
   of RK4 (a quarter of the dynamics evaluations and a much smaller MJX graph). Measured on CPU
   MuJoCo over 40 random direct actions: joint trajectories within 8e-4 rad and box position within
   2.2 mm of RK4; in a 15-step push of the box, joints within 2e-4 rad and the box within 2.4 mm
-  (benchmarks script: tests/envs/test_push2d.py::test_implicitfast_matches_rk4 re-measures it). (Euler at 0.01 deviates 0.09
+  (benchmarks script: tests/envs/test_push2d.py::test_implicitfast_matches_rk4 re-measures it). (Euler at 0.01
+  deviates 0.09
   rad.) Newton solver with 30 iterations and tolerance 1e-6 instead of 100 / 1e-8 (float32 on MJX
   never reaches 1e-8 and would always run the maximum; the contacts here are light planar pushes).
 - Lean model (`lean_push2d_xml`, what `make("push2d")` simulates; the planner and `physics="full"` use the

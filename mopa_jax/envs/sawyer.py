@@ -4,7 +4,8 @@ The three Sawyer tasks (paper Sec. 4.1, Fig. 3b-d; the original's `env/sawyer/sa
 drive the 7 arm joints with MuJoCo position actuators (ctrl = q_des, held for the whole 0.15 s env step: 15
 implicitfast substeps of 0.01 s on the lean model, 75 Euler substeps of 0.002 s on the full one, as the
 original) and add full bias compensation: before each substep `qfrc_applied[arm dofs] = qfrc_bias[arm
-dofs]` of the last computed state (one substep stale, as the original; at reset, of the reset state). The MJCF comes from
+dofs]` of the last computed state (one substep stale, as the original; at reset, of the reset state). The MJCF comes
+from
 `mopa_jax.envs.sawyer_mjcf`; each task module adds its scene, observation tail and reward.
 
 `cpu_step` runs the same controller on the CPU `mujoco.MjData` twin (tests, scripted policies, render).

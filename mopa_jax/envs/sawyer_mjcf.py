@@ -38,7 +38,8 @@ Candidate geom pairs MJX evaluates every substep (`contact_budget`; contact slot
             filter; 205 (445 / 3262) with the classes; 147 (346 / 2650) with the excludes;
   Lift      284 (675 / 5276) -> 248 -> 195 (501 / 4120); 139 without bin walls;
   Assembly  524 (1155 / 7452) -> 395 -> 346 (819 / 5892); 266 without the mounted legs.
-The original scenes (with ghost robots) have 250 / 301 / 524 (MuJoCo's filters on the original's `env/assets/xml/sawyer_*_obstacle.xml`).
+The original scenes (with ghost robots) have 250 / 301 / 524 (MuJoCo's filters on the original's
+`env/assets/xml/sawyer_*_obstacle.xml`).
 
 Two models per task. The *full* model (`scene_xml`, the task's `*_xml()`) keeps the collision semantics
 above; the planner always checks against it (`PlannerSpec.mjcf_xml`), so a path is rejected for every
@@ -192,7 +193,8 @@ def _pick_gripper() -> str:
                   <body name="rightclaw" pos="0 0.01 0.02">
                     <inertial mass="0.02" pos="0 0 0" diaginertia="0.01 0.01 0.01"/>
                     <joint name="rc_close" type="slide" axis="0 -1 0" range="{f_lo} {f_hi}"/>
-                    <geom name="l_finger_g0" type="box" size="0.005 0.00675 0.0375" pos="0 0.01725 0.04" friction="0 0 0"/>
+                    <geom name="l_finger_g0" type="box" size="0.005 0.00675 0.0375" pos="0 0.01725 0.04"
+                          friction="0 0 0"/>
                     <geom name="l_finger_g1" type="box" size="0.005 0.025 0.0085" pos="-0.005 -0.003 0.0083"
                           friction="0 0 0"/>
                     <body name="r_gripper_l_finger_tip" pos="0 0.01725 0.075">
@@ -204,7 +206,8 @@ def _pick_gripper() -> str:
                   <body name="leftclaw" pos="0 -0.01 0.02">
                     <inertial mass="0.02" pos="0 0 0" diaginertia="0.01 0.01 0.01"/>
                     <joint name="lc_close" type="slide" axis="0 1 0" range="{f_lo} {f_hi}"/>
-                    <geom name="r_finger_g0" type="box" size="0.005 0.00675 0.0375" pos="0 -0.01725 0.04" friction="0 0 0"/>
+                    <geom name="r_finger_g0" type="box" size="0.005 0.00675 0.0375" pos="0 -0.01725 0.04"
+                          friction="0 0 0"/>
                     <geom name="r_finger_g1" type="box" size="0.005 0.025 0.0085" pos="0.005 0.003 0.0083"
                           friction="0 0 0"/>
                     <body name="r_gripper_r_finger_tip" pos="0 -0.01725 0.075">
@@ -421,8 +424,8 @@ def sawyer_lean_xml(full_xml: str, physics: LeanPhysics, objects: Iterable[str],
                     edit: Callable[[mujoco.MjSpec], None] | None = None, **rule_kw) -> str:
     """The lean MJCF of a Sawyer task (`objects`: the bodies whose subtrees are manipulated/movable)."""
     objects = tuple(objects)
-    return lean_xml(full_xml, sawyer_rule(substitute, **rule_kw), physics, kinds=lambda m: geom_kinds(m, "base", objects),
-                    edit=edit)
+    return lean_xml(full_xml, sawyer_rule(substitute, **rule_kw), physics,
+                    kinds=lambda m: geom_kinds(m, "base", objects), edit=edit)
 
 
 def capsule_claws(spec: mujoco.MjSpec) -> None:

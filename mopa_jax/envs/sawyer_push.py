@@ -82,8 +82,8 @@ CAMERAS = """    <camera name="frontview" pos="2.4 -1.1 1.9" xyaxes="0.42 0.91 0
 """
 
 # Scene-robot body pairs that stay > 3 cm apart over the joint box (sawyer_mjcf docstring; re-checked in tests).
-EXCLUDES: tuple[tuple[str, str], ...] = (("bin1", "right_l1"), ("bin1", "right_l2"), ("bin1", "right_l3"), ("table", "right_l1"),
-                                             ("table", "right_l2"), ("table", "right_l3"))
+EXCLUDES: tuple[tuple[str, str], ...] = (("bin1", "right_l1"), ("bin1", "right_l2"), ("bin1", "right_l3"),
+                                         ("table", "right_l1"), ("table", "right_l2"), ("table", "right_l3"))
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,7 +1,8 @@
 """State validity for the motion planner: CPU MuJoCo collision checks (paper Sec. 3.5).
 
 The rule is the original's (clvrai/mopa-rl, `motion_planners/src/mujoco_ompl_interface.cpp`,
-`MujocoStateValidityChecker::isValid`). A `CollisionChecker` owns its own `MjModel`/`MjData` built from the task's MJCF (no JAX); a full qpos
+`MujocoStateValidityChecker::isValid`). A `CollisionChecker` owns its own `MjModel`/`MjData` built from the task's
+MJCF (no JAX); a full qpos
 is valid iff its limited robot joints are inside their ranges and, after `mj_kinematics` +
 `mj_collision` (not `mj_forward`: the planner needs positions only), no contact has
 `dist <= contact_threshold` except the task's ignored pairs (a manipulated object against static
@@ -10,7 +11,8 @@ scenery). Ignored pairs are resolved once into an (ngeom, ngeom) boolean matrix.
 Grasp-aware checking (the paper's "the object is considered part of the robot once it holds it", Sec. 3.5;
 the original code has the mechanism, `GlueTransformation` in the same file, but never enables it: its planner
 is built with the default `glue_bodies=[]` of `motion_planners/sampling_based_planner.py`, by
-`rl/planner_agent.py`): `attach(qpos)` records the attached object's pose in the gripper body's frame; while attached, every check moves the object's
+`rl/planner_agent.py`): `attach(qpos)` records the attached object's pose in the gripper body's frame; while
+attached, every check moves the object's
 free joint rigidly with the gripper, ignores object-vs-gripper-subtree contacts (the fingers hold it) and
 no longer ignores object-vs-static contacts (the carried object must not pass through the scenery).
 """

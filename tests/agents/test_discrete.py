@@ -56,7 +56,8 @@ def test_sac_update_on_hybrid_actions_targets_minus_d_plus_two_entropy():
     choice = jax.nn.one_hot(jax.random.randint(k[1], (BATCH,), 0, 2), 2)
     batch = replay.Transition(obs=jax.random.normal(k[0], (BATCH, OBS_SIZE)),
                               action=jnp.concatenate([jax.random.uniform(k[2], (BATCH, CONT), minval=-1), choice], 1),
-                              reward=jax.random.normal(k[3], (BATCH,)), next_obs=jax.random.normal(k[0], (BATCH, OBS_SIZE)),
+                              reward=jax.random.normal(k[3], (BATCH,)),
+                              next_obs=jax.random.normal(k[0], (BATCH, OBS_SIZE)),
                               done=jnp.zeros((BATCH,)), steps=jnp.ones((BATCH,)))
     update = jax.jit(sac.sac_update, static_argnums=(3,))
     new, metrics = update(state, batch, jax.random.PRNGKey(4), CONFIG)

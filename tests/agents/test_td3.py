@@ -96,8 +96,8 @@ def test_actor_and_targets_move_only_on_delayed_updates(delay):
         assert _same(new.target_policy_params, state.target_policy_params) is not delayed
         assert _same(new.target_q_params, state.target_q_params) is not delayed
         if delayed:  # Polyak: target' = tau * online' + (1 - tau) * target
-            for t_new, t_old, online in zip(jax.tree.leaves(new.target_q_params), jax.tree.leaves(state.target_q_params),
-                                            jax.tree.leaves(new.q_params)):
+            for t_new, t_old, online in zip(jax.tree.leaves(new.target_q_params),
+                                            jax.tree.leaves(state.target_q_params), jax.tree.leaves(new.q_params)):
                 np.testing.assert_allclose(t_new, 0.005 * online + 0.995 * t_old, rtol=1e-5, atol=1e-7)
         assert bool(metrics.finite)
         state = new

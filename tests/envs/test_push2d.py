@@ -1,4 +1,5 @@
-"""2D Push task (mopa_jax/envs/push2d.py; clvrai/mopa-rl, env/pusher/pusher_obstacle.py): shapes, reward, reset rule, physics twins."""
+"""2D Push task (mopa_jax/envs/push2d.py; clvrai/mopa-rl, env/pusher/pusher_obstacle.py): shapes, reward, reset rule,
+physics twins."""
 
 from __future__ import annotations
 

@@ -20,7 +20,8 @@ INIT = {
     "sawyer_lift": sawyer_lift.INIT_ARM_QPOS,
     "sawyer_assembly": sawyer_assembly.INIT_ARM_QPOS,
 }
-# World positions at the initial arm pose, from the original XMLs (clvrai/mopa-rl, env/assets/xml/sawyer_*_obstacle.xml).
+# World positions at the initial arm pose, from the original XMLs (clvrai/mopa-rl,
+# env/assets/xml/sawyer_*_obstacle.xml).
 SITES = {
     "sawyer_push": {"grip_site": (1.008, 0.1602, 1.3842)},
     "sawyer_lift": {"grip_site": (1.0536, -0.0315, 1.366)},

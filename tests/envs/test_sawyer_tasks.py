@@ -1,4 +1,5 @@
-"""The three Sawyer tasks (paper Sec. 4.1; clvrai/mopa-rl, env/sawyer/sawyer_*_obstacle.py): MJX vs CPU twin, rewards, contacts, solvability."""
+"""The three Sawyer tasks (paper Sec. 4.1; clvrai/mopa-rl, env/sawyer/sawyer_*_obstacle.py): MJX vs CPU twin, rewards,
+contacts, solvability."""
 
 from __future__ import annotations
 
