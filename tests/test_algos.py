@@ -21,7 +21,8 @@ from mopa_jax.action_modes import split_large as _split_large
 from mopa_jax.envs import TASK_NAMES
 from mopa_jax.train_config import ALGORITHMS, resolve_config
 
-from test_train import TINY, advance, placed_like_the_trainer  # tests/ is on sys.path under pytest (rootdir-less modules)
+# tests/ is on sys.path under pytest (rootdir-less modules)
+from test_train import TINY, advance, placed_like_the_trainer
 
 
 def _rows(log_dir: Path) -> list[dict]:

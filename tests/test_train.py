@@ -750,7 +750,8 @@ def test_cli_names_a_log_dir_it_cannot_create_or_write(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.strip() == f"error: cannot create or write the log dir {afile / 'run'}: Not a directory"
     assert train.main(["--log-dir", str(afile)]) == 2
-    assert capsys.readouterr().err.strip() == f"error: log dir {afile} is a file, not a directory; choose another --log-dir"
+    assert capsys.readouterr().err.strip() == (f"error: log dir {afile} is a file, not a directory; "
+                                               f"choose another --log-dir")
     if os.geteuid() != 0:  # root may write anywhere
         locked = tmp_path / "locked"
         locked.mkdir(mode=0o500)
