@@ -90,7 +90,9 @@ class Evaluator:
         k = len(agent_states)
         if not 1 <= k <= self.policies:
             raise ValueError(f"run_many takes 1 to {self.policies} agents, got {k}")
-        stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *[a.policy_params for a in agent_states])
+        # Padded to `policies` with the last agent (its extra rows stay IDLE), so every call has one shape.
+        padded = list(agent_states) + [agent_states[-1]] * (self.policies - k)
+        stacked = jax.tree.map(lambda *leaves: jnp.stack(leaves), *[a.policy_params for a in padded])
         group = min(self.episodes, self.num_envs)
         stats: list[dict[str, list[float]]] = [{f: [] for f in EPISODE_FIELDS} for _ in range(k)]
         overflow, env_steps = 0, 0
