@@ -41,10 +41,10 @@ train_run() {  # NAME SECONDS FLAGS...: one training run of at most SECONDS (com
   cp "/tmp/$name/config.json" "$OUT/${name}_config.json" 2>/dev/null
 }
 
-eval_cost() {
-  local common=(--env sawyer_assembly --num-envs 1024 --planner-workers 14)
-  train_run noeval 270 "${common[@]}" --eval-interval 100000000
-  train_run eval $(( 575 - ($(date +%s) - T0) )) "${common[@]}" --eval-interval 20000 --eval-episodes 64
+eval_cost() {  # TOTAL_S (default 575): the call's seconds, split between the two runs
+  local common=(--env sawyer_assembly --num-envs 1024 --planner-workers 14) total=${TOTAL_S:-575}
+  train_run noeval $(( (total - ($(date +%s) - T0)) / 2 )) "${common[@]}" --eval-interval 100000000
+  train_run eval $(( total - ($(date +%s) - T0) )) "${common[@]}" --eval-interval 20000 --eval-episodes 64
   echo "all done after $(since)" | tee -a "$OUT/gpu.log"
 }
 
