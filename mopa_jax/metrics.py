@@ -25,9 +25,11 @@ METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "r
                  "critic_loss", "actor_loss", "alpha", "entropy", "train_success_rate", "plans", "plan_interpolated",
                  "plan_planned", "plan_goal_adjusted", "plan_failed", "plan_too_long", "contact_overflow_steps",
                  "eval_contact_overflow_steps",
-                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update")
+                 "mean_path_len", "decisions_per_s", "time_decide", "time_planner_wait", "time_env_step", "time_update",
+                 "q_mean", "target_q_mean")
 PLAN_STATUSES = ("interpolated", "planned", "goal_adjusted", "failed")  # metrics.csv's plan_* columns
-LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy")  # TD3 has no alpha / entropy: those stay nan
+LOSS_FIELDS = ("critic_loss", "actor_loss", "alpha", "entropy", "q_mean", "target_q_mean")  # TD3 has no alpha /
+# entropy: those stay nan
 
 
 @dataclass
