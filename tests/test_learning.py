@@ -1,11 +1,13 @@
 """Learning regression: MoPA-SAC learns 2D Reach behind a wall (real MJX, real OMPL pool, CPU, seeded).
 
 The README quick start's settings (`mopa_jax/envs/reach2d.py`, results/README.md), stopped at STEPS env steps.
-Two checks on the trained agent:
+Three checks on the trained agent:
 
 1. Success: the best of the evaluations at 5,000, 10,000 and 12,500 env steps reaches THRESHOLD (from the near-fixed
-   start an evaluation's episodes mostly succeed or fail together, and a seed may dip at any evaluation).
-2. Value calibration: on 32 or more fresh evaluation episodes, the critic's estimate Q(s0, u0) of each episode's first
+   start an evaluation's episodes mostly succeed or fail together).
+2. Staying learned: the final evaluation (12,500 env steps, the agent the run ends with) reaches FINAL_THRESHOLD too:
+   a policy that learned and then collapsed (results/README.md, issue 37) fails here even if its best evaluation passed.
+3. Value calibration: on 32 or more fresh evaluation episodes, the critic's estimate Q(s0, u0) of each episode's first
    decision against the return the episode then earned, discounted per env step (sum_t gamma^t * scale * r_t, t
    counting the env steps along planned paths too: the semi-MDP return of paper Sec. 3.2), averaged over the
    episodes that ended in success (a time-limit end is not terminal: the critic values the time after it).
@@ -15,10 +17,13 @@ calibration episodes): the code as it is, three runs: best success 0.9375, 0.937
 32 episodes, 4.4% apart), 66.7 vs 69.3 (31 of 32, 3.6%) and 68.6 vs 72.4 (32 of 32, 5.2%); the whole test 105-138 s
 with compiles cached. Broken once each:
 - SMDP discount (gamma per decision instead of gamma^H in `agents.sac.smdp_discount`): still learns (best 0.9375),
-  but Q 87.1 vs 63.9 (31 of 32: 36% over), so check 2 fails; a 30-40 env-step episode of ~7 decisions is valued
+  but Q 87.1 vs 63.9 (31 of 32: 36% over), so check 3 fails; a 30-40 env-step episode of ~7 decisions is valued
   as if it lasted 7 steps.
-- planner routing (no action planned): evaluations 0.0 / 0.0 / 0.0, check 1 fails.
-- SAC update (the actor never updated): 0.06 / 0.19 / 0.0, check 1 fails.
+- planner routing (no action planned): evaluations 0.0 / 0.0 / 0.0, checks 1 and 2 fail.
+- SAC update (the actor never updated): 0.06 / 0.19 / 0.0, checks 1 and 2 fail.
+With the reproducible mode (c22a690, the same run every time), twice: 0.5 / 0.75 / 1.0, so checks 1 and 2 pass, but
+Q 53.3 vs 67.7 (31 of 32, 21% under), so check 3 fails on the unchanged code; gamma per decision: 0.25 / 0.75 /
+0.81, Q 83.9 vs 61.8 (30 of 32, 36% over), check 3 fails.
 """
 
 from __future__ import annotations
@@ -41,6 +46,7 @@ LEARN = ["--env", "reach2d", "--num-envs", "8", "--start-steps", "1000", "--upda
          "--hidden", "128", "128", "--batch-size", "128", "--total-steps", str(STEPS), "--eval-interval", "5000",
          "--eval-episodes", "16", "--no-progress", "--status-interval-s", "0"]
 THRESHOLD = 0.5
+FINAL_THRESHOLD = 0.5  # a collapse ends at 0.0-0.16 of the episodes (results/README.md)
 CALIBRATION = 0.2  # |mean Q(s0, u0) - mean discounted return| / |mean discounted return|
 MIN_CALIBRATION_EPISODES = 8  # successful first episodes to average over
 MIN_CALIBRATION_ROUNDS, MAX_CALIBRATION_ROUNDS = 4, 12  # rounds of num_envs first episodes (a policy that
@@ -118,5 +124,6 @@ def test_mopa_sac_learns_reach2d(tmp_path):
     assert [int(r["env_steps"]) // 100 for r in rows] == [50, 100, 125]
     best = max(float(r["success_rate"]) for r in rows)
     assert best >= THRESHOLD, [(r["env_steps"], r["success_rate"]) for r in rows]
+    assert float(rows[-1]["success_rate"]) >= FINAL_THRESHOLD, [(r["env_steps"], r["success_rate"]) for r in rows]
     assert n_ok >= MIN_CALIBRATION_EPISODES, f"only {n_ok} of {len(cal['q'])} calibration episodes succeeded"
     assert abs(q0 - g0) <= CALIBRATION * abs(g0), (q0, g0)
