@@ -23,7 +23,9 @@ with compiles cached. Broken once each:
 - SAC update (the actor never updated): 0.06 / 0.19 / 0.0, checks 1 and 2 fail.
 With the reproducible mode (c22a690, the same run every time), twice: 0.5 / 0.75 / 1.0, so checks 1 and 2 pass, but
 Q 53.3 vs 67.7 (31 of 32, 21% under), so check 3 fails on the unchanged code; gamma per decision: 0.25 / 0.75 /
-0.81, Q 83.9 vs 61.8 (30 of 32, 36% over), check 3 fails.
+0.81, Q 83.9 vs 61.8 (30 of 32, 36% over), check 3 fails. With the evaluation batches (6c913e2: the trajectory
+differs, results/README.md): 0.25 / 0.75 / 0.125, check 2 fails on the unchanged code: the collapse of issue 37,
+which is not fixed.
 """
 
 from __future__ import annotations
