@@ -492,9 +492,10 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
         ep_decisions=restart(rs.ep_decisions), ep_planner=restart(rs.ep_planner), key=key,
     )
     option_mask = finished
+    option_planner = option_mask & rs_from_planner
     stored = jnp.sum(option_mask) + jnp.sum(reused_mask)
     return rs, StepOutput(option=option, option_mask=option_mask, reused=reused, reused_mask=reused_mask,
                           episodes=episodes, env_steps=jnp.sum(stepping), stored=stored,
-                          stored_planner=jnp.sum(option_mask & rs_from_planner), stored_reused=jnp.sum(reused_mask),
+                          stored_planner=jnp.sum(option_planner), stored_reused=jnp.sum(reused_mask),
                           contact_overflow=jnp.sum(stepping & stepped.contact_overflow),
-                          option_planner=option_mask & rs_from_planner)
+                          option_planner=option_planner)
