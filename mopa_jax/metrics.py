@@ -173,7 +173,7 @@ def diagnostic_columns(counters: Counters, window: Window) -> dict[str, float]:
     """
     decisions = counters.decisions - window.decisions
     planned = counters.planner_transitions - window.planner_transitions
-    return {"direct_transitions": counters.transitions - counters.planner_transitions - counters.reused_transitions,
+    return {"direct_transitions": counters.decisions - counters.planner_transitions,
             "direct_fraction": _ratio(decisions - planned, decisions),
             "planner_h_mean": _ratio(counters.planner_steps - window.planner_steps, planned),
             "planner_h_max": counters.planner_steps_max if counters.planner_transitions else float("nan"),
