@@ -4,6 +4,9 @@
 #                                    # 65,536), the 16-process CPU peer (lean + full MJCF), the planner pool alone
 #   bash benchmarks/gpu.sh eval      # MoPA-SAC Sawyer Assembly, 1,024 envs, --profile: without evaluation, then with
 #                                    # --eval-interval 20000 --eval-episodes 64, each for about half the call
+#   bash benchmarks/gpu.sh critic    # MoPA-SAC Sawyer Assembly, 1,024 envs, the critics with --critic-layer-norm,
+#                                    # the preset's 1.5M env steps or the call (TOTAL_S, default 560), 8-episode
+#                                    # evaluations every 50k in batches of 8 (metrics rows): does Q stay bounded?
 # Every step's output is tee'd into $OUT as it goes (a machine can be taken back mid-call); the JSON of each
 # benchmark and each run's metrics.csv / config.json land in $OUT.
 set -u
@@ -34,9 +37,13 @@ train_run() {  # NAME SECONDS FLAGS...: one training run of at most SECONDS (com
   local name=$1 secs=$2; shift 2
   local min; min=$(python3 -c "print(round(($secs - 40) / 60, 2))")
   echo "== $name: --max-minutes $min $*" | tee -a "$OUT/gpu.log"
+  # metrics.csv copied into $OUT every 20 s as well, in case the machine is taken back mid-run
+  ( while sleep 20; do cp "/tmp/$name/metrics.csv" "$OUT/${name}_metrics.csv" 2>/dev/null; done ) &
+  local copier=$!
   timeout $(( secs - 5 )) python3 -m mopa_jax.train --max-minutes "$min" --profile --no-progress \
     --ckpt-interval 100000000 --log-dir "/tmp/$name" "$@" 2>&1 | quiet | tee "$OUT/$name.log" | tail -n 6
   echo "$name rc $? after $(since)" | tee -a "$OUT/gpu.log"
+  kill $copier 2>/dev/null
   cp "/tmp/$name/metrics.csv" "$OUT/${name}_metrics.csv" 2>/dev/null
   cp "/tmp/$name/config.json" "$OUT/${name}_config.json" 2>/dev/null
 }
@@ -48,8 +55,15 @@ eval_cost() {  # TOTAL_S (default 575): the call's seconds, split between the tw
   echo "all done after $(since)" | tee -a "$OUT/gpu.log"
 }
 
+critic_layer_norm() {  # TOTAL_S (default 560)
+  train_run critic_ln $(( ${TOTAL_S:-560} - ($(date +%s) - T0) )) --env sawyer_assembly --num-envs 1024 \
+    --planner-workers 14 --eval-interval 50000 --eval-episodes 8 --eval-batch 8 --critic-layer-norm
+  echo "all done after $(since)" | tee -a "$OUT/gpu.log"
+}
+
 case "${1:-}" in
   physics) physics ;;
   eval) eval_cost ;;
-  *) echo "usage: bash benchmarks/gpu.sh physics|eval" >&2; exit 2 ;;
+  critic) critic_layer_norm ;;
+  *) echo "usage: bash benchmarks/gpu.sh physics|eval|critic" >&2; exit 2 ;;
 esac

@@ -106,7 +106,7 @@ PHYSICS = ("lean", "full")
 # field that sets an array's shape (the checkpoint's agent and replay, the rollout's buffers, the sampled batch).
 # `--resume` refuses a flag that would change one of them.
 FIXED_ON_RESUME = ("env", "algo", "obstacles", "physics", "num_envs", "replay_capacity", "max_path_len",
-                   "preset.reuse_m", "sac.batch_size", "sac.hidden", "sac.policy_hidden")
+                   "preset.reuse_m", "sac.batch_size", "sac.hidden", "sac.policy_hidden", "sac.critic_layer_norm")
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,8 @@ class ActorCriticConfig:
     """The hyperparameters SAC and TD3 share (defaults: paper Table 2, appendix C).
 
     ``policy_hidden=None`` means ``hidden`` (the original actor uses (256, 256, 256), its critics (256, 256)).
+    ``critic_layer_norm`` (`--critic-layer-norm`; off in the paper and the original code) puts a LayerNorm before
+    each hidden ReLU of the critics (`networks.TwinQModule`).
     """
 
     gamma: float = 0.99
@@ -22,6 +24,7 @@ class ActorCriticConfig:
     hidden: tuple[int, ...] = (256, 256)
     policy_hidden: tuple[int, ...] | None = None
     reward_scale: float = 1.0
+    critic_layer_norm: bool = False
 
     def __post_init__(self) -> None:
         # Keep the config hashable (it is a static jit argument) even if lists were passed.

@@ -50,9 +50,10 @@ def _output_uniform(key: jax.Array, shape: Sequence[int], dtype=jnp.float32) -> 
 
 
 class MLPTorso(nn.Module):
-    """ReLU MLP, ``(..., in) -> (..., hidden[-1])``."""
+    """ReLU MLP, ``(..., in) -> (..., hidden[-1])``; ``layer_norm`` puts a LayerNorm before each ReLU."""
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -62,6 +63,8 @@ class MLPTorso(nn.Module):
                 kernel_init=_hidden_kernel_init,
                 bias_init=nn.initializers.constant(_HIDDEN_BIAS),
             )(x)
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
             x = nn.relu(x)
         return x
 
@@ -101,15 +104,22 @@ class HybridPolicyModule(nn.Module):
 
 
 class TwinQModule(nn.Module):
-    """Two independent Q heads on ``obs ⊕ action``: ``(..., obs), (..., act) -> (..., 2)``."""
+    """Two independent Q heads on ``obs ⊕ action``: ``(..., obs), (..., act) -> (..., 2)``.
+
+    ``layer_norm`` (`--critic-layer-norm`, not in the paper or the original code) normalises every hidden layer
+    before its ReLU, which bounds |Q| by the output layer's weight norm and so the critic's extrapolation to
+    actions the replay lacks (Ball et al. 2023, "Efficient Online Reinforcement Learning with Offline Data",
+    Sec. 3.2).
+    """
 
     hidden: Sequence[int]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
         qs = [
-            _output_dense(1, f"q{i}_out")(MLPTorso(self.hidden, name=f"q{i}_torso")(x))
+            _output_dense(1, f"q{i}_out")(MLPTorso(self.hidden, self.layer_norm, name=f"q{i}_torso")(x))
             for i in range(2)
         ]
         return jnp.concatenate(qs, axis=-1)
@@ -211,11 +221,12 @@ def make_sac_networks(
     hidden: Sequence[int] = (256, 256),
     policy_hidden: Sequence[int] | None = None,
     discrete_size: int = 0,
+    critic_layer_norm: bool = False,
 ) -> SACNetworks:
     """Build the SAC networks; ``policy_hidden`` defaults to ``hidden`` (original: 3 x 256).
 
     ``discrete_size > 0`` gives `HybridSACNetworks` whose last ``discrete_size`` of ``action_size``
-    entries are the one-hot discrete choice.
+    entries are the one-hot discrete choice; ``critic_layer_norm`` as `TwinQModule`'s ``layer_norm``.
     """
     policy_hidden = hidden if policy_hidden is None else policy_hidden
     if discrete_size:
@@ -224,11 +235,11 @@ def make_sac_networks(
         return HybridSACNetworks(
             policy=HybridPolicyModule(action_size=action_size - discrete_size, discrete_size=discrete_size,
                                       hidden=tuple(policy_hidden)),
-            q=TwinQModule(hidden=tuple(hidden)), obs_size=obs_size, action_size=action_size,
+            q=TwinQModule(hidden=tuple(hidden), layer_norm=critic_layer_norm), obs_size=obs_size, action_size=action_size,
             discrete_size=discrete_size)
     return SACNetworks(
         policy=PolicyModule(action_size=action_size, hidden=tuple(policy_hidden)),
-        q=TwinQModule(hidden=tuple(hidden)),
+        q=TwinQModule(hidden=tuple(hidden), layer_norm=critic_layer_norm),
         obs_size=obs_size,
         action_size=action_size,
     )

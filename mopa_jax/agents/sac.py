@@ -99,7 +99,8 @@ class SACMetrics:
 
 def make_networks(config: SACConfig, obs_size: int, action_size: int) -> SACNetworks:
     """The networks described by ``config``."""
-    return make_sac_networks(obs_size, action_size, config.hidden, config.policy_hidden, config.discrete_actions)
+    return make_sac_networks(obs_size, action_size, config.hidden, config.policy_hidden, config.discrete_actions,
+                             config.critic_layer_norm)
 
 
 def _optimizers(config: SACConfig) -> tuple[optax.GradientTransformation, ...]:
