@@ -4,7 +4,7 @@
 #                                    # 65,536), the 16-process CPU peer (lean + full MJCF), the planner pool alone
 #   bash benchmarks/gpu.sh eval      # MoPA-SAC Sawyer Assembly, 1,024 envs, --profile: without evaluation, then with
 #                                    # --eval-interval 20000 --eval-episodes 64, each for about half the call
-#   bash benchmarks/gpu.sh critic    # MoPA-SAC Sawyer Assembly, 1,024 envs, the critics with --critic-layer-norm,
+#   bash benchmarks/gpu.sh critic    # MoPA-SAC Sawyer Assembly (or TASK=...), 1,024 envs, the critics with --critic-layer-norm,
 #                                    # the preset's 1.5M env steps or the call (TOTAL_S, default 560), 8-episode
 #                                    # evaluations every 50k in batches of 8 (metrics rows): does Q stay bounded?
 # Every step's output is tee'd into $OUT as it goes (a machine can be taken back mid-call); the JSON of each
@@ -55,8 +55,8 @@ eval_cost() {  # TOTAL_S (default 575): the call's seconds, split between the tw
   echo "all done after $(since)" | tee -a "$OUT/gpu.log"
 }
 
-critic_layer_norm() {  # TOTAL_S (default 560)
-  train_run critic_ln $(( ${TOTAL_S:-560} - ($(date +%s) - T0) )) --env sawyer_assembly --num-envs 1024 \
+critic_layer_norm() {  # TOTAL_S (default 560), TASK (default sawyer_assembly)
+  train_run "critic_ln_${TASK:-sawyer_assembly}" $(( ${TOTAL_S:-560} - ($(date +%s) - T0) )) --env "${TASK:-sawyer_assembly}" --num-envs 1024 \
     --planner-workers 14 --eval-interval 50000 --eval-episodes 8 --eval-batch 8 --critic-layer-norm
   echo "all done after $(since)" | tee -a "$OUT/gpu.log"
 }
