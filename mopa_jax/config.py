@@ -136,6 +136,8 @@ class TaskPreset:
       reward_scale: multiplies the reward inside the critic target.
       horizon: episode length in env steps.
       total_steps: the paper's training budget in env steps.
+      critic_layer_norm: a LayerNorm before each hidden ReLU of the critics (`--critic-layer-norm`,
+        `agents.networks.TwinQModule`). Not in the paper or the original code; on where a preset turns it on.
       planner: the motion planner's settings (`PlannerConfig`), with the task's planning constants.
     """
 
@@ -146,6 +148,7 @@ class TaskPreset:
     reward_scale: float
     horizon: int
     total_steps: int
+    critic_layer_norm: bool = False
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -177,11 +180,20 @@ def push2d_preset() -> TaskPreset:
     )
 
 
+# Why Push, Assembly and 2D Reach turn `critic_layer_norm` on (not the paper's or the original code's critic): with
+# the plain critics, MoPA-SAC's Q on Sawyer Assembly (1,024 envs, one H200) grew from 20 to 35,000 in 640k env steps
+# while every episode's return was 0 (no return here exceeds 40 without the success bonus), alpha followed it to 50
+# and the policy stopped taking direct actions; with the LayerNorm, Q stayed within 0-20 over 1M env steps and direct
+# actions stayed at 30-60% of the transitions (Push: Q within 35-67 over 400k). On 2D Reach it keeps the learned
+# policy from falling back to aiming into the wall (results/README.md). Lift and 2D Push are unmeasured: off.
+_LAYER_NORM_CRITICS = True
+
+
 def sawyer_push_preset() -> TaskPreset:
     """Sawyer Push. Paper table: reward scale 1.0 (the original script, clvrai/mopa-rl `scripts/3d/push/mopa.sh`,
-    ran 0.8 with a 2 s planner limit)."""
+    ran 0.8 with a 2 s planner limit). Critics with LayerNorm (`_LAYER_NORM_CRITICS`)."""
     return TaskPreset(dq_step=0.05, dq_mp=0.5, omega=0.7, reuse_m=15, reward_scale=1.0, horizon=250,
-                      total_steps=1_500_000)
+                      total_steps=1_500_000, critic_layer_norm=_LAYER_NORM_CRITICS)
 
 
 def sawyer_lift_preset() -> TaskPreset:
@@ -191,18 +203,19 @@ def sawyer_lift_preset() -> TaskPreset:
 
 
 def sawyer_assembly_preset() -> TaskPreset:
-    """Sawyer Assembly."""
+    """Sawyer Assembly. Critics with LayerNorm (`_LAYER_NORM_CRITICS`)."""
     return TaskPreset(dq_step=0.05, dq_mp=0.5, omega=0.7, reuse_m=15, reward_scale=1.0, horizon=250,
-                      total_steps=1_500_000)
+                      total_steps=1_500_000, critic_layer_norm=_LAYER_NORM_CRITICS)
 
 
 def reach2d_preset() -> TaskPreset:
     """2D Reach behind a wall (our task, not the paper's; `mopa_jax.envs.reach2d`): dq_step 0.2, dq_mp 1.2 (the goal
     poses above the wall lie within 1.2 rad per joint of the start), omega 0.5, M 15, horizon 60, reward scale 10
-    (the SAC baseline's), contact threshold -5 mm. The budget, 12,500 env steps, is the README quick start's:
-    there MoPA-SAC's eval success was 1.0 on seeds 0-2 (results/README.md)."""
+    (the SAC baseline's), contact threshold -5 mm, critics with LayerNorm (`_LAYER_NORM_CRITICS`). The budget,
+    12,500 env steps, is the README quick start's (results/README.md has the curves)."""
     return TaskPreset(
         dq_step=0.2, dq_mp=1.2, omega=0.5, reuse_m=15, reward_scale=10.0, horizon=60, total_steps=12_500,
+        critic_layer_norm=_LAYER_NORM_CRITICS,
         planner=PlannerConfig(time_limit=0.5, range=0.3, ith_step_size=0.05, contact_threshold=-0.005,
                               joint_margin=0.0),
     )

@@ -106,7 +106,8 @@ PHYSICS = ("lean", "full")
 # field that sets an array's shape (the checkpoint's agent and replay, the rollout's buffers, the sampled batch).
 # `--resume` refuses a flag that would change one of them.
 FIXED_ON_RESUME = ("env", "algo", "obstacles", "physics", "num_envs", "replay_capacity", "max_path_len",
-                   "preset.reuse_m", "sac.batch_size", "sac.hidden", "sac.policy_hidden", "sac.critic_layer_norm")
+                   "preset.reuse_m", "sac.batch_size", "sac.hidden", "sac.policy_hidden",
+                   "preset.critic_layer_norm")
 
 
 @dataclass(frozen=True)
@@ -331,7 +332,10 @@ DERIVED = "derived"
 _PRESET_FIELDS = [f for f in dataclasses.fields(TaskPreset) if f.name not in ("total_steps", "planner")]
 _PLANNER_FIELDS = dataclasses.fields(PlannerConfig)
 # discrete_actions is set by the trainer from the algo (mopa_sac_discrete), not a flag.
-_SAC_FIELDS = [f for f in dataclasses.fields(SACConfig) if f.name not in ("reward_scale", "discrete_actions")]
+# reward_scale and critic_layer_norm come from the task preset (their flags are the preset's), discrete_actions from
+# the algorithm.
+_SAC_FIELDS = [f for f in dataclasses.fields(SACConfig)
+               if f.name not in ("reward_scale", "critic_layer_norm", "discrete_actions")]
 _SECTIONS = ("preset", "sac", *SETTINGS_GROUPS)
 _TRAIN_FIELDS = [f for f in dataclasses.fields(TrainConfig) if f.name not in _SECTIONS]
 
@@ -455,7 +459,7 @@ def resolve_config(argv: list[str] | None = None, **overrides: Any) -> TrainConf
     table_scale = ALGORITHMS[algo].reward_scale if algo in ALGORITHMS else None
     reward_scale = preset.reward_scale if table_scale is None or "reward_scale" in preset_over else table_scale
     sac = SACConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in sac_over.items()},
-                    reward_scale=reward_scale)
+                    reward_scale=reward_scale, critic_layer_norm=preset.critic_layer_norm)
     groups = {group: cls(**{f.name: args.pop(flag_of(cls, f.name)) for f in dataclasses.fields(cls)
                             if flag_of(cls, f.name) in args})
               for group, cls in SETTINGS_GROUPS.items()}

@@ -235,8 +235,8 @@ def make_sac_networks(
         return HybridSACNetworks(
             policy=HybridPolicyModule(action_size=action_size - discrete_size, discrete_size=discrete_size,
                                       hidden=tuple(policy_hidden)),
-            q=TwinQModule(hidden=tuple(hidden), layer_norm=critic_layer_norm), obs_size=obs_size, action_size=action_size,
-            discrete_size=discrete_size)
+            q=TwinQModule(hidden=tuple(hidden), layer_norm=critic_layer_norm), obs_size=obs_size,
+            action_size=action_size, discrete_size=discrete_size)
     return SACNetworks(
         policy=PolicyModule(action_size=action_size, hidden=tuple(policy_hidden)),
         q=TwinQModule(hidden=tuple(hidden), layer_norm=critic_layer_norm),

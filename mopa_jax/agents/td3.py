@@ -94,8 +94,8 @@ def make_networks(config: TD3Config, obs_size: int, action_size: int) -> TD3Netw
     """The actor and twin critics described by ``config``."""
     policy_hidden = config.hidden if config.policy_hidden is None else config.policy_hidden
     return TD3Networks(policy=PolicyModule(action_size=action_size, hidden=tuple(policy_hidden)),
-                       q=TwinQModule(hidden=tuple(config.hidden), layer_norm=config.critic_layer_norm), obs_size=obs_size, action_size=action_size,
-                       action_noise=config.action_noise)
+                       q=TwinQModule(hidden=tuple(config.hidden), layer_norm=config.critic_layer_norm),
+                       obs_size=obs_size, action_size=action_size, action_noise=config.action_noise)
 
 
 @struct.dataclass
