@@ -1,7 +1,7 @@
 """End-to-end training throughput: env steps/s and policy decisions/s of `mopa_sac` and `sac`.
 
 `python -m benchmarks.train_throughput [--task push2d] [--algo mopa_sac] [--steps N] [--num-envs N]`
-runs the real trainer (`mopa_jax.train.Trainer`) for a fixed env-step budget at the paper's settings
+runs the real trainer (`mopa_jax.training.train.Trainer`) for a fixed env-step budget at the paper's settings
 and reports the figures of the second half of the run (the first half holds the jit compiles and the
 random warm-up), with the host-time split into deciding, waiting for the planner, env stepping and
 updates (the trainer's `--profile` timing, which blocks after each phase).
@@ -14,8 +14,8 @@ import csv
 import tempfile
 from pathlib import Path
 
-from mopa_jax import run_dir, train
-from mopa_jax.train_config import resolve_config
+from mopa_jax.training import run_dir, train
+from mopa_jax.training.train_config import resolve_config
 
 
 def run(task: str = "push2d", algo: str = "mopa_sac", steps: int = 100_000, num_envs: int = 256,

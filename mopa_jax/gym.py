@@ -46,7 +46,7 @@ from mopa_jax.action_modes import ActionMode, DirectJoint, MopaJoint, joint_spac
 from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
 from mopa_jax.envs.twin import twin_observe_reward
 from mopa_jax.parallel import make_mesh, split_leading
-from mopa_jax.planner_link import fit_path
+from mopa_jax.training.planner_link import fit_path
 from mopa_jax.rollout import compile_reset, compile_step_envs, plan_follow_target
 
 # registry name -> Gymnasium id

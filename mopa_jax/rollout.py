@@ -11,7 +11,7 @@ sub-segments for planner paths.
 
 One iteration is decide (`sample_actions` -> `route_decisions`) -> (planner requests out) -> `receive_plans`
 -> advance (`step_targets` -> `step_envs` -> `finish_step`); each is a pure function of `RolloutState`, and the
-trainer jits them apart (`mopa_jax.programs`), so that the routing compiles once for both sampling modes
+trainer jits them apart (`mopa_jax.training.programs`), so that the routing compiles once for both sampling modes
 and the physics step (`step_envs`, which depends on the task alone) once per task and batch shape.
 
 Plan following (the original's controller: clvrai/mopa-rl, `env/base.py` `_get_control` and

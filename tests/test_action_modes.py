@@ -18,7 +18,7 @@ from mopa_jax.config import TaskPreset
 from mopa_jax.ik import IKSpace, make_ik_space
 from mopa_jax.envs.base import EnvState
 from mopa_jax.rollout import FOLLOW, WAIT, RolloutSpec
-from mopa_jax.train_config import ALGORITHMS, resolve_config
+from mopa_jax.training.train_config import ALGORITHMS, resolve_config
 
 # A 2-joint arm with one gripper entry and push2d's numbers (dq_step 0.1, dq_mp 1, omega 0.7).
 PRESET = TaskPreset(dq_step=0.1, dq_mp=1.0, omega=0.7, reuse_m=4, reward_scale=1.0, horizon=10, total_steps=100)

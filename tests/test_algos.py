@@ -12,14 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 from mopa_jax import replay as replay_lib
-from mopa_jax import train
-from mopa_jax.metrics import Counters
-from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane
+from mopa_jax.training import train
+from mopa_jax.training.metrics import Counters
+from mopa_jax.training.planner_link import TRAIN_ID_OFFSET, Lane
 from mopa_jax.action_modes import split_large as _split_large
 from mopa_jax.envs import TASK_NAMES
-from mopa_jax.train_config import ALGORITHMS, resolve_config
+from mopa_jax.training.train_config import ALGORITHMS, resolve_config
 
 # tests/ is on sys.path under pytest (rootdir-less modules)
 from test_train import TINY, advance, placed_like_the_trainer

@@ -1,4 +1,4 @@
-"""`mopa_jax.checkpoint` on orbax-checkpoint: round trips, refusals, interrupted saves, other shardings."""
+"""`mopa_jax.training.checkpoint` on orbax-checkpoint: round trips, refusals, interrupted saves, other shardings."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -186,7 +186,7 @@ NONE_READABLE = """
 import json, sys
 from pathlib import Path
 import jax.numpy as jnp, numpy as np
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 sys.path.insert(0, sys.argv[3])
 from test_checkpoint import damage
 
@@ -309,7 +309,7 @@ def test_a_process_killed_mid_save_leaves_a_loadable_checkpoint(tmp_path):
     """SIGKILL a process that saves a 32 MB tree in a loop, while a save is in progress."""
     proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import numpy as np
-        from mopa_jax import checkpoint as ckpt_lib
+        from mopa_jax.training import checkpoint as ckpt_lib
         for n in range(1000):
             ckpt_lib.save({str(tmp_path / 'ckpt')!r}, {{"x": np.full(4_000_000, n, np.float64)}}, {{"n": n}})
             print(n, flush=True)
@@ -333,7 +333,7 @@ RESHARD = """
 import sys
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 
 assert jax.device_count() == {devices}, jax.devices()
 mesh = Mesh(np.array(jax.devices()), ("d",))

@@ -8,7 +8,9 @@ import shutil
 
 import pytest
 
-from mopa_jax import evaluate, plot, train
+from mopa_jax import plot
+
+from mopa_jax.training import evaluate, train
 from tests.test_train import TINY, _cwd
 
 # imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
@@ -102,8 +104,8 @@ def test_load_agent_reads_the_agent_alone(tiny_run):
     import jax
     import numpy as np
 
-    from mopa_jax import checkpoint as ckpt_lib
-    from mopa_jax.train_config import resolve_config
+    from mopa_jax.training import checkpoint as ckpt_lib
+    from mopa_jax.training.train_config import resolve_config
 
     ckpt_dir = tiny_run / "checkpoint"
     other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--replay-capacity", "30000",

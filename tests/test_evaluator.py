@@ -1,4 +1,4 @@
-"""The evaluation batch (`mopa_jax.evaluator`): what it costs, what it measures, several policies at once.
+"""The evaluation batch (`mopa_jax.training.evaluator`): what it costs, what it measures, several policies at once.
 
 On TINY's shapes (reach2d, 4 envs, horizon 60: tests/test_train.py), so nothing compiles that the trainer tests
 do not compile too (the grouped policy sample and the idle rows are small programs)."""
@@ -9,9 +9,9 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from mopa_jax import train
-from mopa_jax.evaluator import policies_per_batch
-from mopa_jax.train_config import resolve_config
+from mopa_jax.training import train
+from mopa_jax.training.evaluator import policies_per_batch
+from mopa_jax.training.train_config import resolve_config
 from tests.test_train import TINY
 
 # The fixed policy u = tanh(atanh(u0)) = u0 on every joint (SAC's deterministic evaluation), evaluated from

@@ -11,30 +11,33 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "mopa_jax"
 
-# Lowest first; a module may import its own layer (without circles) and the layers below it.
+# Lowest first, one layer a folder (the package root split in three: its foundations, its device core, its front
+# ends); a module may import its own layer (without circles) and the layers below it.
 _M = "mopa_jax"
+_T = f"{_M}.training"
 LAYERS: list[set[str]] = [
-    # foundations: paths, names, presets, sharding, status text, checkpoints, the action map, network modules, the
-    # environment of spawned children
-    {_M, f"{_M}.quiet_imports", f"{_M}.paths", f"{_M}.names", f"{_M}.config", f"{_M}.parallel", f"{_M}.status",
-     f"{_M}.checkpoint", f"{_M}.action_space", f"{_M}.agents.agent", f"{_M}.agents.networks", f"{_M}.envs.lean",
-     f"{_M}.planner.spec", f"{_M}.cpu_children"},
-    # the motion planner (OMPL + CPU MuJoCo collision checks) and its process pool
-    {f"{_M}.planner", f"{_M}.planner.collision", f"{_M}.planner.planner", f"{_M}.planner.pool"},
-    # the tasks
-    {f"{_M}.envs", f"{_M}.envs.base", f"{_M}.envs.planar", f"{_M}.envs.twin", f"{_M}.envs.sawyer_mjcf",
-     f"{_M}.envs.push2d", f"{_M}.envs.reach2d", f"{_M}.envs.sawyer", f"{_M}.envs.sawyer_push",
-     f"{_M}.envs.sawyer_lift", f"{_M}.envs.sawyer_assembly", f"{_M}.envs.scripted", f"{_M}.envs.render"},
-    # the learning pieces: replay, IK, agents, action modes, the batched rollout
-    {f"{_M}.replay", f"{_M}.ik", f"{_M}.agents", f"{_M}.agents.sac", f"{_M}.agents.td3", f"{_M}.action_modes",
-     f"{_M}.rollout"},
-    # the training configuration
-    {f"{_M}.train_config"},
-    # the compiled device programs and the host's links to them (planner round trip, metrics, videos, run dir)
-    {f"{_M}.programs", f"{_M}.planner_link", f"{_M}.metrics", f"{_M}.video", f"{_M}.run_dir"},
-    # the collector and the evaluator
-    {f"{_M}.collect", f"{_M}.evaluator"},
-    # front ends
+    # the root's foundations: paths, names, presets, sharding, the action map, the replay buffer, the environment
+    # of spawned children
+    {_M, f"{_M}.quiet_imports", f"{_M}.paths", f"{_M}.names", f"{_M}.config", f"{_M}.parallel", f"{_M}.action_space",
+     f"{_M}.replay", f"{_M}.cpu_children"},
+    # planner/: the motion planner (OMPL + CPU MuJoCo collision checks) and its process pool
+    {f"{_M}.planner", f"{_M}.planner.spec", f"{_M}.planner.collision", f"{_M}.planner.planner",
+     f"{_M}.planner.pool"},
+    # envs/: the tasks
+    {f"{_M}.envs", f"{_M}.envs.lean", f"{_M}.envs.base", f"{_M}.envs.planar", f"{_M}.envs.twin",
+     f"{_M}.envs.sawyer_mjcf", f"{_M}.envs.push2d", f"{_M}.envs.reach2d", f"{_M}.envs.sawyer",
+     f"{_M}.envs.sawyer_push", f"{_M}.envs.sawyer_lift", f"{_M}.envs.sawyer_assembly", f"{_M}.envs.scripted",
+     f"{_M}.envs.render"},
+    # agents/: the networks, SAC and TD3
+    {f"{_M}.agents", f"{_M}.agents.agent", f"{_M}.agents.networks", f"{_M}.agents.sac", f"{_M}.agents.td3"},
+    # the root's device core: IK, the action modes, the batched rollout
+    {f"{_M}.ik", f"{_M}.action_modes", f"{_M}.rollout"},
+    # training/: the host loop (its config, the compiled device programs, the collector, the evaluator, the planner
+    # round trip, metrics, status, checkpoints, videos, the run dir, the train and evaluate commands)
+    {_T, f"{_T}.train_config", f"{_T}.programs", f"{_T}.planner_link", f"{_T}.metrics", f"{_T}.status",
+     f"{_T}.checkpoint", f"{_T}.video", f"{_T}.run_dir", f"{_T}.collect", f"{_T}.evaluator", f"{_T}.train",
+     f"{_T}.evaluate"},
+    # the root's front ends: the two commands' entry points, the Gymnasium wrapper, the plots
     {f"{_M}.train", f"{_M}.evaluate", f"{_M}.gym", f"{_M}.plot"},
 ]
 

@@ -36,10 +36,10 @@ import jax
 import numpy as np
 import pytest
 
-from mopa_jax import train
-from mopa_jax.evaluate import load_agent
-from mopa_jax.evaluator import Evaluator
-from mopa_jax.train_config import resolve_config
+from mopa_jax.training import train
+from mopa_jax.training.evaluate import load_agent
+from mopa_jax.training.evaluator import Evaluator
+from mopa_jax.training.train_config import resolve_config
 
 # The README quick start's settings, stopped at STEPS env steps, with evaluations (16 episodes) at 5,000, 10,000
 # and STEPS.

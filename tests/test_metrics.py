@@ -1,4 +1,4 @@
-"""The metrics rows (`mopa_jax.metrics.eval_row`) and the evaluation's episode bookkeeping, with fixed numbers."""
+"""The metrics rows (`training.metrics.eval_row`) and the evaluation's episode bookkeeping, with fixed numbers."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from mopa_jax.evaluator import record_first, summarize
-from mopa_jax.metrics import METRIC_FIELDS, Counters, Window, append_csv, diagnostic_columns, eval_row
+from mopa_jax.training.evaluator import record_first, summarize
+from mopa_jax.training.metrics import METRIC_FIELDS, Counters, Window, append_csv, diagnostic_columns, eval_row
 
 EVAL = {"success_rate": 0.5, "return": 1.5, "contact_force": 0.25, "episode_length": 40.0, "mp_fraction": 0.1,
         "eval_contact_overflow_steps": 2, "eval_env_steps": 160}

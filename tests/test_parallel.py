@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from mopa_jax.train_config import resolve_config
+from mopa_jax.training.train_config import resolve_config
 from tests.test_train import TINY
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -103,8 +103,8 @@ def test_tiny_mopa_sac_run_on_4_devices(tmp_path):
                    "--start-steps", "100", "--log-dir", str(log_dir)]
     out = _run_on_4_devices(f"""
         import csv
-        from mopa_jax import run_dir, train
-        from mopa_jax.train_config import resolve_config
+        from mopa_jax.training import run_dir, train
+        from mopa_jax.training.train_config import resolve_config
 
         config = run_dir.prepare_log_dir(resolve_config({argv!r}))
         trainer = train.Trainer(config)
@@ -136,7 +136,7 @@ def test_devices_must_divide_the_batch(argv, message):
 
 
 def test_more_devices_than_visible_is_refused(tmp_path, capsys):
-    from mopa_jax import train
+    from mopa_jax.training import train
 
     assert train.main(["--num-envs", "8", "--devices", "8", "--log-dir", str(tmp_path / "x")]) == 2
     assert "only 1 device(s) are visible" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""The planner round trip (`mopa_jax.planner_link`) with a fake pool: request ids, the stash, padding, counting."""
+"""The planner round trip (`training.planner_link`) with a fake pool: request ids, the stash, padding, counting."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from mopa_jax.metrics import Counters
+from mopa_jax.training.metrics import Counters
 from mopa_jax.planner.planner import PlanResult, PlanStatus, failed_result
-from mopa_jax.planner_link import EVAL_ID_OFFSET, Lane, PlannerLink, fit_path, pack_plans
+from mopa_jax.training.planner_link import EVAL_ID_OFFSET, Lane, PlannerLink, fit_path, pack_plans
 
 N, LENGTH, HORIZON, DOF = 4, 8, 60, 2
 

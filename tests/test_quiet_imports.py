@@ -36,9 +36,10 @@ def test_importing_mjx_through_mopa_jax_prints_nothing_and_keeps_the_module_work
 
 
 _TRAINER_START = """
-from mopa_jax import envs, train  # as `python -m mopa_jax.train`: each spawned worker imports this main module too
-from mopa_jax.planner_link import start_pool
-from mopa_jax.train_config import resolve_config
+from mopa_jax import envs
+from mopa_jax.training import train  # as `python -m mopa_jax.train`: each spawned worker imports this main module too
+from mopa_jax.training.planner_link import start_pool
+from mopa_jax.training.train_config import resolve_config
 
 if __name__ == "__main__":
     cfg = resolve_config(["--env", "push2d", "--planner-workers", "2"])

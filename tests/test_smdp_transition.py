@@ -21,10 +21,10 @@ from flax import struct
 from mopa_jax import envs, rollout
 from mopa_jax.agents.sac import smdp_target
 from mopa_jax.envs.base import EnvState
-from mopa_jax.metrics import Counters
-from mopa_jax.programs import RunStats, count_step
+from mopa_jax.training.metrics import Counters
+from mopa_jax.training.programs import RunStats, count_step
 from mopa_jax.rollout import ACT, FOLLOW, WAIT, RolloutSpec
-from mopa_jax.train_config import ALGORITHMS, resolve_config
+from mopa_jax.training.train_config import ALGORITHMS, resolve_config
 
 GAMMA = 0.9
 PATH_LEN = (5, 7, 6)  # waypoints planned per env

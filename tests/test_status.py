@@ -1,8 +1,8 @@
-"""The training status line (`mopa_jax.status`): formatting, windows and timing, with fixed numbers."""
+"""The training status line (`mopa_jax.training.status`): formatting, windows and timing, with fixed numbers."""
 
 import math
 
-from mopa_jax.status import Snapshot, due, format_status, phase_shares, rate, status_line
+from mopa_jax.training.status import Snapshot, due, format_status, phase_shares, rate, status_line
 
 SHARES = {"decide": 0.05, "planner_wait": 0.2, "env_step": 0.6, "update": 0.1}
 

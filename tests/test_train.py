@@ -19,17 +19,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mopa_jax import checkpoint as ckpt_lib
-from mopa_jax import collect
-from mopa_jax import evaluate
-from mopa_jax import programs
+from mopa_jax.training import checkpoint as ckpt_lib
+from mopa_jax.training import collect
+from mopa_jax.training import evaluate
+from mopa_jax.training import programs
 from mopa_jax import replay as replay_lib
-from mopa_jax import run_dir
-from mopa_jax import status as status_lib
-from mopa_jax import train
-from mopa_jax.metrics import Counters
-from mopa_jax.planner_link import TRAIN_ID_OFFSET, Lane, pack_plans
-from mopa_jax.train_config import resolve_config
+from mopa_jax.training import run_dir
+from mopa_jax.training import status as status_lib
+from mopa_jax.training import train
+from mopa_jax.training.metrics import Counters
+from mopa_jax.training.planner_link import TRAIN_ID_OFFSET, Lane, pack_plans
+from mopa_jax.training.train_config import resolve_config
 from tests.test_checkpoint import damage
 
 # Small and fast: reach2d (its MJX step is ~4 ms at 4 envs on a 2-core CPU, 2D Push's 100 substeps ~50-100 ms),
@@ -484,7 +484,7 @@ def test_the_same_seed_gives_the_same_run(tmp_path, trainer):
 
 
 def _status_steps(stdout: str, total: int) -> list[int]:
-    """The env step counts of the status lines in `stdout` (`mopa_jax.status.format_status`)."""
+    """The env step counts of the status lines in `stdout` (`mopa_jax.training.status.format_status`)."""
     pattern = re.compile(rf"^\[ *\d+:\d\d\] ([\d,]+)/{total:,} env steps  \S+ steps/s  "
                          rf"success (\(no episode ended yet\)|[01]\.\d\d)  "
                          rf"(planner (-|[01]\.\d\d) \(\S+ plans/s\)  )?updates [\d,]+  (return -?\d+\.\d\d  )?"
@@ -846,7 +846,7 @@ def test_a_checkpoint_that_does_not_fit_names_the_array(tmp_path):
 
 INTRUDER = """
 import sys
-from mopa_jax import train
+from mopa_jax.training import train
 log_dir = sys.argv[1]
 print("resume", train.main(["--log-dir", log_dir, "--resume"]), flush=True)
 print("fresh", train.main(["--log-dir", log_dir, "--env", "reach2d"]), flush=True)

@@ -7,12 +7,12 @@ import os
 
 import pytest
 
-from mopa_jax import evaluate, programs, run_dir, train
+from mopa_jax.training import evaluate, programs, run_dir, train
 from mopa_jax.agents import AGENTS, TD3
 from mopa_jax.agents.td3 import TD3Config
 from mopa_jax.config import PlannerConfig, push2d_preset
-from mopa_jax.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, TD3Settings, build_parser,
-                                   config_from_json, resolve_config, with_flags)
+from mopa_jax.training.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, TD3Settings,
+                                            build_parser, config_from_json, resolve_config, with_flags)
 
 from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less modules)
 

@@ -251,8 +251,8 @@ def test_cpu_twin_reset_holds_for_one_step(name):
 def test_physics_flag_is_saved_and_builds_the_full_model(tmp_path):
     """`--physics full` (mopa_jax.train) lands in config.json and selects the full simulation model; evaluate's
     `--physics` overrides the saved one."""
-    from mopa_jax.evaluate import build_parser as eval_parser
-    from mopa_jax.train_config import config_from_json, resolve_config, with_flags
+    from mopa_jax.training.evaluate import build_parser as eval_parser
+    from mopa_jax.training.train_config import config_from_json, resolve_config, with_flags
 
     config = resolve_config(["--env", "sawyer_push", "--physics", "full"])
     assert config.physics == "full"

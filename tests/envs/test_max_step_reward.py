@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from mopa_jax import envs
-from mopa_jax.train_config import resolve_config
+from mopa_jax.training.train_config import resolve_config
 
 BOUNDS = {"push2d": 0.4, "reach2d": 0.0, "sawyer_push": 0.6, "sawyer_lift": 0.5, "sawyer_assembly": 0.4}
 SAMPLES = 4096

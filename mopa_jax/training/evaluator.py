@@ -25,12 +25,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mopa_jax import collect
-from mopa_jax.planner_link import EVAL_ID_OFFSET, Lane
+from mopa_jax.training import collect
+from mopa_jax.training.planner_link import EVAL_ID_OFFSET, Lane
 
 if TYPE_CHECKING:
-    from mopa_jax.planner_link import PlannerLink
-    from mopa_jax.programs import DeviceSteps
+    from mopa_jax.training.planner_link import PlannerLink
+    from mopa_jax.training.programs import DeviceSteps
     from mopa_jax.rollout import EpisodeStats
 
 EPISODE_FIELDS = ("success", "ret", "length", "contact_force", "planner_fraction")  # of `rollout.EpisodeStats`

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from mopa_jax import status as status_lib
+from mopa_jax.training import status as status_lib
 
 METRIC_FIELDS = ("env_steps", "wall_s", "transitions", "planner_transitions", "reused_transitions", "updates",
                  "success_rate", "return", "contact_force", "episode_length", "mp_fraction", "steps_per_s",
@@ -232,14 +232,14 @@ class EvalVideos:
         else None."""
         if not self.every or self.off or (next_eval // self.eval_interval) % self.every:
             return None
-        from mopa_jax.video import EpisodeRecorder
+        from mopa_jax.training.video import EpisodeRecorder
 
         return EpisodeRecorder()
 
     def write(self, recorder, env_steps: int) -> None:
         """Write the recorded eval episode of the eval at `env_steps`."""
         from mopa_jax.envs.render import RenderUnavailable
-        from mopa_jax.video import write_video
+        from mopa_jax.training.video import write_video
 
         try:
             write_video(self.env, recorder, self.log_dir / "videos" / f"eval_{env_steps:09d}.mp4")

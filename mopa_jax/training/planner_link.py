@@ -35,7 +35,7 @@ if TYPE_CHECKING:
     from mopa_jax.envs import Env
     from mopa_jax.planner import PlannerPool
     from mopa_jax.rollout import PlanRequests, RolloutState
-    from mopa_jax.train_config import TrainConfig
+    from mopa_jax.training.train_config import TrainConfig
 
 TRAIN_ID_OFFSET = 0
 EVAL_ID_OFFSET = 1_000_000

@@ -33,11 +33,11 @@ from mopa_jax import envs
 from mopa_jax import parallel
 from mopa_jax import replay as replay_lib
 from mopa_jax.agents import AGENTS
-from mopa_jax.metrics import Counters
+from mopa_jax.training.metrics import Counters
 from mopa_jax.rollout import (IDLE, EpisodeStats, RolloutSpec, StepOutput, compile_reset, compile_step_envs,
                               finish_step, idle_from, receive_plans, rollout_of, route_decisions, sample_actions,
                               sample_policy_groups, step_envs, step_targets)
-from mopa_jax.train_config import TrainConfig
+from mopa_jax.training.train_config import TrainConfig
 
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
 # two configs that differ in these alone build the same device programs (`device_steps`). `start_steps` and

@@ -15,9 +15,9 @@ from typing import TYPE_CHECKING, Any
 import jax
 
 if TYPE_CHECKING:
-    from mopa_jax.metrics import PhaseTimer
-    from mopa_jax.planner_link import Lane, PlanCounters, PlannerLink
-    from mopa_jax.programs import DeviceSteps, RunStats
+    from mopa_jax.training.metrics import PhaseTimer
+    from mopa_jax.training.planner_link import Lane, PlanCounters, PlannerLink
+    from mopa_jax.training.programs import DeviceSteps, RunStats
     from mopa_jax.rollout import EpisodeStats, PlanRequests, RolloutState, StepOutput
 
 

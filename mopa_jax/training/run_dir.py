@@ -22,8 +22,8 @@ import socket
 import sys
 from pathlib import Path
 
-from mopa_jax import checkpoint as ckpt_lib
-from mopa_jax.train_config import DERIVED, FIXED_ON_RESUME, TrainConfig, fixed_on_resume
+from mopa_jax.training import checkpoint as ckpt_lib
+from mopa_jax.training.train_config import DERIVED, FIXED_ON_RESUME, TrainConfig, fixed_on_resume
 
 LOCK_FILE = "trainer.lock"  # in the log dir: who trains in it (JSON: pid, host, since)
 _HELD: dict[Path, int] = {}  # log dir -> the open, flock-ed lock file of this process
