@@ -46,7 +46,7 @@ from mopa_jax.action_modes import ActionMode, DirectJoint, MopaJoint, joint_spac
 from mopa_jax.envs import TASK_NAMES, Env, EnvState, make
 from mopa_jax.envs.twin import twin_observe_reward
 from mopa_jax.parallel import make_mesh, split_leading
-from mopa_jax.training.planner_link import fit_path
+from mopa_jax.planner.path import fit_path
 from mopa_jax.rollout import compile_reset, compile_step_envs, plan_follow_target
 
 # registry name -> Gymnasium id
@@ -279,7 +279,7 @@ class MotionPlannerWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorA
         seed = int(base.np_random.integers(1, 2 ** 31 - 1))
         result = self.planner.plan(d.qpos.copy(), goal, attach=attach, seed=seed)
         status = str(getattr(result.status, "value", result.status))
-        # The trainer's rule (`planner_link.fit_path`), never cutting: a longer plan fails.
+        # The trainer's rule (`planner.path.fit_path`), never cutting: a longer plan fails.
         path, too_long, failed = fit_path(np.asarray(result.path), self.max_path_len, cut=False)
         if too_long:
             status = "too_long"

@@ -21,8 +21,8 @@ LAYERS: list[set[str]] = [
     {_M, f"{_M}.quiet_imports", f"{_M}.paths", f"{_M}.names", f"{_M}.config", f"{_M}.parallel", f"{_M}.action_space",
      f"{_M}.replay", f"{_M}.cpu_children"},
     # planner/: the motion planner (OMPL + CPU MuJoCo collision checks) and its process pool
-    {f"{_M}.planner", f"{_M}.planner.spec", f"{_M}.planner.collision", f"{_M}.planner.planner",
-     f"{_M}.planner.pool"},
+    {f"{_M}.planner", f"{_M}.planner.spec", f"{_M}.planner.path", f"{_M}.planner.collision",
+     f"{_M}.planner.planner", f"{_M}.planner.pool"},
     # envs/: the tasks
     {f"{_M}.envs", f"{_M}.envs.lean", f"{_M}.envs.base", f"{_M}.envs.planar", f"{_M}.envs.twin",
      f"{_M}.envs.sawyer_mjcf", f"{_M}.envs.push2d", f"{_M}.envs.reach2d", f"{_M}.envs.sawyer",

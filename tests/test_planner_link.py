@@ -9,7 +9,7 @@ import pytest
 
 from mopa_jax.training.metrics import Counters
 from mopa_jax.planner.planner import PlanResult, PlanStatus, failed_result
-from mopa_jax.training.planner_link import EVAL_ID_OFFSET, Lane, PlannerLink, fit_path, pack_plans
+from mopa_jax.training.planner_link import EVAL_ID_OFFSET, Lane, PlannerLink, pack_plans
 
 N, LENGTH, HORIZON, DOF = 4, 8, 60, 2
 
@@ -145,20 +145,6 @@ def test_failed_and_too_long_plans_are_holds_or_cut_and_counted(link):
     assert ids.tolist() == [3, N, N, N] and lens.tolist() == [LENGTH, 1, 1, 1]
     assert statuses == {"planned": 1} and too_long == 1
     np.testing.assert_allclose(paths[0], long.path[: LENGTH + 1], atol=1e-6)
-
-
-def test_fit_path():
-    path = np.arange(12, dtype=np.float64).reshape(6, 2)  # 5 waypoints
-    out, long, failed = fit_path(path, 5, cut=False)
-    assert out is path and not long and not failed
-    out, long, failed = fit_path(path, 3, cut=True)
-    assert long and not failed and out.tolist() == path[:4].tolist()
-    out, long, failed = fit_path(path, 3, cut=False)
-    assert long and failed and out.tolist() == [[0, 1], [0, 1]]
-    out, long, failed = fit_path(path[:1], None, cut=False)
-    assert not long and failed and out.tolist() == [[0, 1], [0, 1]]
-    out, long, failed = fit_path(path, None, cut=False)
-    assert out is path and not long and not failed
 
 
 class SlowPool(FakePool):

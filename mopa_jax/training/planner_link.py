@@ -18,7 +18,7 @@ decision planned before the env steps), so the run does not depend on how fast t
 Plan delivery (`pack_plans`): a failed plan becomes the hold path [start, start] (length 0 to
 `rollout.receive_plans`, which also holds the gripper). A plan longer than the path buffer runs up to the
 buffer's end if the buffer holds the whole episode (`horizon`: the time limit ends the plan first), else it
-fails (`fit_path`); either way it is counted as too long.
+fails (`planner.path.fit_path`); either way it is counted as too long.
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from typing import TYPE_CHECKING, Any, Callable, Protocol
 import jax.numpy as jnp
 import numpy as np
 
+from mopa_jax.planner.path import fit_path
+
 if TYPE_CHECKING:
     from mopa_jax.envs import Env
     from mopa_jax.planner import PlannerPool
@@ -39,21 +41,6 @@ if TYPE_CHECKING:
 
 TRAIN_ID_OFFSET = 0
 EVAL_ID_OFFSET = 1_000_000
-
-
-def fit_path(path: np.ndarray, max_len: int | None, cut: bool) -> tuple[np.ndarray, bool, bool]:
-    """A planner path (H + 1, dof) as the collector executes it: `(path, too_long, failed)`.
-
-    A path of more than `max_len` waypoints (None: no limit) is `too_long`: cut to `max_len` if `cut`, else
-    failed. A failed path (one row: no plan) becomes the hold [start, start]. The result has at least 2 rows.
-    """
-    too_long = max_len is not None and len(path) > max_len + 1
-    if too_long:
-        path = path[: max_len + 1] if cut else path[:1]
-    failed = len(path) < 2
-    if failed:  # hold the start for one env step
-        path = np.concatenate([path[:1], path[:1]], axis=0)
-    return path, too_long, failed
 
 
 def pack_plans(results: list, num_envs: int, length: int, horizon: int, dof: int):
