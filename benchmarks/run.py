@@ -62,7 +62,7 @@ def _train(tasks: list[str], quick: bool, opts: argparse.Namespace) -> dict:
     out = {}
     for task in tasks:
         for algo in opts.algos:
-            if quick:  # TINY's sizes (tests/test_train.py) on push2d: the physics step is the env tests' program,
+            if quick:  # TINY's sizes (tests/training/tiny.py) on push2d: the physics step is the env tests' program,
                 # the trainer's own programs compile here; one window, and a warm-up of 60 transitions so that the
                 # 120 env steps reach an update chunk
                 out[f"{task}/{algo}"] = train_throughput.run(

@@ -11,6 +11,7 @@ import pytest
 from flax import struct
 
 from mopa_jax import envs, rollout
+from mopa_jax.action_modes import split_large as _split_large
 from mopa_jax.action_modes import (DISCRETE_SIZE, DirectJoint, DiscreteJoint, EndEffector, LargeJoint,
                                    MopaEndEffector, MopaJoint, Routing, joint_space)
 from mopa_jax.action_space import ActionSpace
@@ -225,3 +226,17 @@ def test_route_and_finish_step_on_push2d(push2d, mode_name, monkeypatch):
     else:
         assert float(out.option.steps[1]) == 1.0  # the original's H = 1 quirk
         assert out.reused_mask.shape == (0,)
+
+
+def test_split_large_makes_equal_sub_steps_of_at_most_dq_step():
+    q = jnp.array([[0.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    goal = jnp.array([[0.25, -0.1], [1.0, 1.0], [0.05, 0.0]])
+    path = jnp.full((3, 9, 2), 7.0).at[:, 0].set(q)
+    acting = jnp.array([True, True, False])
+    new, length = _split_large(path, jnp.array([5, 5, 5]), acting, q, goal, dq_step=0.1)
+    assert length.tolist() == [3, 1, 5]  # ceil(0.25 / 0.1) = 3; a zero move still takes one step
+    np.testing.assert_allclose(new[0, 1:4], [[0.25 / 3, -0.1 / 3], [0.5 / 3, -0.2 / 3], [0.25, -0.1]], atol=1e-6)
+    np.testing.assert_allclose(new[0, 4:], np.broadcast_to([0.25, -0.1], (5, 2)), atol=1e-6)
+    assert np.abs(np.diff(np.asarray(new[0, :4]), axis=0)).max() <= 0.1 + 1e-6
+    np.testing.assert_allclose(new[1, 1], [1.0, 1.0])
+    np.testing.assert_array_equal(new[2, 1:], path[2, 1:])  # envs not acting keep their path

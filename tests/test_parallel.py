@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from mopa_jax.training.train_config import resolve_config
-from tests.test_train import TINY
+from tests.training.tiny import TINY
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -21,7 +21,7 @@ from mopa_jax.envs import Env, EnvState, make
 from mopa_jax.rollout import compile_reset, compile_step_envs
 
 # One batch shape per task, used by every test (a different shape would compile again): the envs of the
-# trainer tests (tests/test_train.py TINY on reach2d, tests/test_algos.py SAWYER_TINY) and of the benchmarks'
+# trainer tests (tests/training/tiny.py: TINY on reach2d, SAWYER_TINY) and of the benchmarks'
 # quick mode (push2d, tests/test_benchmarks.py).
 BATCH = {"push2d": 4, "reach2d": 4, "sawyer_push": 4, "sawyer_lift": 4, "sawyer_assembly": 4}
 # Preset overrides of the env tests: push2d at 60-step episodes (its own 400 would make the episode tests long).

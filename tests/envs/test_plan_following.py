@@ -12,7 +12,7 @@ exceeding what the clip leaves). A joint that moves a full dq_step per waypoint,
 every path resampled at dq_step does, gets the clipped increment +-dq_step on every step, so the rule
 cannot lead the path: it ends ~0.044 rad short with or without the rule, in the original as well. Hence
 the stated tolerance is dq_step on every joint, and the rule must leave less total lag. 2D Push has no
-clip and runs the rule end to end in the trainer (tests/test_train.py: within 0.01 rad of the path's end).
+clip and runs the rule end to end in the trainer (tests/training/test_collect.py: within 0.01 rad of the path's end).
 """
 
 from __future__ import annotations

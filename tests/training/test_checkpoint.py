@@ -21,7 +21,7 @@ import pytest
 
 from mopa_jax.training import checkpoint as ckpt_lib
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class State(NamedTuple):
@@ -215,9 +215,9 @@ def test_when_no_checkpoint_can_be_read_the_error_is_one_line_and_nothing_else(t
     """Every checkpoint damaged: one line naming each and why; nothing on stderr. Without the file list (older
     checkpoints) orbax meets the damage itself, with dozens of reads in flight: TensorStore used to complete them
     into orbax's closed event loop, a `RuntimeError: Event loop is closed` traceback each (`_DrainingLoop`)."""
-    proc = subprocess.run([sys.executable, "-c", NONE_READABLE, str(tmp_path / "ckpt"), how, str(ROOT / "tests"),
-                           *([] if checked else ["unchecked"])], cwd=ROOT, env=_env(), capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run([sys.executable, "-c", NONE_READABLE, str(tmp_path / "ckpt"), how,
+                           str(ROOT / "tests" / "training"), *([] if checked else ["unchecked"])],
+                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.startswith(f"error: no readable checkpoint in {tmp_path / 'ckpt'}: cannot read ")
     assert proc.stdout.count("\n") == 1 and proc.stdout.count("; cannot read ") == 1, proc.stdout

@@ -11,7 +11,7 @@ import pytest
 from mopa_jax import plot
 
 from mopa_jax.training import evaluate, train
-from tests.test_train import TINY, _cwd
+from tests.training.tiny import TINY, _cwd
 
 # imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
@@ -19,7 +19,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """A 400-step run with the TINY shapes (compiles shared with tests/test_train.py) and a video every eval,
+    """A 400-step run with the TINY shapes (compiles shared with tests/training/test_train.py) and a video every eval,
     trained as the README's quick start is: `--log-dir` relative to the working directory."""
     base = tmp_path_factory.mktemp("eval")
     with _cwd(base):

@@ -14,7 +14,7 @@ from mopa_jax.config import PlannerConfig, push2d_preset
 from mopa_jax.training.train_config import (ALGORITHMS, FIXED_ON_RESUME, FLAG_PATHS, IKSettings, TD3Settings,
                                             build_parser, config_from_json, resolve_config, with_flags)
 
-from test_train import TINY  # tests/ is on sys.path under pytest (rootdir-less modules)
+from tests.training.tiny import TINY
 
 GROUP_FLAGS = ["--td3-target-noise", "0.3", "--td3-noise-clip", "0.4", "--td3-action-noise", "0.2",
                "--td3-policy-delay", "3", "--ik-action-range", "0.05", "--planner-workers", "2",
@@ -174,3 +174,59 @@ def test_a_relative_log_dir_is_made_absolute_once_against_the_working_directory(
     monkeypatch.chdir(tmp_path / "a")
     assert resolve_config(["--log-dir", "run", "--resume"]).log_dir == str(tmp_path / "a" / "run")
     assert "(default: runs/default)" in " ".join(build_parser().format_help().split())
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env", "nope"], "unknown env 'nope'"),
+    (["--algo", "ppo"], "unknown algo 'ppo'"),
+    (["--total-steps", "-5"], "total_steps must be >= 0"),
+    (["--omega", "1.5"], "omega must be in [0, 1)"),
+    (["--dq-mp", "0.05"], "dq_mp must be > dq_step"),
+    (["--num-envs", "0"], "num_envs must be >= 1"),
+    (["--max-minutes", "-1"], "max_minutes must be >= 0"),
+    (["--status-interval-s", "-1"], "status_interval_s must be >= 0"),
+    (["--replay-capacity", "10", "--start-steps", "100"],
+     "replay_capacity = 10 must be >= batch_size = 256 and >= start_steps = 100"),
+    (["--replay-capacity", "5000"], "replay_capacity = 5000 must be >= batch_size = 256 and >= start_steps = 10000"),
+    (["--replay-capacity", "100", "--start-steps", "0", "--batch-size", "128"],
+     "replay_capacity = 100 must be >= batch_size = 128"),
+])
+def test_cli_rejects_bad_input(argv, message, tmp_path, capsys):
+    rc = train.main(argv + ["--log-dir", str(tmp_path / "x")])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists(), "nothing may be written for a rejected config"
+
+
+def test_config_resolves_presets_and_overrides():
+    cfg = resolve_config(["--env", "sawyer_lift", "--omega", "0.3"])
+    assert cfg.preset.omega == 0.3 and cfg.preset.dq_mp == 0.5 and cfg.preset.reuse_m == 15
+    assert cfg.steps == 1_500_000 and cfg.sac.reward_scale == 0.5
+    assert resolve_config(["--algo", "sac"]).sac.reward_scale == 10.0
+    assert resolve_config(["--total-steps", "123"]).steps == 123
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--algo", "sac", "--no-direct"], "--no-direct needs a MoPA algo"),
+    (["--algo", "mopa_sac_discrete", "--no-direct"], "--no-direct needs a MoPA algo"),
+    (["--algo", "sac", "--invalid-target", "naive"], "needs a MoPA algo"),
+    (["--invalid-target", "lazy"], "unknown invalid_target 'lazy'"),
+    (["--env", "push2d", "--no-obstacles"], "push2d has no uncluttered variant"),
+    (["--algo", "mopa_sac", "--sac-large-h1"], "applies to sac_large only"),
+    (["--algo", "sac_large", "--max-path-len", "4"], "up to 10 sub-steps"),
+    (["--algo", "mopa_td3", "--td3-policy-delay", "0"], "td3_policy_delay must be >= 1"),
+    (["--algo", "mopa_td3", "--td3-target-noise", "-0.1"], "td3_target_noise must be >= 0"),
+])
+def test_cli_rejects_bad_algo_flags(argv, message, tmp_path, capsys):
+    assert train.main(argv + ["--log-dir", str(tmp_path / "x")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_mopa_systems_use_the_preset_reward_scale_and_baselines_ten():
+    for algo in ("mopa_sac", "mopa_td3", "mopa_sac_discrete"):
+        assert resolve_config(["--env", "sawyer_lift", "--algo", algo]).sac.reward_scale == 0.5
+    assert resolve_config(["--env", "sawyer_lift", "--algo", "sac_large"]).sac.reward_scale == 10.0
+
+
+# ---- SAC Large -----------------------------------------------------------------------------------

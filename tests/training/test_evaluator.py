@@ -1,6 +1,6 @@
 """The evaluation batch (`mopa_jax.training.evaluator`): what it costs, what it measures, several policies at once.
 
-On TINY's shapes (reach2d, 4 envs, horizon 60: tests/test_train.py), so nothing compiles that the trainer tests
+On TINY's shapes (reach2d, 4 envs, horizon 60: tests/training/tiny.py), so nothing compiles that the trainer tests
 do not compile too (the grouped policy sample and the idle rows are small programs)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import pytest
 from mopa_jax.training import train
 from mopa_jax.training.evaluator import policies_per_batch
 from mopa_jax.training.train_config import resolve_config
-from tests.test_train import TINY
+from tests.training.tiny import TINY
 
 # The fixed policy u = tanh(atanh(u0)) = u0 on every joint (SAC's deterministic evaluation), evaluated from
 # PRNGKey(3) by the evaluator as it was before evaluation batches (main at 58e9865: rounds of the whole training
