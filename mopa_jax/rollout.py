@@ -205,8 +205,8 @@ def compile_reset(env: Env, mesh: Mesh) -> Callable[[jax.Array], EnvState]:
     The step auto-resets a state that reaches its time limit, and the new episode of a state with key k is
     `env.reset(k)` (`envs.base.autoreset_step`); so the reset steps N placeholder states that expire at that step
     (`envs.base.expiring_state`) through `compile_step_envs` and resets the fields that describe the step (reward,
-    done, ...). No MJX program of its own is traced or compiled (a Sawyer reset took 10-20 s to compile and 3-4 s
-    to trace on a 2-core CPU): only the placeholders and the field reset, two small programs. One `BatchReset`
+    done, ...). No MJX program of its own is traced or compiled: only the placeholders and the field reset, two
+    small programs (an MJX reset program would be one more compile of the task's model). One `BatchReset`
     per physics (`Env.physics_env`) and mesh, shared like `compile_step_envs`.
     """
     return functools.partial(_batch_reset(env.physics_env, mesh), time_limit=jnp.int32(env.horizon))

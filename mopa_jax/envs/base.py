@@ -395,9 +395,7 @@ def autoreset_step(env: Env, state: EnvState, target: jax.Array, q_ref: jax.Arra
     the state's key, and the state's next key is that reset's (the first half of its split) whether the episode
     ended or not. So a state about to reach its time limit, stepped, is `reset(key)`: the trainer's batch reset
     runs this way through the compiled step (`rollout.compile_reset`). The stepped and the fresh positions go
-    through one (vmapped) `mjx.kinematics`, so the program traces and compiles kinematics once instead of twice
-    (on a 2-core CPU, batch 4: Sawyer Assembly's batch step 31.8 -> 27.4 s of trace + compile, push2d's 18.6 ->
-    16.7 s; the same values and the same time per call).
+    through one (vmapped) `mjx.kinematics` call, so the program holds one kinematics pass, not two.
     """
     data, rest = env._simulate(state, target, q_ref)
     key, fresh_data = env._fresh_data(state.key)
