@@ -149,7 +149,8 @@ class Trainer:
                 if time.time() >= log.deadline:
                     out_of_time = True
                     break
-                state, stepped = self._step(state, log, ckpt_dir)  # decide -> plan -> advance -> store -> update
+                # decide -> plan -> advance -> store -> update, once or (no planner) K times in one call
+                state, stepped = self.next_iterations(state, log, ckpt_dir)
                 bar.update(_bar_steps(bar, stepped, cfg.steps))
                 if self._eval_due(log):
                     state = self._eval_point(state, log, ckpt_dir, writer, bar)
@@ -162,12 +163,12 @@ class Trainer:
             state = self._run_evals(state, log, writer, bar)  # Ctrl-C: the points taken so far
         if log.saved_at != log.counters.env_steps:  # else the loop's last checkpoint holds this very state
             self._save(ckpt_dir, state, log)
-        steps = log.counters.env_steps
+        env_steps = log.counters.env_steps
         if out_of_time:
-            print(f"--max-minutes {cfg.max_minutes} reached at env step {steps}; checkpoint saved in {ckpt_dir}; "
+            print(f"--max-minutes {cfg.max_minutes} reached at env step {env_steps}; checkpoint saved in {ckpt_dir}; "
                   f"continue with --resume", file=sys.stderr)
         if interrupted["set"]:
-            print(f"interrupted at env step {steps}; checkpoint saved in {ckpt_dir}; continue with --resume",
+            print(f"interrupted at env step {env_steps}; checkpoint saved in {ckpt_dir}; continue with --resume",
                   file=sys.stderr)
         return log_dir
 
@@ -200,11 +201,11 @@ class Trainer:
                 RunLog(counters=counters, lane=Lane(TRAIN_ID_OFFSET), start_wall=time.time() - counters.wall_s,
                        best_success=best_success(Path(cfg.log_dir)) if cfg.resume else -math.inf))
 
-    def iterate(self, state: TrainState, log: RunLog, ckpt_dir: Path) -> tuple[TrainState, int]:
-        """One loop iteration on the training lane: decide (uniform random actions while `RunStats.warmup`) ->
-        plan -> advance with the replay insert -> the updates the debt pays for. Reads nothing back but, with a
-        planner, the requests and the "finite" flag (a non-finite loss stops the run here). Returns the new state
-        and the env steps it took."""
+    def host_iteration(self, state: TrainState, log: RunLog, ckpt_dir: Path) -> tuple[TrainState, int]:
+        """One loop iteration on the training lane, each step called from the host: decide (uniform random actions
+        while `RunStats.warmup`) -> plan -> advance with the replay insert -> the updates the debt pays for. Reads
+        nothing back but, with a planner, the requests and the "finite" flag (a non-finite loss stops the run here).
+        Returns the new state and the env steps it took."""
         steps, timer = self.steps, self.timer
         key, k_decide, k_advance, k_update = jax.random.split(state.key, 4)
         timer.start()
@@ -220,9 +221,9 @@ class Trainer:
         log.counters.env_steps += stepped
         return TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key), stepped
 
-    def _step(self, state: TrainState, log: RunLog, ckpt_dir: Path) -> tuple[TrainState, int]:
+    def next_iterations(self, state: TrainState, log: RunLog, ckpt_dir: Path) -> tuple[TrainState, int]:
         """`iterations_per_call` iterations in one compiled call (no planner) if no row, checkpoint or end falls
-        inside them, else one `iterate`; returns the new state and the env steps taken."""
+        inside them, else one `host_iteration`; returns the new state and the env steps taken."""
         cfg, c = self.config, log.counters
         k = cfg.iterations_per_call
         if self.link is None and k > 1 and min(c.next_eval, c.next_ckpt, cfg.steps) - c.env_steps >= k * cfg.num_envs:
@@ -231,7 +232,7 @@ class Trainer:
             self._profile_lap("env_step", state)
             c.env_steps += k * cfg.num_envs  # every env steps in every iteration without a planner
             return state, k * cfg.num_envs
-        return self.iterate(state, log, ckpt_dir)
+        return self.host_iteration(state, log, ckpt_dir)
 
     def _profile_lap(self, phase: str, result: Any) -> None:
         """Lap `phase`; with `--profile` after waiting for `result` (no read), so the split is exact."""
@@ -239,14 +240,14 @@ class Trainer:
             jax.block_until_ready(result)
         self.timer.lap(phase)
 
-    def read(self, ckpt_dir: Path, state: TrainState, log: RunLog) -> None:
-        """Read the device statistics into `log` (a row's, a status line's or a checkpoint's one read); a
-        non-finite loss stops the run with a checkpoint."""
-        self._read(state, log)
+    def read_stats_or_stop(self, ckpt_dir: Path, state: TrainState, log: RunLog) -> None:
+        """`read_stats` (a row's or a status line's one read); a non-finite loss stops the run with a checkpoint."""
+        self.read_stats(state, log)
         if not bool(log.finite):
             self._stop_non_finite(ckpt_dir, state, log)
 
-    def _read(self, state: TrainState, log: RunLog) -> None:
+    def read_stats(self, state: TrainState, log: RunLog) -> None:
+        """Read the device statistics (`RunStats`) into `log`: its counters, last losses and "finite" flag."""
         stats = jax.device_get(state.stats)
         scheduled = log.counters.env_steps
         stats.to_counters(log.counters)
@@ -267,13 +268,13 @@ class Trainer:
 
     def _eval_due(self, log: RunLog) -> bool:
         """An eval row is due every `eval_interval` env steps, at the end and when the time budget is spent."""
-        steps = log.counters.env_steps
-        return steps >= log.counters.next_eval or steps >= self.config.steps or time.time() >= log.deadline
+        env_steps = log.counters.env_steps
+        return env_steps >= log.counters.next_eval or env_steps >= self.config.steps or time.time() >= log.deadline
 
     def _eval_point(self, state: TrainState, log: RunLog, ckpt_dir: Path, writer: TensorBoard, bar) -> TrainState:
         """Take an evaluation point: the window's metrics row and the agent wait in `log.pending`; the evaluation
         batch runs (`_run_evals`) once it is full, and at the run's last point."""
-        self.read(ckpt_dir, state, log)
+        self.read_stats_or_stop(ckpt_dir, state, log)
         row = eval_row(log.counters, {}, now=time.time(), start_wall=log.start_wall, window=log.window,
                        timing=self.timer.window, last_metrics=log.losses)
         self.timer.window.clear()
@@ -315,7 +316,7 @@ class Trainer:
 
     def _status(self, state: TrainState, log: RunLog, ckpt_dir: Path, bar) -> None:
         """Print the status line of the window since the last one."""
-        self.read(ckpt_dir, state, log)
+        self.read_stats_or_stop(ckpt_dir, state, log)
         now = _snapshot(log, self.timer)
         _print_status(bar, self.config.progress, status_lib.status_line(
             log.status_prev, now, elapsed_s=time.time() - log.start_wall, total_steps=self.config.steps,
@@ -324,7 +325,7 @@ class Trainer:
 
     def _save(self, ckpt_dir: Path, state: TrainState, log: RunLog) -> None:
         self.timer.start()
-        self._read(state, log)
+        self.read_stats(state, log)
         log.counters.wall_s = time.time() - log.start_wall
         log.saved_at = log.counters.env_steps
         ckpt_lib.save(ckpt_dir, {AGENT_KEY: state.agent, "replay": state.replay, "key": state.key},
@@ -402,10 +403,10 @@ def _print_status(bar, progress: bool, line: str) -> None:
     sys.stdout.flush()
 
 
-def _bar_steps(bar, steps: int, total: int) -> int:
-    """The part of `steps` new env steps that keeps the bar at or below `total`: tqdm stops showing the total
+def _bar_steps(bar, env_steps: int, total: int) -> int:
+    """The part of `env_steps` new env steps that keeps the bar at or below `total`: tqdm stops showing the total
     (and the percentage) once its count passes it, as the last iteration of `num_envs` steps may."""
-    return max(0, min(steps, total - bar.n))
+    return max(0, min(env_steps, total - bar.n))
 
 
 def main(argv: list[str] | None = None) -> int:

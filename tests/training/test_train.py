@@ -311,7 +311,7 @@ def test_evaluation_points_wait_for_a_full_batch_and_keep_their_own_counters(tmp
 @pytest.mark.parametrize("algo, per_call, reads_per_iteration", [("mopa_sac", 1, 1), ("sac", 1, 0), ("sac", 4, 0)])
 def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(algo, per_call, reads_per_iteration,
                                                                              tmp_path, monkeypatch):
-    """Device-to-host reads over 12 loop iterations (the loop's `Trainer._step`: warm-up, stores and update
+    """Device-to-host reads over 12 loop iterations (the loop's `Trainer.next_iterations`: warm-up, stores and update
     chunks included; SAC also as 3 calls of 4 iterations, `--iterations-per-call 4`). Explicit reads
     (`jax.device_get`) are counted, and so are implicit ones: every fetch of a device array's value outside them
     (`bool`, `int`, `float`, `.item()`, `.tolist()` of a `jax.Array` go through `ArrayImpl._value`; on an
@@ -348,20 +348,20 @@ def test_an_iteration_reads_the_device_once_with_a_planner_and_never_without(alg
         # and a fresh state's types differ from a stepped one's (the second call traces again).
         warm, warm_log = trainer.start(ckpt_dir)
         for _ in range(2):
-            warm, _ = trainer._step(warm, warm_log, ckpt_dir)
+            warm, _ = trainer.next_iterations(warm, warm_log, ckpt_dir)
         state, log = trainer.start(ckpt_dir)
         stepped = 0
         monkeypatch.setattr(jax, "device_get", counted_device_get)
         monkeypatch.setattr(jax_array.ArrayImpl, "_value", property(counted_value))
         with jax.transfer_guard_device_to_host("disallow"):
             for _ in range(12 // per_call):
-                state, n = trainer._step(state, log, ckpt_dir)
+                state, n = trainer.next_iterations(state, log, ckpt_dir)
                 stepped += n
             jax.block_until_ready(state)
         monkeypatch.undo()
         assert not implicit, implicit
         assert len(explicit) == 12 * reads_per_iteration, explicit
-        trainer.read(ckpt_dir, state, log)
+        trainer.read_stats_or_stop(ckpt_dir, state, log)
     finally:
         trainer.close()
     c = log.counters
