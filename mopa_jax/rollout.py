@@ -425,51 +425,32 @@ def _compile_step_envs(env: Env, mesh: Mesh) -> Callable[..., tuple[EnvState, En
 
 def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvState, stepped: EnvState,
                 key: jax.Array) -> tuple[RolloutState, StepOutput]:
-    """The bookkeeping of one `advance` after the physics: option returns, finished options, reuse, episodes.
+    """The bookkeeping of one `advance` after the physics: the step's reward joins the option's return and its
+    segment record (`_record_step`); an option whose path ended (or whose episode ended) is finished: its transition,
+    and for a planner option the reused segments of its path (`_reused_transitions`); an env whose episode ended
+    reports it (`EpisodeStats`) and restarts its episode sums.
 
     `env_state` / `stepped` are `step_envs`' outputs for `rs`.
     """
-    n = rs.mode.shape[0]
     stepping = rs.mode == FOLLOW
-    rows = jnp.arange(n)
     target, _, _ = step_targets(env, spec, rs)  # the desired joints of this step, carried to the next one
     q_des = jnp.where(stepping[:, None], target[:, : env.dof], rs.q_des)
 
     reward = jnp.where(stepping, stepped.reward, 0.0)
     ended = stepping & stepped.done
     terminal = ended if spec.timeout_terminal else ended & ~stepped.truncated
-    pos = rs.path_pos
-    option_return = rs.option_return + jnp.where(stepping, spec.gamma ** pos.astype(jnp.float32) * reward, 0.0)
-    slot = jnp.minimum(pos, spec.max_path_len - 1)
-    seg_obs = rs.seg_obs.at[rows, slot + 1].set(
-        jnp.where(stepping[:, None], stepped.final_obs, rs.seg_obs[rows, slot + 1]))
-    seg_reward = rs.seg_reward.at[rows, slot].set(jnp.where(stepping, reward, rs.seg_reward[rows, slot]))
-    seg_done = rs.seg_done.at[rows, slot].set(
-        jnp.where(stepping, terminal.astype(jnp.float32), rs.seg_done[rows, slot]))
-    pos = pos + stepping.astype(jnp.int32)
+    option_return = rs.option_return + jnp.where(stepping, spec.gamma ** rs.path_pos.astype(jnp.float32) * reward, 0.0)
+    seg_obs, seg_reward, seg_done = _record_step(spec, rs, stepping, stepped.final_obs, reward, terminal)
+    pos = rs.path_pos + stepping.astype(jnp.int32)  # waypoints executed
     finished = stepping & ((pos >= rs.path_len) | stepped.done)
 
     option = Transition(obs=rs.option_obs, action=rs.option_action, reward=option_return,
                         next_obs=stepped.final_obs, done=terminal.astype(jnp.float32),
                         steps=spec.mode.stored_steps(pos).astype(jnp.float32))
+    option_planner = finished & rs.from_planner
     key, reuse_key = jax.random.split(key)
-    m = spec.reused_per_path
-    if m > 0:
-        def reuse_one(o, r, d, w, k, kk, data, g):
-            # g: the gripper command executed on every waypoint, hence the segments' gripper label.
-            return reuse_segments(o, r, d, w, k, kk, m, spec.space, spec.gamma,
-                                  require_planner=spec.mode.reuse_requires_planner,
-                                  segment_action=spec.mode.segment_action(env, data, g))
-
-        # The IK labels need only the robot's kinematics: any state of the env serves as the template.
-        reused, reused_mask = jax.vmap(reuse_one)(seg_obs, seg_reward, seg_done, rs.path, pos,
-                                                  jax.random.split(reuse_key, n), env_state.mjx_data, rs.gripper)
-        reused_mask = reused_mask & (finished & rs.from_planner)[:, None]
-        reused = jax.tree.map(lambda x: x.reshape((n * m,) + x.shape[2:]), reused)
-        reused_mask = reused_mask.reshape(-1)
-    else:
-        reused = jax.tree.map(lambda x: x[:0], option)
-        reused_mask = jnp.zeros((0,), bool)
+    reused, reused_mask = _reused_transitions(env, spec, (seg_obs, seg_reward, seg_done), rs.path, pos, rs.gripper,
+                                              option_planner, env_state, reuse_key, option)
 
     ep_return = rs.ep_return + reward
     ep_contact = rs.ep_contact + jnp.where(stepping, stepped.contact_force, 0.0)
@@ -480,8 +461,6 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
         planner_fraction=rs.ep_planner / jnp.maximum(rs.ep_decisions, 1),
     )
 
-    rs_from_planner = rs.from_planner
-
     def restart(x):
         return jnp.where(ended, jnp.zeros_like(x), x)
 
@@ -491,11 +470,48 @@ def finish_step(env: Env, spec: RolloutSpec, rs: RolloutState, env_state: EnvSta
         ep_return=restart(ep_return), ep_contact=restart(ep_contact), ep_length=restart(ep_length),
         ep_decisions=restart(rs.ep_decisions), ep_planner=restart(rs.ep_planner), key=key,
     )
-    option_mask = finished
-    option_planner = option_mask & rs_from_planner
-    stored = jnp.sum(option_mask) + jnp.sum(reused_mask)
-    return rs, StepOutput(option=option, option_mask=option_mask, reused=reused, reused_mask=reused_mask,
+    stored = jnp.sum(finished) + jnp.sum(reused_mask)
+    return rs, StepOutput(option=option, option_mask=finished, reused=reused, reused_mask=reused_mask,
                           episodes=episodes, env_steps=jnp.sum(stepping), stored=stored,
                           stored_planner=jnp.sum(option_planner), stored_reused=jnp.sum(reused_mask),
                           contact_overflow=jnp.sum(stepping & stepped.contact_overflow),
                           option_planner=option_planner)
+
+
+def _record_step(spec: RolloutSpec, rs: RolloutState, stepping: jax.Array, next_obs: jax.Array, reward: jax.Array,
+                 terminal: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The option's segment record (`RolloutState.seg_obs` / `seg_reward` / `seg_done`) with the step at waypoint
+    `path_pos` written for the stepping envs: the observation after it, its reward and terminal flag (what
+    `replay.reuse_segments` cuts the path's sub-segments from)."""
+    rows = jnp.arange(rs.mode.shape[0])
+    slot = jnp.minimum(rs.path_pos, spec.max_path_len - 1)
+    seg_obs = rs.seg_obs.at[rows, slot + 1].set(jnp.where(stepping[:, None], next_obs, rs.seg_obs[rows, slot + 1]))
+    seg_reward = rs.seg_reward.at[rows, slot].set(jnp.where(stepping, reward, rs.seg_reward[rows, slot]))
+    seg_done = rs.seg_done.at[rows, slot].set(
+        jnp.where(stepping, terminal.astype(jnp.float32), rs.seg_done[rows, slot]))
+    return seg_obs, seg_reward, seg_done
+
+
+def _reused_transitions(env: Env, spec: RolloutSpec, record: tuple[jax.Array, jax.Array, jax.Array],
+                        paths: jax.Array, executed: jax.Array, gripper: jax.Array, planner_done: jax.Array,
+                        env_state: EnvState, key: jax.Array, option: Transition) -> tuple[Transition, jax.Array]:
+    """The reused sub-segment transitions of every env's path (paper Sec. 3.3, `replay.reuse_segments`), flat
+    (N * M rows) with their mask: valid only for the envs whose planner option finished (`planner_done`).
+    `record` is the segment record of this step (`_record_step`), `executed` the waypoints executed of `paths`,
+    `gripper` the command executed on every waypoint. With M = 0 (no reuse), empty (`option`'s layout).
+    """
+    n, m = executed.shape[0], spec.reused_per_path
+    if m == 0:
+        return jax.tree.map(lambda x: x[:0], option), jnp.zeros((0,), bool)
+
+    def segments_of_path(seg_obs, seg_reward, seg_done, path, length, path_key, data, path_gripper):
+        # `path_gripper` is the segments' gripper label; `data`, any state of the env, the IK labels' template
+        # (they need only the robot's kinematics).
+        return reuse_segments(seg_obs, seg_reward, seg_done, path, length, path_key, m, spec.space, spec.gamma,
+                              require_planner=spec.mode.reuse_requires_planner,
+                              segment_action=spec.mode.segment_action(env, data, path_gripper))
+
+    reused, mask = jax.vmap(segments_of_path)(*record, paths, executed, jax.random.split(key, n),
+                                              env_state.mjx_data, gripper)
+    mask = mask & planner_done[:, None]
+    return jax.tree.map(lambda x: x.reshape((n * m,) + x.shape[2:]), reused), mask.reshape(-1)
