@@ -20,18 +20,6 @@ UPDATES_PER_CALL = 20
 _init_state = jax.jit(sac.init_sac_state, static_argnums=(1, 2, 3))
 
 
-def _fixed_batch(key: jax.Array, size: int = BATCH) -> replay.Transition:
-    k_obs, k_act, k_rew, k_next, k_steps = jax.random.split(key, 5)
-    return replay.Transition(
-        obs=jax.random.normal(k_obs, (size, OBS_SIZE)),
-        action=jax.random.uniform(k_act, (size, ACTION_SIZE), minval=-1, maxval=1),
-        reward=jax.random.normal(k_rew, (size,)),
-        next_obs=jax.random.normal(k_next, (size, OBS_SIZE)),
-        done=(jnp.arange(size) % 4 == 0).astype(jnp.float32),
-        steps=jax.random.randint(k_steps, (size,), 1, 8).astype(jnp.float32),
-    )
-
-
 def test_smdp_target_hand_values():
     kwargs = dict(next_q_min=5.0, next_log_prob=-1.0, alpha=0.5, gamma=0.99, reward_scale=0.2)
     # 0.2 * 2 + 0.99 * (5 + 0.5 * 1)
@@ -114,10 +102,10 @@ def test_networks_shapes_and_bounds():
     assert bool(jnp.all((log_std >= nets.LOG_STD_MIN) & (log_std <= nets.LOG_STD_MAX)))
 
 
-def test_critic_updates_reduce_td_error_on_fixed_batch():
+def test_critic_updates_reduce_td_error_on_fixed_batch(fixed_batch):
     state = _init_state(jax.random.key(0), CONFIG, OBS_SIZE, ACTION_SIZE)
     networks = sac.make_networks(CONFIG, OBS_SIZE, ACTION_SIZE)
-    batch = _fixed_batch(jax.random.key(1))
+    batch = fixed_batch(jax.random.key(1))
     optimizer = optax.adam(CONFIG.critic_lr)
     key = jax.random.key(2)  # fixed next-action sample: the TD target stays fixed
 
@@ -157,7 +145,7 @@ def test_alpha_moves_toward_target_entropy():
 
 
 @pytest.fixture(scope="module")
-def update_block():
+def update_block(fixed_batch):
     """A jitted block of SAC updates from a small replay, with a trace counter."""
     traces = []
 
@@ -166,7 +154,7 @@ def update_block():
         return sac.sac_update_many(state, replay_state, key, CONFIG, UPDATES_PER_CALL)
 
     buffer = replay.ReplayBuffer(capacity=64, obs_size=OBS_SIZE, action_size=ACTION_SIZE)
-    replay_state = jax.jit(replay.insert)(replay.init(buffer), _fixed_batch(jax.random.key(5), 64))
+    replay_state = jax.jit(replay.insert)(replay.init(buffer), fixed_batch(jax.random.key(5), 64))
     return jax.jit(block), replay_state, traces
 
 

@@ -14,18 +14,6 @@ _init_state = jax.jit(td3.init_td3_state, static_argnums=(1, 2, 3))
 _update = jax.jit(td3.td3_update, static_argnums=(3,))
 
 
-def _fixed_batch(key: jax.Array, size: int = BATCH) -> replay.Transition:
-    k_obs, k_act, k_rew, k_next, k_steps = jax.random.split(key, 5)
-    return replay.Transition(
-        obs=jax.random.normal(k_obs, (size, OBS_SIZE)),
-        action=jax.random.uniform(k_act, (size, ACTION_SIZE), minval=-1, maxval=1),
-        reward=jax.random.normal(k_rew, (size,)),
-        next_obs=jax.random.normal(k_next, (size, OBS_SIZE)),
-        done=(jnp.arange(size) % 4 == 0).astype(jnp.float32),
-        steps=jax.random.randint(k_steps, (size,), 1, 8).astype(jnp.float32),
-    )
-
-
 def _same(a, b) -> bool:
     return all(bool(jnp.array_equal(x, y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
 
@@ -68,10 +56,10 @@ def test_exploration_noise_is_gaussian_around_the_actor():
     assert np.abs(u).max() <= 1.0 and log_prob.shape == (4000,)
 
 
-def test_critic_target_is_the_smdp_target_of_the_smoothed_action():
+def test_critic_target_is_the_smdp_target_of_the_smoothed_action(fixed_batch):
     state = _init_state(jax.random.PRNGKey(0), CONFIG, OBS_SIZE, ACTION_SIZE)
     networks = td3.make_networks(CONFIG, OBS_SIZE, ACTION_SIZE)
-    batch = _fixed_batch(jax.random.PRNGKey(4))
+    batch = fixed_batch(jax.random.PRNGKey(4))
     key = jax.random.PRNGKey(5)
     _, (_, target_mean) = td3.critic_loss(state.q_params, state.target_q_params, state.target_policy_params,
                                           batch, key, networks, CONFIG)
@@ -82,10 +70,10 @@ def test_critic_target_is_the_smdp_target_of_the_smoothed_action():
 
 
 @pytest.mark.parametrize("delay", [2, 3])
-def test_actor_and_targets_move_only_on_delayed_updates(delay):
+def test_actor_and_targets_move_only_on_delayed_updates(delay, fixed_batch):
     config = td3.TD3Config(hidden=(32, 32), batch_size=BATCH, policy_delay=delay)
     state = _init_state(jax.random.PRNGKey(0), config, OBS_SIZE, ACTION_SIZE)
-    batch = _fixed_batch(jax.random.PRNGKey(6))
+    batch = fixed_batch(jax.random.PRNGKey(6))
     for i in range(1, 2 * delay + 1):
         new, metrics = _update(state, batch, jax.random.PRNGKey(10 + i), config)
         assert int(new.step) == i
@@ -103,10 +91,10 @@ def test_actor_and_targets_move_only_on_delayed_updates(delay):
         state = new
 
 
-def test_update_many_learns_a_fixed_batch():
+def test_update_many_learns_a_fixed_batch(fixed_batch):
     state = _init_state(jax.random.PRNGKey(0), CONFIG, OBS_SIZE, ACTION_SIZE)
     buf = replay.ReplayBuffer(capacity=BATCH, obs_size=OBS_SIZE, action_size=ACTION_SIZE)
-    rs = replay.insert(replay.init(buf), _fixed_batch(jax.random.PRNGKey(7)))
+    rs = replay.insert(replay.init(buf), fixed_batch(jax.random.PRNGKey(7)))
     many = jax.jit(td3.td3_update_many, static_argnums=(3, 4))
     state1, m1 = many(state, rs, jax.random.PRNGKey(8), CONFIG, 50)
     _, m2 = many(state1, rs, jax.random.PRNGKey(9), CONFIG, 50)
