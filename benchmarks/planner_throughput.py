@@ -11,8 +11,9 @@ joints perturbed by U(-0.02, 0.02), 2D Push's box and target drawn in their rese
 is start + a with a ~ U(-dq_mp, dq_mp) per joint, kept only if max|a| > dq_step (a planner action).
 Invalid starts are redrawn. In-process query i is planned with seed `request_seed(seed, i)`. The pool is
 timed on a steady stream (`--stream` queries submitted at once, so every worker always has work queued,
-as in training) and on the old 100-query batch; straight-line figures are the best of 3 runs (1 with
---quick): the CPU is shared, and the fastest run is the one least disturbed. Collision checking stays on the
+as in training) and on the old 100-query batch (submitted at once, then waited for); the in-process
+straight-line figure is the best of 3 runs (1 with --quick): the CPU is shared, and the fastest run is the one
+least disturbed. Collision checking stays on the
 CPU: batched MJX collision runs at ~20 checks/s on a CPU against ~1e5/s here, so device-side straight-line
 checks are out of scope.
 
@@ -151,16 +152,24 @@ def _sweep_settings(spec, starts, goals, results, seed: int) -> list[dict]:
     return rows
 
 
+def _plan_batch(pool, starts, goals) -> list:
+    """Plan query i with request id i (seed `request_seed(seed, i)`) on an idle `pool` and wait for all of them."""
+    pool.submit(list(range(len(starts))), starts, goals)
+    results = pool.collect(timeout=600)
+    assert len(results) == len(starts), f"batch: {len(results)} of {len(starts)} answered"
+    return [r for _, r in sorted(results, key=lambda pair: pair[0])]
+
+
 def _time_pool(pool, starts, goals, batch_n: int) -> dict:
-    """Plans/s of a ready pool on a steady stream (every query submitted at once) and on a `batch_n` plan_batch."""
-    pool.plan_batch(starts[:pool.num_workers], goals[:pool.num_workers])  # warm every worker up (first OMPL call)
+    """Plans/s of a ready pool on a steady stream (every query submitted at once) and on a `batch_n` batch."""
+    _plan_batch(pool, starts[:pool.num_workers], goals[:pool.num_workers])  # warm every worker up (first OMPL call)
     t0 = time.perf_counter()
     pool.submit(list(range(len(starts))), starts, goals)
     results = pool.collect(timeout=600)
     stream_s = time.perf_counter() - t0
     assert len(results) == len(starts), f"stream: {len(results)} of {len(starts)} answered"
     t0 = time.perf_counter()
-    pool.plan_batch(starts[:batch_n], goals[:batch_n])
+    _plan_batch(pool, starts[:batch_n], goals[:batch_n])
     batch_s = time.perf_counter() - t0
     ok = [r for _, r in results if r.success]
     return {"stream_plans_per_s": len(starts) / stream_s, "stream_queries": len(starts),
@@ -169,16 +178,12 @@ def _time_pool(pool, starts, goals, batch_n: int) -> dict:
             "batch_plans_per_s": batch_n / batch_s, "batch_queries": batch_n}
 
 
-def _time_straight_lines(planner, pool, starts, goals, repeats: int) -> dict:
-    serial = [planner.straight_line_free(q, g) for q, g in zip(starts, goals)]
+def _time_straight_lines(planner, starts, goals, repeats: int) -> dict:
+    """The in-process straight-line check (`MotionPlanner.straight_line_free`) of every query: its time and the
+    fraction of free lines."""
+    free = [planner.straight_line_free(q, g) for q, g in zip(starts, goals)]
     inprocess = _best_time(lambda: [planner.straight_line_free(q, g) for q, g in zip(starts, goals)], repeats)
-    free = pool.straight_line_batch(starts, goals)
-    batch = _best_time(lambda: pool.straight_line_batch(starts, goals), repeats)
-    one_by_one = _best_time(lambda: [pool.straight_line_batch(starts[i:i + 1], goals[i:i + 1])
-                                     for i in range(len(starts))], 1)
-    assert free.tolist() == serial, "pool and in-process straight-line checks disagree"
-    return {"num_requests": len(starts), "free_fraction": float(np.mean(serial)), "inprocess_ms": inprocess * 1e3,
-            "pool_batch_ms": batch * 1e3, "pool_one_by_one_ms": one_by_one * 1e3, "workers": pool.num_workers}
+    return {"num_requests": len(starts), "free_fraction": float(np.mean(free)), "inprocess_ms": inprocess * 1e3}
 
 
 def _measure(spec, starts, goals, stream_q, workers, seed: int, quick: bool, sweep: bool = False) -> dict:
@@ -198,12 +203,11 @@ def _measure(spec, starts, goals, stream_q, workers, seed: int, quick: bool, swe
     line_n = 64 if quick else 256
     reps = -(-line_n // len(starts))
     lines = (np.tile(starts, (reps, 1))[:line_n], np.tile(goals, (reps, 1))[:line_n])
+    out["straight_line"] = _time_straight_lines(planner_cls(spec), *lines, 1 if quick else 3)
     for w in workers:
         with pool_cls(spec, num_workers=w, seed=seed) as pool:
             pool.wait_ready(timeout=180)
             out["pool"][w] = _time_pool(pool, *stream_q, batch_n)
-            if w == max(workers):
-                out["straight_line_batch"] = _time_straight_lines(planner_cls(spec), pool, *lines, 1 if quick else 3)
     return out
 
 
@@ -263,11 +267,9 @@ def _print_one(name: str, m: dict) -> None:
               f"plan median {row.get('median_ms', 0):.1f} ms "
               f"(solve {row.get('solve_median_ms', 0):.1f}, simplify {row.get('simplify_median_ms', 0):.1f}), "
               f"{row['mean_checks']:.0f} checks")
-    lines = m["straight_line_batch"]
+    lines = m["straight_line"]
     print(f"  straight-line check of {lines['num_requests']} requests ({lines['free_fraction']:.0%} free): "
-          f"in-process {lines['inprocess_ms']:.1f} ms, "
-          f"pool batch ({lines['workers']} workers) {lines['pool_batch_ms']:.1f} ms, "
-          f"one request per round trip {lines['pool_one_by_one_ms']:.1f} ms")
+          f"in-process {lines['inprocess_ms']:.1f} ms")
 
 
 def print_table(out: dict) -> None:

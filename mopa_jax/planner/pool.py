@@ -46,8 +46,6 @@ from mopa_jax.planner.spec import PlannerSpec
 _POLL_SECONDS = 0.02
 _JOIN_SECONDS = 2.0
 _FLUSH_SECONDS = 0.002  # a worker sends its finished answers at least this often while it has more queued
-_LINES_CHUNK = 128
-_LINES_MIN_CHUNK = 8
 _UNTIMED_DEADLINE_S = 60.0  # a hung worker's deadline when solves end on an iteration count, not a time limit
 
 
@@ -66,28 +64,19 @@ def _from_wire(fields: tuple) -> PlanResult:
                       reason=reason)
 
 
-def _run_task(planner: MotionPlanner, kind: str, payload):
-    if kind == "plan":
-        qpos, goal, attach, seed = payload
-        try:
-            return _to_wire(planner.plan(qpos, goal, attach=attach, seed=seed))
-        except Exception as err:  # noqa: BLE001 - a planner bug must not kill the worker
-            return _to_wire(failed_result(qpos[planner.checker.robot_qpos_ids], goal, f"worker error: {err!r}"))
-    qpos, goals, attach = payload
-    out = np.zeros(len(goals), bool)
-    for i in range(len(goals)):
-        try:
-            out[i] = planner.straight_line_free(qpos[i], goals[i], attach=bool(attach[i]))
-        except Exception:  # noqa: BLE001 - "not free" is the safe answer
-            out[i] = False
-    return out
+def _run_task(planner: MotionPlanner, payload) -> tuple:
+    qpos, goal, attach, seed = payload
+    try:
+        return _to_wire(planner.plan(qpos, goal, attach=attach, seed=seed))
+    except Exception as err:  # noqa: BLE001 - a planner bug must not kill the worker
+        return _to_wire(failed_result(qpos[planner.checker.robot_qpos_ids], goal, f"worker error: {err!r}"))
 
 
 def _worker_main(conn, spec: PlannerSpec, planner_kwargs: dict) -> None:
-    """Worker loop: build a MotionPlanner, then answer batches of ("plan" | "lines", tag, payload) until None/EOF.
+    """Worker loop: build a MotionPlanner, then answer batches of (tag, plan request) until None/EOF.
 
     Every message from the parent is a list of tasks; the worker queues them locally and answers in the order
-    it received them, except that "lines" tasks (the caller blocks on them) go first. Answers go back as lists
+    it received them. Answers go back as lists
     of (tag, result), flushed whenever the local queue runs dry or `_FLUSH_SECONDS` have passed since the last
     flush, so a steady stream costs one pipe message per few requests and the parent always knows within one
     request what the worker is doing.
@@ -109,8 +98,7 @@ def _worker_main(conn, spec: PlannerSpec, planner_kwargs: dict) -> None:
             msg = conn.recv()
             if msg is None:
                 return False
-            pending.extendleft(reversed([task for task in msg if task[0] == "lines"]))
-            pending.extend(task for task in msg if task[0] != "lines")
+            pending.extend(msg)
             block = False
         return True
 
@@ -122,8 +110,8 @@ def _worker_main(conn, spec: PlannerSpec, planner_kwargs: dict) -> None:
                 conn.send(("results", answers))
                 answers, last_flush = [], time.perf_counter()
                 continue
-            kind, tag, payload = pending.popleft()
-            answers.append((tag, _run_task(planner, kind, payload)))
+            tag, payload = pending.popleft()
+            answers.append((tag, _run_task(planner, payload)))
             now = time.perf_counter()
             if now - last_flush >= _FLUSH_SECONDS or (not pending and not conn.poll()):
                 conn.send(("results", answers))
@@ -137,7 +125,6 @@ def _worker_main(conn, spec: PlannerSpec, planner_kwargs: dict) -> None:
 @dataclass
 class _Task:
     tag: int
-    kind: str  # "plan" or "lines"
     request_id: Any
     payload: tuple
     crashes: int = 0  # worker deaths while this task was the one being worked on
@@ -152,7 +139,7 @@ class _Worker:
     pid: int | None = None
     busy_since: float | None = None  # start of the current request (or of startup, until "ready")
     dead: bool = False  # its pipe broke or its process exited; restarted by the next _service
-    # tag -> _Task, in the order sent (the worker answers in that order, except that "lines" tasks jump ahead)
+    # tag -> _Task, in the order sent (the worker answers in that order)
     inflight: dict = field(default_factory=dict)
 
 
@@ -204,7 +191,6 @@ class PlannerPool:
         self._queue: collections.deque[_Task] = collections.deque()
         self._done: dict[Any, PlanResult] = {}
         self._outstanding: set = set()
-        self._line_results: dict[int, np.ndarray] = {}
         self._tags = itertools.count(1)
         self._closing = False
         self._closed = False
@@ -281,7 +267,7 @@ class PlannerPool:
             for rid, q, g, a in batch:
                 self._outstanding.add(rid)
                 seed = None if self.seed is None else request_seed(self.seed, rid)
-                self._queue.append(_Task(self._new_tag(), "plan", rid, (q, g, a, seed)))
+                self._queue.append(_Task(self._new_tag(), rid, (q, g, a, seed)))
             self._dispatch()  # send now from this thread; the dispatcher thread handles the rest
 
     def collect(self, timeout: float | None = None, min_results: int | None = None) -> list[tuple[Any, PlanResult]]:
@@ -298,67 +284,6 @@ class PlannerPool:
             self._done.clear()
             self._outstanding.difference_update(rid for rid, _ in out)
             return out
-
-    def plan_batch(self, qpos: np.ndarray, goals: np.ndarray, attach: Sequence[bool] | None = None,
-                   timeout: float | None = None) -> list[PlanResult]:
-        """Plan a batch `qpos` (B, nq), `goals` (B, dof) and wait; results in request order.
-
-        Request i is seeded like request id i of `submit` (with the pool's seed). Other outstanding
-        requests are left for `collect`.
-        """
-        qpos, goals = np.asarray(qpos), np.asarray(goals)
-        keys = [("plan_batch", self._new_tag(), i) for i in range(len(qpos))]
-        batch = self._as_requests(None, keys, qpos, goals, attach)
-        with self._cv:
-            self._check_open()
-            for (rid, q, g, a), i in zip(batch, range(len(batch))):
-                self._outstanding.add(rid)
-                seed = None if self.seed is None else request_seed(self.seed, i)
-                self._queue.append(_Task(self._new_tag(), "plan", rid, (q, g, a, seed)))
-            self._dispatch()  # send now from this thread; the dispatcher thread handles the rest
-        with self._cv:
-            if not self._wait_until(lambda: all(k in self._done for k in keys), timeout):
-                raise TimeoutError(f"plan_batch: {sum(k not in self._done for k in keys)} of {len(keys)} "
-                                   f"requests unfinished after {timeout} s")
-            results = [self._done.pop(k) for k in keys]
-            self._outstanding.difference_update(keys)
-            return results
-
-    def straight_line_batch(self, qpos: np.ndarray, goals: np.ndarray, attach: Sequence[bool] | None = None,
-                            timeout: float | None = None) -> np.ndarray:
-        """(B,) bool: is the straight line from each `qpos` (B, nq) start to `goals` (B, dof) free.
-
-        The MoPA fast path: the batch is split into chunks across the workers and answered in one round
-        trip. Same check as `MotionPlanner.straight_line_free`; a chunk lost to a dead worker reads False.
-        """
-        batch = self._as_requests(None, list(range(len(np.asarray(qpos)))), qpos, goals, attach)
-        n = len(batch)
-        out = np.zeros(n, bool)
-        if n == 0:
-            return out
-        q_all = np.stack([b[1] for b in batch])
-        g_all = np.stack([b[2] for b in batch])
-        a_all = np.array([b[3] for b in batch], bool)
-        # ~4 chunks per worker: lines differ a lot in cost (a colliding one stops early), so equal halves
-        # would leave one worker idle at the end; each chunk costs one small pipe message.
-        chunk = min(_LINES_CHUNK, max(_LINES_MIN_CHUNK, -(-n // (4 * self.num_workers))))
-        tags = {}
-        with self._cv:
-            self._check_open()
-            for lo in range(0, n, chunk):
-                tag = self._new_tag()
-                tags[tag] = lo
-                # Jump the queue: this is a blocking call on the rollout's critical path.
-                self._queue.appendleft(_Task(tag, "lines", None, (q_all[lo:lo + chunk], g_all[lo:lo + chunk],
-                                                                  a_all[lo:lo + chunk])))
-            self._dispatch()
-        with self._cv:
-            if not self._wait_until(lambda: all(t in self._line_results for t in tags), timeout):
-                raise TimeoutError(f"straight_line_batch unfinished after {timeout} s")
-            for tag, lo in tags.items():
-                res = self._line_results.pop(tag)
-                out[lo:lo + len(res)] = res
-        return out
 
     # ---- helpers (caller side) -----------------------------------------------------------------
 
@@ -496,7 +421,7 @@ class PlannerPool:
         for index, tasks in sends.items():
             w = self._workers[index]
             try:
-                w.conn.send([(task.kind, task.tag, task.payload) for task in tasks])
+                w.conn.send([(task.tag, task.payload) for task in tasks])
             except (OSError, ValueError):  # dead pipe: _service restarts the worker; the tasks wait in the queue
                 for task in reversed(tasks):
                     del w.inflight[task.tag]
@@ -543,9 +468,7 @@ class PlannerPool:
         self._kill(w)
         if w.inflight:
             tasks = list(w.inflight.values())
-            # The worker answers in send order, "lines" tasks first: the first of those is the one it was on.
-            current = next((t for t in tasks if t.kind == "lines"), tasks[0])
-            tasks.remove(current)
+            current = tasks.pop(0)  # the worker answers in send order: the first is the one it was on
             current.crashes += 1
             if retry and current.crashes < 2:
                 tasks.insert(0, current)
@@ -557,9 +480,6 @@ class PlannerPool:
         self._workers[i] = self._spawn(i, now)
 
     def _deliver(self, task: _Task, payload, reason: str = "") -> None:
-        if task.kind == "lines":
-            self._line_results[task.tag] = payload if payload is not None else np.zeros(len(task.payload[1]), bool)
-            return
         if payload is None:
             qpos, goal = task.payload[0], task.payload[1]
             payload = failed_result(qpos[np.asarray(self.spec.robot_qpos_ids)], goal, reason)

@@ -24,6 +24,15 @@ def _children() -> list[psutil.Process]:
             and not any("resource_tracker" in part for part in p.cmdline())]
 
 
+def _plan_and_wait(pool, qpos, goals, timeout: float = 60):
+    """Plan a batch on `pool` (no other request outstanding) and wait: the results in request order."""
+    ids = [("wait", i) for i in range(len(qpos))]
+    pool.submit(ids, qpos, goals)
+    got = dict(pool.collect(timeout=timeout))
+    assert sorted(got) == sorted(ids), f"{len(got)} of {len(ids)} answered in {timeout} s"
+    return [got[i] for i in ids]
+
+
 def _batch(push2d_qpos, push2d_queries):
     goals = np.stack([push2d_queries.free, push2d_queries.in_obstacle, np.array([0.05, -0.08, 0.02, 0.0]),
                       push2d_queries.planned, np.array([0.3, 0.0, 0.0, 0.0]), np.array([-0.3, 0.2, 0.2, 0.2])])
@@ -92,19 +101,8 @@ def test_submit_forms_and_input_errors(pool, push2d_qpos, push2d_queries):
         pool.submit([("d", push2d_qpos, np.zeros(4), True)])
     got = dict(pool.collect(timeout=30))
     assert got["a"].status is PlanStatus.INTERPOLATED and got["b"].status is PlanStatus.DIRECT
-    results = pool.plan_batch(push2d_qpos[None].repeat(2, 0), np.stack([push2d_queries.free, np.zeros(4)]))
+    results = _plan_and_wait(pool, push2d_qpos[None].repeat(2, 0), np.stack([push2d_queries.free, np.zeros(4)]))
     assert [r.status for r in results] == [PlanStatus.INTERPOLATED, PlanStatus.DIRECT]
-
-
-def test_straight_line_batch_matches_in_process(pool, push2d_spec, push2d_qpos):
-    rng = np.random.default_rng(1)
-    goals = rng.uniform(-0.6, 0.6, (40, 4))
-    qpos = np.repeat(push2d_qpos[None], len(goals), axis=0)
-    free = pool.straight_line_batch(qpos, goals)
-    planner = MotionPlanner(push2d_spec)
-    expected = np.array([planner.straight_line_free(q, g) for q, g in zip(qpos, goals)])
-    np.testing.assert_array_equal(free, expected)
-    assert 0 < expected.sum() < len(goals)
 
 
 def test_killed_worker_is_restarted_and_its_requests_answered(pool, push2d_qpos, push2d_queries):
@@ -123,7 +121,7 @@ def test_killed_worker_is_restarted_and_its_requests_answered(pool, push2d_qpos,
             assert "died" in result.reason or "no exact solution" in result.reason
     assert pool.num_restarts == restarts + 1 and victim not in pool.worker_pids
     assert not psutil.pid_exists(victim) or psutil.Process(victim).status() == psutil.STATUS_ZOMBIE
-    after = pool.plan_batch(qpos[:2], np.stack([push2d_queries.free, np.zeros(4)]), timeout=60)
+    after = _plan_and_wait(pool, qpos[:2], np.stack([push2d_queries.free, np.zeros(4)]))
     assert [r.status for r in after] == [PlanStatus.INTERPOLATED, PlanStatus.DIRECT]
 
 
@@ -138,7 +136,7 @@ def test_hung_request_hits_deadline_and_pool_recovers(rigid_arm_spec, push2d_qpo
         assert time.monotonic() - t0 < 2.0
         assert rid == "hung" and result.status is PlanStatus.FAILED and "deadline" in result.reason
         assert result.path.shape == (1, 4)
-        [ok] = pool.plan_batch(push2d_qpos[None], np.zeros((1, 4)) + 0.01, timeout=60)
+        [ok] = _plan_and_wait(pool, push2d_qpos[None], np.zeros((1, 4)) + 0.01)
         assert ok.status is PlanStatus.DIRECT and pool.worker_pids[0] != first_pid
         workers = pool.worker_pids
     assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
