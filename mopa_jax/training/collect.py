@@ -26,8 +26,8 @@ def decide(steps: "DeviceSteps", rs: "RolloutState", policy_params: Any, key: ja
            ) -> tuple["RolloutState", "PlanRequests"]:
     """Decide on the device (`sample_actions` -> `route`): (rollout state, planner requests). `random_actions` may
     be a device flag (`RunStats.warmup`): nothing is read back."""
-    u = steps.sample_actions(rs.env.obs, policy_params, key, random_actions, deterministic=deterministic)
-    return steps.route(rs, u)
+    u = steps.decide.sample_actions(rs.env.obs, policy_params, key, random_actions, deterministic=deterministic)
+    return steps.decide.route(rs, u)
 
 
 def plan(link: "PlannerLink | None", lane: "Lane | None", rs: "RolloutState", requests: "PlanRequests",
@@ -54,9 +54,9 @@ def advance_and_store(steps: "DeviceSteps", rs: "RolloutState", replay: Any, sta
                       ) -> tuple["RolloutState", Any, "RunStats", "StepOutput"]:
     """Training's advance on the device: its transitions into `replay`, its counts into `stats`.
     Returns (rollout state, replay, stats, step output)."""
-    target, stepping, q_ref = steps.step_targets(rs)
-    env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)
-    return steps.finish_and_store(rs, replay, stats, env_state, stepped, key)
+    target, stepping, q_ref = steps.advance.step_targets(rs)
+    env_state, stepped = steps.advance.step_envs(rs.env, target, stepping, q_ref)
+    return steps.advance.finish_and_store(rs, replay, stats, env_state, stepped, key)
 
 
 def advance_episodes(steps: "DeviceSteps", rs: "RolloutState", key: jax.Array
@@ -64,6 +64,6 @@ def advance_episodes(steps: "DeviceSteps", rs: "RolloutState", key: jax.Array
     """Evaluation's advance on the device: no replay, no reuse; an env whose episode ended goes `IDLE`. Returns
     (rollout state, the episodes that ended, the stepping envs whose step may have dropped a contact, the env
     steps taken)."""
-    target, stepping, q_ref = steps.step_targets(rs)
-    env_state, stepped = steps.step_envs(rs.env, target, stepping, q_ref)
-    return steps.finish_episodes(rs, env_state, stepped, key)
+    target, stepping, q_ref = steps.advance.step_targets(rs)
+    env_state, stepped = steps.advance.step_envs(rs.env, target, stepping, q_ref)
+    return steps.advance.finish_episodes(rs, env_state, stepped, key)

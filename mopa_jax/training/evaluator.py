@@ -116,16 +116,16 @@ class Evaluator:
         key, init_key = jax.random.split(key)
         rs = steps.init_rollout(init_key, n)
         if active < n:
-            rs = steps.idle_from(rs, active)
+            rs = steps.decide.idle_from(rs, active)
         done = np.arange(n) >= active
         first = {f: np.zeros(n) for f in EPISODE_FIELDS}
         lane = Lane(EVAL_ID_OFFSET)
         overflow, env_steps = 0, 0
         while not done.all():
             key, k_decide, k_advance = jax.random.split(key, 3)
-            u = steps.sample_policy_groups(rs.env.obs, stacked_params, k_decide, group_size=group,
+            u = steps.decide.sample_policy_groups(rs.env.obs, stacked_params, k_decide, group_size=group,
                                            deterministic=steps.eval_deterministic)
-            rs, requests = steps.route(rs, u)
+            rs, requests = steps.decide.route(rs, u)
             rs_before, _ = collect.plan(self.link, lane, rs, requests, active=int((~done).sum()))
             rs, episodes, step_overflow, stepped = collect.advance_episodes(steps, rs_before, k_advance)
             if on_step is not None:

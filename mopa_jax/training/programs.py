@@ -42,7 +42,7 @@ from mopa_jax.training.train_config import TrainConfig
 # TrainConfig fields (dotted paths, `train_config.FLAG_PATHS`) that only the host loop and the planner pool read:
 # two configs that differ in these alone build the same device programs (`device_steps`). `start_steps` and
 # `updates_per_transition` reach the device as data (`RunStats.start_steps`, `.updates_per_transition`),
-# `iterations_per_call` as the static argument of `DeviceSteps.run_iterations`.
+# `iterations_per_call` as the static argument of `LearnSteps.run_iterations`.
 HOST_ONLY_FIELDS = ("total_steps", "seed", "log_dir", "preset.planner.workers", "preset.planner.algorithm",
                     "preset.planner.invalid_target", "preset.planner.simplify", "preset.planner.iterations",
                     "eval_interval", "eval_episodes", "eval_batch", "eval_envs", "ckpt_interval", "keep_checkpoints",
@@ -193,16 +193,46 @@ def run_iterations(env, spec: RolloutSpec, networks, update_many: Callable[..., 
 
 
 @dataclass(frozen=True)
-class DeviceSteps:
-    """The env, agent and replay layout of a config, and its jitted device steps (`device_steps`).
+class DecideSteps:
+    """Decide, compiled (`collect.decide`, the evaluator): the policy's actions or the warm-up action, picked by a
+    device flag (`sample_actions`; evaluation's K policies, one per group of rows: `sample_policy_groups`), their
+    routing into planner requests or direct paths (`route`), the planner's paths installed (`receive`, the planner
+    link's upload) and evaluation's unused rows left idle from an index (`idle_from`)."""
 
-    `sample_actions` (policy or warm-up action, picked by a device flag) -> `route` is decide;
-    `step_targets` -> `step_envs` -> `finish_and_store` (training: the replay insert and `RunStats`) or
-    `finish_episodes` (evaluation: no replay) is advance; evaluation decides with `sample_policy_groups` (K
-    policies, one per group of rows) and leaves unused rows `idle_from` an index; `receive` installs planner paths;
-    `pay_debt` runs the update chunks the debt allows; `run_iterations(state, num_iterations)` (K static and
-    positional) runs K whole iterations of a mode without the planner in one call.
-    """
+    sample_actions: Callable[..., jax.Array]
+    sample_policy_groups: Callable[..., jax.Array]
+    route: Callable[..., Any]
+    receive: Callable[..., Any]
+    idle_from: Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class AdvanceSteps:
+    """Advance, compiled (`collect.advance_and_store` / `advance_episodes`): the step's waypoint targets
+    (`step_targets`), the physics (`step_envs`, `rollout.compile_step_envs`) and the bookkeeping, training's with the
+    replay insert and `RunStats` (`finish_and_store`) or evaluation's without (`finish_episodes`)."""
+
+    step_targets: Callable[..., Any]
+    step_envs: Callable[..., Any]
+    finish_and_store: Callable[..., Any]
+    finish_episodes: Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class LearnSteps:
+    """The agent's updates, compiled (the trainer): one chunk of `update_chunk` updates (`update`), every chunk the
+    update debt pays for (`pay_debt`), and `run_iterations(state, num_iterations)` (K static and positional): K
+    whole iterations of a mode without the planner in one call."""
+
+    update: Callable[..., Any]
+    pay_debt: Callable[..., Any]
+    run_iterations: Callable[..., Any]
+
+
+@dataclass(frozen=True)
+class DeviceSteps:
+    """The env, agent and replay layout of a config, its initial states, and its jitted device steps grouped by the
+    part of the iteration that calls them: `decide`, `advance`, `learn` (`device_steps`)."""
 
     env: envs.Env
     spec: RolloutSpec
@@ -212,28 +242,19 @@ class DeviceSteps:
     mesh: jax.sharding.Mesh
     replicated: jax.sharding.Sharding
     replay_sharding: Any  # a pytree of shardings shaped like the replay
-    init_agent: Callable[[jax.Array], Any]
     eval_deterministic: bool
     update_chunk: int
-    sample_actions: Callable[..., jax.Array]
-    sample_policy_groups: Callable[..., jax.Array]
-    idle_from: Callable[..., Any]
-    route: Callable[..., Any]
-    receive: Callable[..., Any]
-    step_targets: Callable[..., Any]
-    step_envs: Callable[..., Any]
-    finish_and_store: Callable[..., Any]
-    finish_episodes: Callable[..., Any]
+    init_agent: Callable[[jax.Array], Any]
     init_rollout: Callable[[jax.Array], Any]
     init_replay: Callable[[], Any]
-    update: Callable[..., Any]
-    pay_debt: Callable[..., Any]
-    run_iterations: Callable[..., Any]
+    decide: DecideSteps
+    advance: AdvanceSteps
+    learn: LearnSteps
 
     def init_stats(self, counters: Counters, start_steps: int, updates_per_transition: float) -> RunStats:
         """The device `RunStats` of a run at `counters` (replicated over the mesh)."""
         agent = jax.eval_shape(self.init_agent, jax.random.PRNGKey(0))
-        losses = jax.eval_shape(self.update, agent, jax.eval_shape(self.init_replay), jax.random.PRNGKey(0))[1]
+        losses = jax.eval_shape(self.learn.update, agent, jax.eval_shape(self.init_replay), jax.random.PRNGKey(0))[1]
         return jax.device_put(RunStats.of_counters(counters, losses, start_steps, updates_per_transition),
                               self.replicated)
 
@@ -317,40 +338,43 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     return DeviceSteps(
         env=env, spec=spec, networks=networks, agent_config=agent_config, buffer=buffer, mesh=mesh,
         replicated=replicated, replay_sharding=replay_sharding,
-        init_agent=functools.partial(agent.init, config=agent_config, obs_size=env.obs_size, action_size=action_size),
         eval_deterministic=algo.eval_deterministic, update_chunk=config.update_chunk,
-        # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
-        sample_actions=jax.jit(functools.partial(sample_actions, spec, networks), static_argnames=("deterministic",),
-                               out_shardings=env_split),
-        sample_policy_groups=jax.jit(functools.partial(sample_policy_groups, spec, networks),
-                                     static_argnames=("group_size", "deterministic"), out_shardings=env_split),
-        idle_from=jax.jit(idle_from, out_shardings=rs_sharding),
-        route=jax.jit(functools.partial(route_decisions, env, spec), out_shardings=(rs_sharding, env_split)),
-        receive=jax.jit(receive_plans, out_shardings=rs_sharding),
-        # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
-        # program for every algorithm, the tests and the benchmarks of a task) and the bookkeeping: training's
-        # with the replay insert and the run statistics (the replay donated, so the insert updates it in place),
-        # evaluation's without either.
-        step_targets=jax.jit(functools.partial(step_targets, env, spec), out_shardings=(env_split,) * 3),
-        step_envs=compile_step_envs(env, mesh),
-        finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
-                                 out_shardings=(rs_sharding, replay_sharding, replicated, None)),
-        finish_episodes=jax.jit(functools.partial(finish_episodes, env, spec),
-                                out_shardings=(rs_sharding, None, None, None)),
+        init_agent=functools.partial(agent.init, config=agent_config, obs_size=env.obs_size, action_size=action_size),
         # `init_rollout` as the task's reset (`compile_reset`: through the physics step, shared by every algorithm)
         # and this configuration's rollout zeros around it.
         init_rollout=functools.partial(
             _init_rollout, reset, jax.jit(functools.partial(rollout_of, env, spec), out_shardings=rs_sharding),
             config.num_envs),
         init_replay=jax.jit(init_replay_fn, out_shardings=replay_sharding),
-        update=jax.jit(update_many, out_shardings=(replicated, None)),
-        pay_debt=jax.jit(functools.partial(pay_debt, update_many, config.update_chunk),
-                         out_shardings=(replicated, replicated)),
-        # Explicit shardings: a state from `Trainer.start` and one from this call share one program.
-        run_iterations=jax.jit(functools.partial(run_iterations, env, spec, networks, update_many,
-                                                 config.update_chunk),
-                               static_argnums=(1,), in_shardings=(state_sharding,),
-                               out_shardings=state_sharding),
+        # `decide` as two compiled steps: the policy sample (per sampling mode) and the routing (once).
+        decide=DecideSteps(
+            sample_actions=jax.jit(functools.partial(sample_actions, spec, networks),
+                                   static_argnames=("deterministic",), out_shardings=env_split),
+            sample_policy_groups=jax.jit(functools.partial(sample_policy_groups, spec, networks),
+                                         static_argnames=("group_size", "deterministic"), out_shardings=env_split),
+            route=jax.jit(functools.partial(route_decisions, env, spec), out_shardings=(rs_sharding, env_split)),
+            receive=jax.jit(receive_plans, out_shardings=rs_sharding),
+            idle_from=jax.jit(idle_from, out_shardings=rs_sharding)),
+        # `advance` as three compiled steps: the waypoint targets, the physics (`compile_step_envs`: the same
+        # program for every algorithm, the tests and the benchmarks of a task) and the bookkeeping: training's
+        # with the replay insert and the run statistics (the replay donated, so the insert updates it in place),
+        # evaluation's without either.
+        advance=AdvanceSteps(
+            step_targets=jax.jit(functools.partial(step_targets, env, spec), out_shardings=(env_split,) * 3),
+            step_envs=compile_step_envs(env, mesh),
+            finish_and_store=jax.jit(functools.partial(finish_and_store, env, spec), donate_argnums=(1,),
+                                     out_shardings=(rs_sharding, replay_sharding, replicated, None)),
+            finish_episodes=jax.jit(functools.partial(finish_episodes, env, spec),
+                                    out_shardings=(rs_sharding, None, None, None))),
+        learn=LearnSteps(
+            update=jax.jit(update_many, out_shardings=(replicated, None)),
+            pay_debt=jax.jit(functools.partial(pay_debt, update_many, config.update_chunk),
+                             out_shardings=(replicated, replicated)),
+            # Explicit shardings: a state from `Trainer.start` and one from this call share one program.
+            run_iterations=jax.jit(functools.partial(run_iterations, env, spec, networks, update_many,
+                                                     config.update_chunk),
+                                   static_argnums=(1,), in_shardings=(state_sharding,),
+                                   out_shardings=state_sharding)),
     )
 
 

@@ -127,7 +127,7 @@ class Trainer:
         self.link: PlannerLink | None = None
         if steps.spec.mode.uses_planner and planner_pool:
             self.pool = start_pool(config, steps.env)
-            self.link = PlannerLink(self.pool, steps.receive, steps.spec.max_path_len, steps.env.horizon,
+            self.link = PlannerLink(self.pool, steps.decide.receive, steps.spec.max_path_len, steps.env.horizon,
                                     steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0,
                                     ordered=config.is_reproducible)
         self.evaluator = Evaluator(steps, self.link, config.eval_envs or config.num_envs, config.eval_episodes,
@@ -216,7 +216,7 @@ class Trainer:
         stepped = self.config.num_envs - len(log.lane.waiting)  # every env not waiting for a plan steps
         rs, replay, stats, _ = collect.advance_and_store(steps, rs, state.replay, state.stats, k_advance)
         self._profile_lap("env_step", rs)
-        agent, stats = steps.pay_debt(state.agent, replay, stats, k_update)
+        agent, stats = steps.learn.pay_debt(state.agent, replay, stats, k_update)
         self._profile_lap("update", stats)
         log.counters.env_steps += stepped
         return TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key), stepped
@@ -228,7 +228,7 @@ class Trainer:
         k = cfg.iterations_per_call
         if self.link is None and k > 1 and min(c.next_eval, c.next_ckpt, cfg.steps) - c.env_steps >= k * cfg.num_envs:
             self.timer.start()
-            state = self.steps.run_iterations(state, k)
+            state = self.steps.learn.run_iterations(state, k)
             self._profile_lap("env_step", state)
             c.env_steps += k * cfg.num_envs  # every env steps in every iteration without a planner
             return state, k * cfg.num_envs

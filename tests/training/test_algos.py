@@ -184,7 +184,7 @@ SAWYER_SYSTEMS = {
                                   for a in SAWYER_SYSTEMS])
 def test_every_system_runs_on_sawyer_lift(algo, tmp_path):
     """A tiny end-to-end run per system on Sawyer Lift (gripper, grasp-aware planning, 7-DoF IK with
-    rotation); the physics step is compiled once for all of them (`DeviceSteps.step_envs`)."""
+    rotation); the physics step is compiled once for all of them (`AdvanceSteps.step_envs`)."""
     extra, planner, action_size = SAWYER_SYSTEMS[algo]
     log_dir = tmp_path / algo
     # Random warm-up of 8 transitions, then the policy; updates in chunks of 4.

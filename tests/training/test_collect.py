@@ -63,7 +63,7 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     n_way = 6
     path = np.zeros((4, trainer.steps.spec.max_path_len + 1, 4), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.0, 0.0, 0.0, 0.5])
-    rs = trainer.steps.receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path), jnp.array([n_way, 1, 1, 1]))
+    rs = trainer.steps.decide.receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path), jnp.array([n_way, 1, 1, 1]))
     assert int(rs.mode[0]) == FOLLOW
     replay = replay_lib.init(trainer.steps.buffer)
     outs, own_rewards, own_obs = [], [], [np.asarray(rs.env.obs[0])]
@@ -142,12 +142,12 @@ def test_contact_budget_overflows_are_counted_for_stepping_envs_only(trainer):
     key = jax.random.PRNGKey(6)
     rs = _all_holding(trainer, trainer.steps.init_rollout(key))
     rs = placed_like_the_trainer(trainer, rs.replace(mode=rs.mode.at[3].set(WAIT)))  # env 3 waits for a plan
-    target, stepping, q_ref = trainer.steps.step_targets(rs)
+    target, stepping, q_ref = trainer.steps.advance.step_targets(rs)
     assert np.asarray(stepping).tolist() == [True, True, True, False]
-    env_state, stepped = trainer.steps.step_envs(rs.env, target, stepping, q_ref)
+    env_state, stepped = trainer.steps.advance.step_envs(rs.env, target, stepping, q_ref)
     stepped = stepped.replace(contact_overflow=jnp.array([True, False, True, True]))
-    _, _, stats, out = trainer.steps.finish_and_store(rs, replay_lib.init(trainer.steps.buffer), fresh_stats(trainer),
-                                                      env_state, stepped, key)
+    _, _, stats, out = trainer.steps.advance.finish_and_store(rs, replay_lib.init(trainer.steps.buffer),
+                                                              fresh_stats(trainer), env_state, stepped, key)
     assert int(out.contact_overflow) == 2
     # ... and the device statistics count them with the step's env steps.
     assert int(stats.contact_overflow_steps) == 2 and int(stats.env_steps) == 3
@@ -167,12 +167,12 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
 
     key = jax.random.PRNGKey(5)
     rs = _all_holding(trainer, trainer.steps.init_rollout(key), step_count=trainer.steps.env.horizon - 1)
-    target, stepping, q_ref = trainer.steps.step_targets(rs)
-    env_state, stepped = trainer.steps.step_envs(rs.env, target, stepping, q_ref)
+    target, stepping, q_ref = trainer.steps.advance.step_targets(rs)
+    env_state, stepped = trainer.steps.advance.step_envs(rs.env, target, stepping, q_ref)
     assert np.all(np.asarray(stepped.done)) and np.all(np.asarray(stepped.truncated))
     assert not np.any(np.asarray(stepped.success))
-    _, _, _, out = trainer.steps.finish_and_store(rs, replay_lib.init(trainer.steps.buffer), fresh_stats(trainer),
-                                                  env_state, stepped, key)
+    _, _, _, out = trainer.steps.advance.finish_and_store(rs, replay_lib.init(trainer.steps.buffer),
+                                                          fresh_stats(trainer), env_state, stepped, key)
     assert np.all(np.asarray(out.option_mask)) and np.all(np.asarray(out.episodes.mask))
     np.testing.assert_array_equal(np.asarray(out.option.done), 0.0)
     np.testing.assert_array_equal(np.asarray(out.option.steps), 1.0)
@@ -321,7 +321,7 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.27, 0, 0, 0, 0, 0, 0])
     ids = np.full(N_LIFT, N_LIFT)  # one result (env 0); the other rows are padding (`pack_plans`)
     ids[0] = 0
-    rs = t.steps.receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
+    rs = t.steps.decide.receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
     replay = replay_lib.init(t.steps.buffer)
     for k in range(n_way):
         rs, replay, out = advance(t, rs, replay, jax.random.fold_in(key, k))
@@ -403,6 +403,6 @@ def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     assert grasped.tolist() == [0.0, 1.0] * 2
     assert np.asarray(rs.env.step_count).tolist() == [0, 1] * 2
     u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * N_LIFT)  # joint 0 beyond omega: every env calls the planner
-    rs, requests = t.steps.route(rs, jax.device_put(u, rs.option_action.sharding))
+    rs, requests = t.steps.decide.route(rs, jax.device_put(u, rs.option_action.sharding))
     assert np.asarray(requests.mask).tolist() == [True] * N_LIFT
     assert np.asarray(requests.attach).tolist() == [False, True] * 2

@@ -23,11 +23,11 @@ def test_trainers_of_the_same_shapes_share_their_compiled_steps(trainer):
     host_only = ["--seed", "7", "--start-steps", "10", "--eval-episodes", "8", "--planner-workers", "3"]
     other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", *host_only, "--log-dir", "x"]),
                           planner_pool=False)
-    assert other.steps is trainer.steps and other.steps.update is trainer.steps.update
+    assert other.steps is trainer.steps and other.steps.learn.update is trainer.steps.learn.update
     wider = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--update-chunk", "8", "--log-dir", "x"]),
                           planner_pool=False)
-    assert wider.steps is not trainer.steps and wider.steps.update is not trainer.steps.update
-    assert wider.steps.env is trainer.steps.env and wider.steps.step_envs is trainer.steps.step_envs
+    assert wider.steps is not trainer.steps and wider.steps.learn.update is not trainer.steps.learn.update
+    assert wider.steps.env is trainer.steps.env and wider.steps.advance.step_envs is trainer.steps.advance.step_envs
     # Built first by a config whose host-only planner settings differ, the shared steps hold the same Env (a
     # preset's planner workers used to key the Env, so the order of the Trainers decided which one it was).
     assert programs._env_preset(other.config.preset) == programs._env_preset(trainer.config.preset)
@@ -74,25 +74,26 @@ def test_every_system_traces_on_every_task(task):
         # `decide` = sample (per sampling mode; the warm-up flag is data) -> route: the route's shapes follow u's,
         # traced once (under eval_shape a stochastic sample's u would make it trace again: 8 s per IK system).
         for flags in ({}, {"deterministic": True}):
-            u = jax.eval_shape(functools.partial(steps.sample_actions, **flags), rs.env.obs, agent.policy_params,
+            u = jax.eval_shape(functools.partial(steps.decide.sample_actions, **flags), rs.env.obs, agent.policy_params,
                                key, stats.warmup)
             assert u.shape == (2, steps.spec.action_size) and u.dtype == jnp.float32
-        rs2, requests = jax.eval_shape(steps.route, rs, u)
+        rs2, requests = jax.eval_shape(steps.decide.route, rs, u)
         assert rs2.option_action.shape == (2, steps.spec.action_size)
         assert requests.goal.shape == (2, steps.env.dof)
-        target, stepping, q_ref = jax.eval_shape(steps.step_targets, rs)
+        target, stepping, q_ref = jax.eval_shape(steps.advance.step_targets, rs)
         assert target.shape == (2, steps.env.dof + steps.env.gripper_dim)
         assert stepping.shape == (2,) and q_ref.shape == (2, steps.env.dof)
         # `step_envs` returns the batch state and the step's results (the same fields, mjx_data dropped).
         env_state, stepped = rs.env, rs.env.replace(mjx_data=None)
-        rs3, replay3, stats3, out = jax.eval_shape(steps.finish_and_store, rs, replay, stats, env_state, stepped, key)
+        rs3, replay3, stats3, out = jax.eval_shape(steps.advance.finish_and_store, rs, replay, stats, env_state,
+                                                   stepped, key)
         assert out.option.action.shape == (2, steps.spec.action_size)
         assert out.reused_mask.shape == (2 * steps.spec.reused_per_path,)
         assert steps.spec.reused_per_path == (steps.spec.reuse_m if steps.spec.mode.uses_planner else 0)
         assert _signature(rs3) == _signature(rs) and _signature(stats3) == _signature(stats)
-        rs4, episodes, _, _ = jax.eval_shape(steps.finish_episodes, rs, env_state, stepped, key)
+        rs4, episodes, _, _ = jax.eval_shape(steps.advance.finish_episodes, rs, env_state, stepped, key)
         assert _signature(rs4) == _signature(rs) and episodes.mask.shape == (2,)
-        new_agent, stats4 = jax.eval_shape(steps.pay_debt, agent, replay3, stats3, key)
+        new_agent, stats4 = jax.eval_shape(steps.learn.pay_debt, agent, replay3, stats3, key)
         assert _signature(new_agent) == _signature(agent) and _signature(stats4) == _signature(stats)
 
 
