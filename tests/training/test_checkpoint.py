@@ -1,4 +1,4 @@
-"""`mopa_jax.checkpoint` on orbax-checkpoint: round trips, refusals, interrupted saves, other shardings."""
+"""`mopa_jax.training.checkpoint` on orbax-checkpoint: round trips, refusals, interrupted saves, other shardings."""
 
 from __future__ import annotations
 
@@ -19,9 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class State(NamedTuple):
@@ -186,7 +186,7 @@ NONE_READABLE = """
 import json, sys
 from pathlib import Path
 import jax.numpy as jnp, numpy as np
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 sys.path.insert(0, sys.argv[3])
 from test_checkpoint import damage
 
@@ -215,9 +215,9 @@ def test_when_no_checkpoint_can_be_read_the_error_is_one_line_and_nothing_else(t
     """Every checkpoint damaged: one line naming each and why; nothing on stderr. Without the file list (older
     checkpoints) orbax meets the damage itself, with dozens of reads in flight: TensorStore used to complete them
     into orbax's closed event loop, a `RuntimeError: Event loop is closed` traceback each (`_DrainingLoop`)."""
-    proc = subprocess.run([sys.executable, "-c", NONE_READABLE, str(tmp_path / "ckpt"), how, str(ROOT / "tests"),
-                           *([] if checked else ["unchecked"])], cwd=ROOT, env=_env(), capture_output=True, text=True,
-                          timeout=300)
+    proc = subprocess.run([sys.executable, "-c", NONE_READABLE, str(tmp_path / "ckpt"), how,
+                           str(ROOT / "tests" / "training"), *([] if checked else ["unchecked"])],
+                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert proc.stdout.startswith(f"error: no readable checkpoint in {tmp_path / 'ckpt'}: cannot read ")
     assert proc.stdout.count("\n") == 1 and proc.stdout.count("; cannot read ") == 1, proc.stdout
@@ -309,7 +309,7 @@ def test_a_process_killed_mid_save_leaves_a_loadable_checkpoint(tmp_path):
     """SIGKILL a process that saves a 32 MB tree in a loop, while a save is in progress."""
     proc = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
         import numpy as np
-        from mopa_jax import checkpoint as ckpt_lib
+        from mopa_jax.training import checkpoint as ckpt_lib
         for n in range(1000):
             ckpt_lib.save({str(tmp_path / 'ckpt')!r}, {{"x": np.full(4_000_000, n, np.float64)}}, {{"n": n}})
             print(n, flush=True)
@@ -333,7 +333,7 @@ RESHARD = """
 import sys
 import jax, jax.numpy as jnp, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-from mopa_jax import checkpoint as ckpt_lib
+from mopa_jax.training import checkpoint as ckpt_lib
 
 assert jax.device_count() == {devices}, jax.devices()
 mesh = Mesh(np.array(jax.devices()), ("d",))

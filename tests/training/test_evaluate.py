@@ -8,8 +8,10 @@ import shutil
 
 import pytest
 
-from mopa_jax import evaluate, plot, train
-from tests.test_train import TINY, _cwd
+from mopa_jax import plot
+
+from mopa_jax.training import evaluate, train
+from tests.training.tiny import TINY, _cwd
 
 # imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
@@ -17,7 +19,7 @@ pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """A 400-step run with the TINY shapes (compiles shared with tests/test_train.py) and a video every eval,
+    """A 400-step run with the TINY shapes (compiles shared with tests/training/test_train.py) and a video every eval,
     trained as the README's quick start is: `--log-dir` relative to the working directory."""
     base = tmp_path_factory.mktemp("eval")
     with _cwd(base):
@@ -102,8 +104,8 @@ def test_load_agent_reads_the_agent_alone(tiny_run):
     import jax
     import numpy as np
 
-    from mopa_jax import checkpoint as ckpt_lib
-    from mopa_jax.train_config import resolve_config
+    from mopa_jax.training import checkpoint as ckpt_lib
+    from mopa_jax.training.train_config import resolve_config
 
     ckpt_dir = tiny_run / "checkpoint"
     other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--replay-capacity", "30000",
