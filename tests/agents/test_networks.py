@@ -7,7 +7,7 @@ import pytest
 
 from mopa_jax.agents import networks as nets
 from mopa_jax.agents import sac
-from mopa_jax.train_config import FIXED_ON_RESUME, resolve_config
+from mopa_jax.training.train_config import FIXED_ON_RESUME, resolve_config
 
 OBS_SIZE, ACTION_SIZE, HIDDEN = 6, 3, (32, 32)
 
