@@ -12,20 +12,17 @@ Three checks on the trained agent:
    counting the env steps along planned paths too: the semi-MDP return of paper Sec. 3.2), averaged over the
    episodes that ended in success (a time-limit end is not terminal: the critic values the time after it).
 
-Measured (seed 0, 16-episode evaluations; calibration as mean Q vs mean discounted return over the successful
-calibration episodes): the code as it is, three runs: best success 0.9375, 0.9375 and 1.0; Q 60.3 vs 57.7 (27 of
-32 episodes, 4.4% apart), 66.7 vs 69.3 (31 of 32, 3.6%) and 68.6 vs 72.4 (32 of 32, 5.2%); the whole test 105-138 s
-with compiles cached. Broken once each:
-- SMDP discount (gamma per decision instead of gamma^H in `agents.sac.smdp_discount`): still learns (best 0.9375),
-  but Q 87.1 vs 63.9 (31 of 32: 36% over), so check 3 fails; a 30-40 env-step episode of ~7 decisions is valued
-  as if it lasted 7 steps.
-- planner routing (no action planned): evaluations 0.0 / 0.0 / 0.0, checks 1 and 2 fail.
-- SAC update (the actor never updated): 0.06 / 0.19 / 0.0, checks 1 and 2 fail.
-With the reproducible mode (c22a690, the same run every time), twice: 0.5 / 0.75 / 1.0, so checks 1 and 2 pass, but
-Q 53.3 vs 67.7 (31 of 32, 21% under), so check 3 fails on the unchanged code; gamma per decision: 0.25 / 0.75 /
-0.81, Q 83.9 vs 61.8 (30 of 32, 36% over), check 3 fails. With the evaluation batches (6c913e2: the trajectory
-differs, results/README.md): 0.25 / 0.75 / 0.125, check 2 fails on the unchanged code: the collapse of issue 37,
-which is not fixed.
+Measured on the reach2d preset as it is (critics with LayerNorm; reproducible mode, so the same run every time;
+seed 0, 16-episode evaluations; calibration as mean Q vs mean discounted return over the successful calibration
+episodes), 2026-12-24: 0.875 / 1.0 / 1.0 at 5,000 / 10,000 / 12,500 env steps, Q 72.96 vs 74.12 (32 of 32
+episodes, 1.6% under): every check passes; the whole test 171 s on the shared 2-core CPU. Broken once each:
+- SMDP discount (gamma per decision instead of gamma^H in `agents.sac.smdp_discount`): 1.0 / 1.0 / 1.0, but Q 89.8
+  vs 68.4 (32 of 32: 31% over), so check 3 fails; a 30-40 env-step episode of ~7 decisions is valued as if it
+  lasted 7 steps.
+- planner routing (no action planned): 0.0 / 0.0 / 0.0, checks 1 and 2 fail.
+- SAC update (the actor never updated): 0.0 / 0.0625 / 0.125, checks 1 and 2 fail.
+With the plain critics (`--no-critic-layer-norm`) check 3 failed (Q 21% under the return) and, at other code states,
+check 2 (results/README.md).
 """
 
 from __future__ import annotations
