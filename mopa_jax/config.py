@@ -183,9 +183,10 @@ def push2d_preset() -> TaskPreset:
 # Why Push, Assembly and 2D Reach turn `critic_layer_norm` on (not the paper's or the original code's critic): with
 # the plain critics, MoPA-SAC's Q on Sawyer Assembly (1,024 envs, one H200) grew from 20 to 35,000 in 640k env steps
 # while every episode's return was 0 (no return here exceeds 40 without the success bonus), alpha followed it to 50
-# and the policy stopped taking direct actions; with the LayerNorm, Q stayed within 0-20 over 1M env steps and direct
-# actions stayed at 30-60% of the transitions (Push: Q within 35-67 over 400k). On 2D Reach it keeps the learned
-# policy from falling back to aiming into the wall (results/README.md). Lift and 2D Push are unmeasured: off.
+# and the policy stopped taking direct actions; with the LayerNorm, Q stayed within 0-20 over 1M env steps and the
+# policy kept taking direct actions (Push: Q within 35-67 over 400k). On 2D Reach the critic's value of the first
+# decision then matches the return within 2% (21% under without) and all 10 seeds learn by 5,000 env steps (2 of
+# 10 without; results/README.md). Lift and 2D Push are unmeasured: off.
 _LAYER_NORM_CRITICS = True
 
 
