@@ -18,6 +18,7 @@ Only single-host runs are supported (`check_single_host`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -74,3 +75,22 @@ def replay_shardings(mesh: Mesh, replay: Any) -> Any:
     """Shardings of a `ReplayState`: rows split, `insert_pos` / `size` replicated."""
     rep = replicated(mesh)
     return replay.replace(data=jax.tree.map(lambda _: split_leading(mesh), replay.data), insert_pos=rep, size=rep)
+
+
+@dataclass(frozen=True)
+class Shardings:
+    """Where a training run's device state lives on `mesh`, decided once per config (`run_shardings`) and handed
+    to every compiled step of it."""
+
+    mesh: Mesh
+    replicated: NamedSharding  # the agent, the run statistics, PRNG keys
+    env_split: NamedSharding  # a batch's leading axis: actions, waypoint targets, a sampled replay batch
+    rollout: Any  # a RolloutState of shardings (`rollout_shardings`)
+    replay: Any  # a ReplayState of shardings (`replay_shardings`)
+
+
+def run_shardings(mesh: Mesh, rollout: Any, replay: Any) -> Shardings:
+    """The `Shardings` of a run on `mesh` whose rollout and replay states have the structure of `rollout` and
+    `replay` (shapes, e.g. from `jax.eval_shape`)."""
+    return Shardings(mesh=mesh, replicated=replicated(mesh), env_split=split_leading(mesh),
+                     rollout=rollout_shardings(mesh, rollout), replay=replay_shardings(mesh, replay))

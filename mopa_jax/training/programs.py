@@ -239,9 +239,7 @@ class DeviceSteps:
     networks: Any  # the agent's (`agents.Agent.make_networks`)
     agent_config: Any  # the agent's config (`agents.Agent.make_config`): SACConfig or TD3Config
     buffer: replay_lib.ReplayBuffer
-    mesh: jax.sharding.Mesh
-    replicated: jax.sharding.Sharding
-    replay_sharding: Any  # a pytree of shardings shaped like the replay
+    shardings: parallel.Shardings  # the mesh and where the rollout, the replay and the agent live on it
     eval_deterministic: bool
     update_chunk: int
     init_agent: Callable[[jax.Array], Any]
@@ -256,7 +254,7 @@ class DeviceSteps:
         agent = jax.eval_shape(self.init_agent, jax.random.PRNGKey(0))
         losses = jax.eval_shape(self.learn.update, agent, jax.eval_shape(self.init_replay), jax.random.PRNGKey(0))[1]
         return jax.device_put(RunStats.of_counters(counters, losses, start_steps, updates_per_transition),
-                              self.replicated)
+                              self.shardings.replicated)
 
 
 _DEVICE_STEPS: "OrderedDict[tuple, DeviceSteps]" = OrderedDict()
@@ -326,18 +324,16 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     key = jax.random.PRNGKey(0)
     keys = jax.eval_shape(functools.partial(jax.random.split, num=config.num_envs), key)
     env_shape = jax.eval_shape(reset.func.placeholders, keys, reset.keywords["time_limit"])[0]
-    rs_sharding = parallel.rollout_shardings(mesh, jax.eval_shape(functools.partial(rollout_of, env, spec),
-                                                                  env_shape, key))
-    replay_sharding = parallel.replay_shardings(mesh, jax.eval_shape(init_replay_fn))
-    replicated = parallel.replicated(mesh)
-    env_split = parallel.split_leading(mesh)
+    shardings = parallel.run_shardings(mesh, jax.eval_shape(functools.partial(rollout_of, env, spec), env_shape, key),
+                                       jax.eval_shape(init_replay_fn))
+    rs_sharding, replay_sharding = shardings.rollout, shardings.replay
+    replicated, env_split = shardings.replicated, shardings.env_split
     state_sharding = TrainState(agent=replicated, replay=replay_sharding, rs=rs_sharding, stats=replicated,
                                 key=replicated)
     update_many = functools.partial(agent.update_many, config=agent_config, num_updates=config.update_chunk,
                                     batch_sharding=env_split)
     return DeviceSteps(
-        env=env, spec=spec, networks=networks, agent_config=agent_config, buffer=buffer, mesh=mesh,
-        replicated=replicated, replay_sharding=replay_sharding,
+        env=env, spec=spec, networks=networks, agent_config=agent_config, buffer=buffer, shardings=shardings,
         eval_deterministic=algo.eval_deterministic, update_chunk=config.update_chunk,
         init_agent=functools.partial(agent.init, config=agent_config, obs_size=env.obs_size, action_size=action_size),
         # `init_rollout` as the task's reset (`compile_reset`: through the physics step, shared by every algorithm)

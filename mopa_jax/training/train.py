@@ -177,7 +177,7 @@ class Trainer:
         cfg, steps = self.config, self.steps
         key = jax.random.PRNGKey(cfg.seed)
         key, agent_key, roll_key = jax.random.split(key, 3)
-        agent = jax.device_put(steps.init_agent(agent_key), steps.replicated)
+        agent = jax.device_put(steps.init_agent(agent_key), steps.shardings.replicated)
         replay = steps.init_replay()
         counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
         if cfg.resume:
@@ -192,8 +192,8 @@ class Trainer:
             if restored.skipped:
                 print(f"warning: {fallback_line('--resume', restored)}", file=sys.stderr)
             agent, replay, key = restored.tree[AGENT_KEY], restored.tree["replay"], restored.tree["key"]
-            agent = jax.device_put(agent, steps.replicated)
-            replay = jax.device_put(replay, steps.replay_sharding)
+            agent = jax.device_put(agent, steps.shardings.replicated)
+            replay = jax.device_put(replay, steps.shardings.replay)
         rs = steps.init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
         stats = steps.init_stats(counters, cfg.start_steps, cfg.updates_per_transition)
         # The wall clock continues across --resume, and so does the best evaluation.
