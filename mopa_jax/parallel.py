@@ -31,16 +31,18 @@ ENV_AXIS = "envs"
 def resolve_devices(devices: int, num_envs: int, batch_size: int, replay_capacity: int) -> int:
     """The device count to use: `devices`, or all visible devices when 0.
 
-    Raises ValueError if it exceeds the visible devices or does not divide num_envs, batch_size and
-    replay_capacity (each is split evenly across devices).
+    Raises ValueError if it exceeds the visible devices or, for 0, if the visible count does not divide num_envs,
+    batch_size and replay_capacity (each is split evenly across devices). A config's own `devices` is checked
+    against those sizes where the config is (`TrainConfig`), not here.
     """
     visible = jax.local_device_count()
     n = devices or visible
     if n > visible:
         raise ValueError(f"devices = {n}, but only {visible} device(s) are visible")
-    for name, value in (("num_envs", num_envs), ("batch_size", batch_size), ("replay_capacity", replay_capacity)):
-        if value % n:
-            raise ValueError(f"devices = {n} must divide {name} = {value}")
+    if not devices:
+        for name, value in (("num_envs", num_envs), ("batch_size", batch_size), ("replay_capacity", replay_capacity)):
+            if value % n:
+                raise ValueError(f"the {n} visible devices (devices = 0) must divide {name} = {value}; set --devices")
     return n
 
 

@@ -141,3 +141,21 @@ def test_more_devices_than_visible_is_refused(tmp_path, capsys):
     assert train.main(["--num-envs", "8", "--devices", "8", "--log-dir", str(tmp_path / "x")]) == 2
     assert "only 1 device(s) are visible" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_all_visible_devices_must_divide_the_batch(monkeypatch):
+    """`--devices 0` takes every visible device; that count, known only on the machine, must divide the batch. An
+    explicit count is the config's to check (above)."""
+    import jax
+
+    from mopa_jax import parallel
+
+    monkeypatch.setattr(jax, "local_device_count", lambda: 4)  # the machine's count, as 4 GPUs would report it
+    assert parallel.resolve_devices(0, 8, 64, 100) == 4
+    with pytest.raises(ValueError, match=r"the 4 visible devices \(devices = 0\) must divide num_envs = 6"):
+        parallel.resolve_devices(0, 6, 64, 100)
+    with pytest.raises(ValueError, match="batch_size = 66"):
+        parallel.resolve_devices(0, 8, 66, 100)
+    assert parallel.resolve_devices(2, 6, 64, 100) == 2
+    with pytest.raises(ValueError, match="only 4 device"):
+        parallel.resolve_devices(8, 8, 64, 100)
