@@ -162,7 +162,7 @@ class TrainConfig:
       progress: show a progress bar.
       status_interval_s: print a one-line status (env steps, steps/s, training success, planner use, updates,
         the loop's time split) to stdout after the first loop iteration and then every this many seconds of wall
-        clock (`mopa_jax.status`); 0 = off.
+        clock (`training.status`); 0 = off.
       profile: block after every loop phase so metrics.csv's time_* split is exact (a little slower).
       reproducible: the same seed and flags give the same run (metrics.csv equal but for its timing columns): every
         plan is installed at the iteration that requested it, in request order (`planner_link.PlannerLink`,
