@@ -18,6 +18,7 @@ Only single-host runs are supported (`check_single_host`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -30,16 +31,18 @@ ENV_AXIS = "envs"
 def resolve_devices(devices: int, num_envs: int, batch_size: int, replay_capacity: int) -> int:
     """The device count to use: `devices`, or all visible devices when 0.
 
-    Raises ValueError if it exceeds the visible devices or does not divide num_envs, batch_size and
-    replay_capacity (each is split evenly across devices).
+    Raises ValueError if it exceeds the visible devices or, for 0, if the visible count does not divide num_envs,
+    batch_size and replay_capacity (each is split evenly across devices). A config's own `devices` is checked
+    against those sizes where the config is (`TrainConfig`), not here.
     """
     visible = jax.local_device_count()
     n = devices or visible
     if n > visible:
         raise ValueError(f"devices = {n}, but only {visible} device(s) are visible")
-    for name, value in (("num_envs", num_envs), ("batch_size", batch_size), ("replay_capacity", replay_capacity)):
-        if value % n:
-            raise ValueError(f"devices = {n} must divide {name} = {value}")
+    if not devices:
+        for name, value in (("num_envs", num_envs), ("batch_size", batch_size), ("replay_capacity", replay_capacity)):
+            if value % n:
+                raise ValueError(f"the {n} visible devices (devices = 0) must divide {name} = {value}; set --devices")
     return n
 
 
@@ -74,3 +77,22 @@ def replay_shardings(mesh: Mesh, replay: Any) -> Any:
     """Shardings of a `ReplayState`: rows split, `insert_pos` / `size` replicated."""
     rep = replicated(mesh)
     return replay.replace(data=jax.tree.map(lambda _: split_leading(mesh), replay.data), insert_pos=rep, size=rep)
+
+
+@dataclass(frozen=True)
+class Shardings:
+    """Where a training run's device state lives on `mesh`, decided once per config (`run_shardings`) and handed
+    to every compiled step of it."""
+
+    mesh: Mesh
+    replicated: NamedSharding  # the agent, the run statistics, PRNG keys
+    env_split: NamedSharding  # a batch's leading axis: actions, waypoint targets, a sampled replay batch
+    rollout: Any  # a RolloutState of shardings (`rollout_shardings`)
+    replay: Any  # a ReplayState of shardings (`replay_shardings`)
+
+
+def run_shardings(mesh: Mesh, rollout: Any, replay: Any) -> Shardings:
+    """The `Shardings` of a run on `mesh` whose rollout and replay states have the structure of `rollout` and
+    `replay` (shapes, e.g. from `jax.eval_shape`)."""
+    return Shardings(mesh=mesh, replicated=replicated(mesh), env_split=split_leading(mesh),
+                     rollout=rollout_shardings(mesh, rollout), replay=replay_shardings(mesh, replay))

@@ -113,7 +113,7 @@ def test_tiny_mopa_sac_run_on_4_devices(tmp_path):
             rs = trainer.steps.init_rollout(jax.random.PRNGKey(0))
         finally:
             trainer.close()
-        assert trainer.steps.mesh.size == 4
+        assert trainer.steps.shardings.mesh.size == 4
         assert len(rs.env.obs.sharding.device_set) == 4 and not rs.env.obs.sharding.is_fully_replicated
         rows = list(csv.DictReader(open({str(log_dir / "metrics.csv")!r})))
         last = rows[-1]
@@ -141,3 +141,21 @@ def test_more_devices_than_visible_is_refused(tmp_path, capsys):
     assert train.main(["--num-envs", "8", "--devices", "8", "--log-dir", str(tmp_path / "x")]) == 2
     assert "only 1 device(s) are visible" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_all_visible_devices_must_divide_the_batch(monkeypatch):
+    """`--devices 0` takes every visible device; that count, known only on the machine, must divide the batch. An
+    explicit count is the config's to check (above)."""
+    import jax
+
+    from mopa_jax import parallel
+
+    monkeypatch.setattr(jax, "local_device_count", lambda: 4)  # the machine's count, as 4 GPUs would report it
+    assert parallel.resolve_devices(0, 8, 64, 100) == 4
+    with pytest.raises(ValueError, match=r"the 4 visible devices \(devices = 0\) must divide num_envs = 6"):
+        parallel.resolve_devices(0, 6, 64, 100)
+    with pytest.raises(ValueError, match="batch_size = 66"):
+        parallel.resolve_devices(0, 8, 66, 100)
+    assert parallel.resolve_devices(2, 6, 64, 100) == 2
+    with pytest.raises(ValueError, match="only 4 device"):
+        parallel.resolve_devices(8, 8, 64, 100)
