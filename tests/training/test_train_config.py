@@ -135,8 +135,10 @@ def test_a_config_json_with_a_top_level_planner_group_is_a_one_line_error(tmp_pa
 
 
 def test_fixed_and_host_only_paths_name_config_fields():
-    # Every leaf of a TrainConfig: the flags' paths plus the three fields that have no flag.
-    leaves = set(FLAG_PATHS.values()) | {"preset.total_steps", "sac.reward_scale", "sac.discrete_actions"}
+    # Every leaf of a TrainConfig: the flags' paths plus the four fields that have no flag of their own (the SAC
+    # copies of the preset's reward scale and critic LayerNorm, the algorithm's discrete actions, the budget).
+    leaves = set(FLAG_PATHS.values()) | {"preset.total_steps", "sac.reward_scale", "sac.critic_layer_norm",
+                                         "sac.discrete_actions"}
     keyed = {path for path, _ in programs.device_key(resolve_config(TINY))}
     assert set(FIXED_ON_RESUME) <= keyed and set(programs.HOST_ONLY_FIELDS) <= leaves
     assert keyed | set(programs.HOST_ONLY_FIELDS) == leaves and not keyed & set(programs.HOST_ONLY_FIELDS)
