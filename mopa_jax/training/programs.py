@@ -261,14 +261,22 @@ _DEVICE_STEPS: "OrderedDict[tuple, DeviceSteps]" = OrderedDict()
 _DEVICE_STEPS_KEPT = 64
 
 
-def device_steps(config: TrainConfig) -> DeviceSteps:
+def device_steps(config: TrainConfig, num_devices: int | None = None) -> DeviceSteps:
     """The `DeviceSteps` of `config`, shared by every caller in this process whose config differs only in
     `HOST_ONLY_FIELDS`: each jitted step is traced (and compiled, or read from the persistent cache) once
     per process, not once per Trainer (tracing an MJX step alone takes 10-40 s on a 2-core CPU). The last
-    `_DEVICE_STEPS_KEPT` configurations are kept."""
+    `_DEVICE_STEPS_KEPT` configurations are kept.
+
+    `num_devices`: the device count `parallel.resolve_devices` gave for `config` (the CLI resolves it once, before
+    it claims the log dir, and hands it down); None resolves it here, on a first build."""
+    if num_devices is not None and config.devices and num_devices != config.devices:
+        raise ValueError(f"num_devices = {num_devices}, but the config asks for devices = {config.devices}")
     key = device_key(config)
     if key not in _DEVICE_STEPS:
-        _DEVICE_STEPS[key] = _build_device_steps(config)
+        if num_devices is None:
+            num_devices = parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
+                                                   config.replay_capacity)
+        _DEVICE_STEPS[key] = _build_device_steps(config, num_devices)
         while len(_DEVICE_STEPS) > _DEVICE_STEPS_KEPT:
             _DEVICE_STEPS.popitem(last=False)
     _DEVICE_STEPS.move_to_end(key)
@@ -296,7 +304,7 @@ def _env_preset(preset: Any) -> Any:
     return preset.replace(planner=dataclasses.replace(preset.planner, **{n: getattr(default, n) for n in names}))
 
 
-def _build_device_steps(config: TrainConfig) -> DeviceSteps:
+def _build_device_steps(config: TrainConfig, num_devices: int) -> DeviceSteps:
     preset = config.preset
     algo = config.algorithm
     task_options = ({} if config.obstacles else {"obstacles": False}) | {"physics": config.physics}
@@ -315,8 +323,7 @@ def _build_device_steps(config: TrainConfig) -> DeviceSteps:
     # Data parallelism (`parallel`): a 1-D mesh of `devices` devices (a no-op for one); the env batch and
     # the replay rows are split across it, the agent is replicated, jit partitions the steps.
     parallel.check_single_host()
-    mesh = parallel.make_mesh(parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
-                                                       config.replay_capacity))
+    mesh = parallel.make_mesh(num_devices)
     init_replay_fn = functools.partial(replay_lib.init, buffer)
     # The rollout layout from the reset's placeholder states (the reset's output has their layout: the physics
     # step maps a batch state to one of the same types), so no MJX program is traced for it.

@@ -115,12 +115,13 @@ class Trainer:
     pool); `evaluator`; `pool`; `timer`.
     """
 
-    def __init__(self, config: TrainConfig, planner_pool: bool = True):
+    def __init__(self, config: TrainConfig, planner_pool: bool = True, num_devices: int | None = None):
         """Build the steps of `config` (`programs.device_steps`: shared with earlier Trainers of the same shapes in
         this process); `planner_pool=False` starts no planner workers (for inspecting shapes or restoring a
-        checkpoint; `run` then cannot plan)."""
+        checkpoint; `run` then cannot plan); `num_devices`: the device count already resolved for `config`
+        (`parallel.resolve_devices`, as `main` does), or None to resolve it there."""
         self.config = config
-        self.steps = steps = device_steps(config)
+        self.steps = steps = device_steps(config, num_devices)
         self.timer = PhaseTimer()  # host seconds per loop phase: since the last eval row, and in all
         self.videos = EvalVideos(steps.env, Path(config.log_dir), config.video_every, config.eval_interval)
         self.pool = None
@@ -413,6 +414,8 @@ def main(argv: list[str] | None = None) -> int:
     mopa_jax.enable_compilation_cache()
     try:
         config = resolve_config(sys.argv[1:] if argv is None else argv)
+        # The device count, resolved once: a bad one is refused before the log dir is claimed, and the steps'
+        # build takes it from here (`Trainer(num_devices=...)`).
         num_devices = parallel.resolve_devices(config.devices, config.num_envs, config.sac.batch_size,
                                                config.replay_capacity)
         config = prepare_log_dir(config)  # from here on this process owns the log dir (released below)
@@ -434,7 +437,7 @@ def _train(config: TrainConfig, num_devices: int) -> int:
           file=sys.stderr)
     trainer = None
     try:
-        trainer = Trainer(config)
+        trainer = Trainer(config, num_devices=num_devices)
         trainer.run()
     except TrainingError as err:
         print(f"error: {err}", file=sys.stderr)

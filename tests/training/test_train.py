@@ -8,13 +8,16 @@ import multiprocessing as mp
 import os
 import signal
 import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mopa_jax import parallel
 from mopa_jax.training import checkpoint as ckpt_lib
 from mopa_jax.training import evaluate
+from mopa_jax.training import programs
 from mopa_jax.training import run_dir
 from mopa_jax.training import status as status_lib
 from mopa_jax.training import train
@@ -391,6 +394,24 @@ def test_sac_baseline_never_plans(tmp_path, capsys):
     assert float(last["mp_fraction"]) == 0.0
 
 
+def test_main_resolves_the_device_count_once(tmp_path, monkeypatch, capsys):
+    """`main` resolves the device count before it claims the log dir and hands it to the steps' build, which does
+    not resolve it again (with the build cache emptied, so this run builds its steps)."""
+    calls = []
+    resolve = parallel.resolve_devices
+
+    def counted(*args):
+        calls.append(args)
+        return resolve(*args)
+
+    monkeypatch.setattr(parallel, "resolve_devices", counted)
+    monkeypatch.setattr(programs, "_DEVICE_STEPS", OrderedDict())  # restored after the test: the shared steps stay
+    rc = train.main(TINY + ["--algo", "sac", "--total-steps", "8", "--log-dir", str(tmp_path / "run")])
+    assert rc == 0, capsys.readouterr().err
+    assert calls == [(0, 4, 64, 20000)]
+    assert len(programs._DEVICE_STEPS) == 1
+
+
 def test_progress_bar_keeps_the_total_after_a_resume(capsys):
     bar = train._progress(1500, 1048, True)
     for _ in range(120):  # 4 envs per iteration: the last one passes the total
@@ -401,7 +422,7 @@ def test_progress_bar_keeps_the_total_after_a_resume(capsys):
 
 
 def test_ctrl_c_while_starting_up_is_one_line(tmp_path, monkeypatch, capsys):
-    def interrupted_build(config):  # Ctrl-C while the Trainer builds (before the loop's handler is set)
+    def interrupted_build(config, **_):  # Ctrl-C while the Trainer builds (before the loop's handler is set)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(train, "Trainer", interrupted_build)
