@@ -79,7 +79,7 @@ def value_calibration(trainer: train.Trainer, agent, seed: int = 0) -> dict[str,
     """Per first episode of rounds of the trainer's evaluation (MIN_CALIBRATION_ROUNDS, then more until
     MIN_CALIBRATION_EPISODES succeeded, at most MAX_CALIBRATION_ROUNDS): the critic's estimate of its first decision
     `q` (mean of the twin critics), its scaled discounted return `g` and its `success`."""
-    steps, n = trainer.steps, trainer.config.num_envs
+    steps, n = trainer.device_steps, trainer.config.num_envs
     evaluator = Evaluator(steps, trainer.link, n, n)
     out = {"q": [], "g": [], "success": []}
     for r in range(MAX_CALIBRATION_ROUNDS):
@@ -111,7 +111,7 @@ def test_mopa_sac_learns_reach2d(tmp_path):
     trainer = train.Trainer(cfg)
     try:
         trainer.run()
-        agent, _ = load_agent(trainer.steps, tmp_path / "checkpoint")
+        agent, _ = load_agent(trainer.device_steps, tmp_path / "checkpoint")
         cal = value_calibration(trainer, agent)
     finally:
         trainer.close()

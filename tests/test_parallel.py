@@ -110,10 +110,10 @@ def test_tiny_mopa_sac_run_on_4_devices(tmp_path):
         trainer = train.Trainer(config)
         try:
             trainer.run()
-            rs = trainer.steps.init_rollout(jax.random.PRNGKey(0))
+            rs = trainer.device_steps.init_rollout(jax.random.PRNGKey(0))
         finally:
             trainer.close()
-        assert trainer.steps.shardings.mesh.size == 4
+        assert trainer.device_steps.shardings.mesh.size == 4
         assert len(rs.env.obs.sharding.device_set) == 4 and not rs.env.obs.sharding.is_fully_replicated
         rows = list(csv.DictReader(open({str(log_dir / "metrics.csv")!r})))
         last = rows[-1]

@@ -126,7 +126,7 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
 
     trainer = Trainer(config)
     try:
-        agent, meta = load_agent(trainer.steps, ckpt_dir, log=log)
+        agent, meta = load_agent(trainer.device_steps, ckpt_dir, log=log)
         steps = meta.get("counters", {}).get("env_steps", "?")
         log(f"evaluating {config.algo} on {config.env} from {ckpt_dir} (env step {steps}): "
             f"{config.eval_episodes} episodes, {config.num_envs} envs")
@@ -139,7 +139,8 @@ def evaluate(checkpoint: str | Path, episodes: int | None = None, video: str | P
         from mopa_jax.envs.render import RenderUnavailable
 
         try:
-            metrics["video"] = str(write_video(trainer.steps.env, recorder, video, fps=fps, width=width, height=height))
+            metrics["video"] = str(write_video(trainer.device_steps.env, recorder, video, fps=fps, width=width,
+                                               height=height))
         except RenderUnavailable as err:
             metrics["video_skipped"] = f"video skipped: {err} (set MUJOCO_GL=egl or osmesa; Debian packages " \
                                        f"libegl1 / libosmesa6)"

@@ -63,7 +63,7 @@ class Evaluator:
     """Evaluation episodes of a config's compiled steps.
 
     Args:
-      steps: the `programs.DeviceSteps` (its `eval_deterministic`, `train_config.Algorithm.eval_deterministic`,
+      device_steps: the `programs.DeviceSteps` (its `eval_deterministic`, `train_config.Algorithm.eval_deterministic`,
         picks the policy's sampling mode: the MoPA-SAC scripts evaluate the stochastic policy, the SAC baselines
         and TD3 the deterministic one).
       link: the trainer's `PlannerLink` (None: no planner).
@@ -73,9 +73,9 @@ class Evaluator:
       policies: the policies one `run_many` call takes.
     """
 
-    def __init__(self, steps: "DeviceSteps", link: "PlannerLink | None", num_envs: int, episodes: int,
+    def __init__(self, device_steps: "DeviceSteps", link: "PlannerLink | None", num_envs: int, episodes: int,
                  policies: int = 0):
-        self.steps, self.link, self.num_envs, self.episodes = steps, link, num_envs, episodes
+        self.device_steps, self.link, self.num_envs, self.episodes = device_steps, link, num_envs, episodes
         self.policies = policies_per_batch(num_envs, episodes, policies)
 
     def run(self, agent_state: Any, key: jax.Array, on_step: Callable[..., None] | None = None) -> dict[str, float]:
@@ -112,7 +112,7 @@ class Evaluator:
         [k group, (k + 1) group) acting with policy k of `stacked_params`; the outstanding plans are then
         waited for and dropped. Returns (first episodes per field, key, env steps of the round whose contact
         budget may have dropped a contact: `rollout.StepOutput.contact_overflow`, env steps of the round)."""
-        n, steps = self.num_envs, self.steps
+        n, steps = self.num_envs, self.device_steps
         key, init_key = jax.random.split(key)
         rs = steps.init_rollout(init_key, n)
         if active < n:

@@ -70,7 +70,8 @@ from mopa_jax.training import status as status_lib
 from mopa_jax.training.evaluator import Evaluator
 from mopa_jax.training.metrics import Counters, EvalVideos, PhaseTimer, TensorBoard, Window, append_csv, eval_row
 from mopa_jax.training.planner_link import TRAIN_ID_OFFSET, Lane, PlannerLink, start_pool
-from mopa_jax.training.programs import TrainState, device_steps
+from mopa_jax.training import programs
+from mopa_jax.training.programs import TrainState
 from mopa_jax.training.run_dir import TrainingError, fallback_line, prepare_log_dir, release
 from mopa_jax.training.train_config import TrainConfig, resolve_config
 
@@ -111,7 +112,7 @@ class PendingEval:
 class Trainer:
     """Builds the device steps, planner pool and evaluator of a `TrainConfig`, and runs the loop.
 
-    Attributes: `config`; `steps` (`programs.DeviceSteps`); `link` (`PlannerLink`, None without a planner or
+    Attributes: `config`; `device_steps` (`programs.DeviceSteps`); `link` (`PlannerLink`, None without a planner or
     pool); `evaluator`; `pool`; `timer`.
     """
 
@@ -121,23 +122,24 @@ class Trainer:
         checkpoint; `run` then cannot plan); `num_devices`: the device count already resolved for `config`
         (`parallel.resolve_devices`, as `main` does), or None to resolve it there."""
         self.config = config
-        self.steps = steps = device_steps(config, num_devices)
+        self.device_steps = device_steps = programs.device_steps(config, num_devices)
         self.timer = PhaseTimer()  # host seconds per loop phase: since the last eval row, and in all
-        self.videos = EvalVideos(steps.env, Path(config.log_dir), config.video_every, config.eval_interval)
+        self.videos = EvalVideos(device_steps.env, Path(config.log_dir), config.video_every, config.eval_interval)
         self.pool = None
         self.link: PlannerLink | None = None
-        if steps.spec.mode.uses_planner and planner_pool:
-            self.pool = start_pool(config, steps.env)
-            self.link = PlannerLink(self.pool, steps.decide.receive, steps.spec.max_path_len, steps.env.horizon,
-                                    steps.env.dof, wait_s=5.0 * config.planner.time_limit + 5.0,
+        if device_steps.spec.mode.uses_planner and planner_pool:
+            self.pool = start_pool(config, device_steps.env)
+            self.link = PlannerLink(self.pool, device_steps.decide.receive, device_steps.spec.max_path_len,
+                                    device_steps.env.horizon, device_steps.env.dof,
+                                    wait_s=5.0 * config.planner.time_limit + 5.0,
                                     ordered=config.is_reproducible)
-        self.evaluator = Evaluator(steps, self.link, config.eval_envs or config.num_envs, config.eval_episodes,
+        self.evaluator = Evaluator(device_steps, self.link, config.eval_envs or config.num_envs, config.eval_episodes,
                                    config.eval_batch)
 
     def run(self) -> Path:
         """Train until `total_steps` env steps (or Ctrl-C / `max_minutes`); returns the log dir."""
         cfg = self.config
-        if self.steps.spec.mode.uses_planner and self.pool is None:
+        if self.device_steps.spec.mode.uses_planner and self.pool is None:
             raise RuntimeError(f"{cfg.algo} needs the planner pool: build the Trainer with planner_pool=True")
         log_dir = Path(cfg.log_dir)
         ckpt_dir = log_dir / "checkpoint"
@@ -175,11 +177,11 @@ class Trainer:
 
     def start(self, ckpt_dir: Path) -> tuple[TrainState, RunLog]:
         """A fresh agent, replay and rollout, or with `resume` the checkpoint's agent, replay, key and counters."""
-        cfg, steps = self.config, self.steps
+        cfg, device_steps = self.config, self.device_steps
         key = jax.random.PRNGKey(cfg.seed)
         key, agent_key, roll_key = jax.random.split(key, 3)
-        agent = jax.device_put(steps.init_agent(agent_key), steps.shardings.replicated)
-        replay = steps.init_replay()
+        agent = jax.device_put(device_steps.init_agent(agent_key), device_steps.shardings.replicated)
+        replay = device_steps.init_replay()
         counters = Counters(next_eval=cfg.eval_interval, next_ckpt=cfg.ckpt_interval)
         if cfg.resume:
             try:  # the newest checkpoint that can be read, with one line if that is not the newest
@@ -193,10 +195,10 @@ class Trainer:
             if restored.skipped:
                 print(f"warning: {fallback_line('--resume', restored)}", file=sys.stderr)
             agent, replay, key = restored.tree[AGENT_KEY], restored.tree["replay"], restored.tree["key"]
-            agent = jax.device_put(agent, steps.shardings.replicated)
-            replay = jax.device_put(replay, steps.shardings.replay)
-        rs = steps.init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
-        stats = steps.init_stats(counters, cfg.start_steps, cfg.updates_per_transition)
+            agent = jax.device_put(agent, device_steps.shardings.replicated)
+            replay = jax.device_put(replay, device_steps.shardings.replay)
+        rs = device_steps.init_rollout(roll_key if not cfg.resume else jax.random.fold_in(key, 1))
+        stats = device_steps.init_stats(counters, cfg.start_steps, cfg.updates_per_transition)
         # The wall clock continues across --resume, and so does the best evaluation.
         return (TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key),
                 RunLog(counters=counters, lane=Lane(TRAIN_ID_OFFSET), start_wall=time.time() - counters.wall_s,
@@ -207,17 +209,17 @@ class Trainer:
         while `RunStats.warmup`) -> plan -> advance with the replay insert -> the updates the debt pays for. Reads
         nothing back but, with a planner, the requests and the "finite" flag (a non-finite loss stops the run here).
         Returns the new state and the env steps it took."""
-        steps, timer = self.steps, self.timer
+        device_steps, timer = self.device_steps, self.timer
         key, k_decide, k_advance, k_update = jax.random.split(state.key, 4)
         timer.start()
-        rs, requests = collect.decide(steps, state.rs, state.agent.policy_params, k_decide, state.stats.warmup)
+        rs, requests = collect.decide(device_steps, state.rs, state.agent.policy_params, k_decide, state.stats.warmup)
         rs, finite = collect.plan(self.link, log.lane, rs, requests, log.counters, timer, read_with=state.stats.finite)
         if finite is not None and not finite:
             self._stop_non_finite(ckpt_dir, state, log)
         stepped = self.config.num_envs - len(log.lane.waiting)  # every env not waiting for a plan steps
-        rs, replay, stats, _ = collect.advance_and_store(steps, rs, state.replay, state.stats, k_advance)
+        rs, replay, stats, _ = collect.advance_and_store(device_steps, rs, state.replay, state.stats, k_advance)
         self._profile_lap("env_step", rs)
-        agent, stats = steps.learn.pay_debt(state.agent, replay, stats, k_update)
+        agent, stats = device_steps.learn.pay_debt(state.agent, replay, stats, k_update)
         self._profile_lap("update", stats)
         log.counters.env_steps += stepped
         return TrainState(agent=agent, replay=replay, rs=rs, stats=stats, key=key), stepped
@@ -229,7 +231,7 @@ class Trainer:
         k = cfg.iterations_per_call
         if self.link is None and k > 1 and min(c.next_eval, c.next_ckpt, cfg.steps) - c.env_steps >= k * cfg.num_envs:
             self.timer.start()
-            state = self.steps.learn.run_iterations(state, k)
+            state = self.device_steps.learn.run_iterations(state, k)
             self._profile_lap("env_step", state)
             c.env_steps += k * cfg.num_envs  # every env steps in every iteration without a planner
             return state, k * cfg.num_envs
@@ -321,7 +323,7 @@ class Trainer:
         now = _snapshot(log, self.timer)
         _print_status(bar, self.config.progress, status_lib.status_line(
             log.status_prev, now, elapsed_s=time.time() - log.start_wall, total_steps=self.config.steps,
-            planner=self.steps.spec.mode.uses_planner, q_bound=self.config.q_bound))
+            planner=self.device_steps.spec.mode.uses_planner, q_bound=self.config.q_bound))
         log.status_prev, log.status_last = now, now.clock
 
     def _save(self, ckpt_dir: Path, state: TrainState, log: RunLog) -> None:

@@ -33,8 +33,8 @@ def _stored_in(log_dir: Path, argv: list[str]) -> replay_lib.Transition:
     """The transitions in the final checkpoint of the run in `log_dir` (rows [0, size) of the replay)."""
     trainer = train.Trainer(resolve_config(argv + ["--log-dir", "unused"]), planner_pool=False)
     try:
-        template = {"agent": trainer.steps.init_agent(jax.random.PRNGKey(0)),
-                    "replay": replay_lib.init(trainer.steps.buffer),
+        template = {"agent": trainer.device_steps.init_agent(jax.random.PRNGKey(0)),
+                    "replay": replay_lib.init(trainer.device_steps.buffer),
                     "key": jax.random.PRNGKey(0)}
     finally:
         trainer.close()
@@ -73,10 +73,12 @@ def test_no_obstacles_builds_the_uncluttered_task():
     cluttered = train.Trainer(resolve_config(["--env", "sawyer_assembly", "--algo", "sac", "--log-dir", "x"]))
     clean = train.Trainer(resolve_config(["--env", "sawyer_assembly", "--algo", "sac", "--no-obstacles",
                                           "--log-dir", "x"]))
-    assert clean.steps.env.mj_model.nbody < cluttered.steps.env.mj_model.nbody
-    assert clean.steps.env.obs_size == cluttered.steps.env.obs_size
-    names = {m.steps.env.mj_model.body(i).name for m in (cluttered,) for i in range(m.steps.env.mj_model.nbody)}
-    clean_names = {clean.steps.env.mj_model.body(i).name for i in range(clean.steps.env.mj_model.nbody)}
+    assert clean.device_steps.env.mj_model.nbody < cluttered.device_steps.env.mj_model.nbody
+    assert clean.device_steps.env.obs_size == cluttered.device_steps.env.obs_size
+    names = {m.device_steps.env.mj_model.body(i).name for m in (cluttered,)
+             for i in range(m.device_steps.env.mj_model.nbody)}
+    clean_names = {clean.device_steps.env.mj_model.body(i).name
+                   for i in range(clean.device_steps.env.mj_model.nbody)}
     assert {"0_part0", "1_part1", "2_part2"} <= names and not {"0_part0", "1_part1", "2_part2"} & clean_names
 
 
@@ -108,8 +110,9 @@ def test_sac_large_never_plans_and_stores_multi_step_options(tmp_path):
 
 def test_sac_large_h1_flag_reaches_the_collector():
     t = train.Trainer(resolve_config(TINY + ["--algo", "sac_large", "--sac-large-h1", "--log-dir", "x"]))
-    assert t.steps.spec.mode.store_h1 and t.steps.spec.mode.SPLITS_LARGE and not t.steps.spec.mode.uses_planner
-    np.testing.assert_allclose(float(t.steps.spec.space.omega), 0.2 / 1.2)  # linear u * dq_mp: dq_step / dq_mp
+    mode = t.device_steps.spec.mode
+    assert mode.store_h1 and mode.SPLITS_LARGE and not mode.uses_planner
+    np.testing.assert_allclose(float(t.device_steps.spec.space.omega), 0.2 / 1.2)  # linear u * dq_mp: dq_step / dq_mp
 
 
 # ---- MoPA-TD3 ------------------------------------------------------------------------------------

@@ -17,12 +17,12 @@ from tests.training.tiny import SAWYER_TINY, TINY
 
 def fresh_stats(trainer, transitions: int = 0):
     """The device `RunStats` of a run that has stored `transitions` (warm-up of 0 steps, one update each)."""
-    return trainer.steps.init_stats(Counters(transitions=transitions), 0, 1.0)
+    return trainer.device_steps.init_stats(Counters(transitions=transitions), 0, 1.0)
 
 
 def advance(trainer, rs, replay, key):
     """Training's advance (`collect.advance_and_store`) from fresh statistics: (rs, replay, step output)."""
-    rs, replay, _, out = collect.advance_and_store(trainer.steps, rs, replay, fresh_stats(trainer), key)
+    rs, replay, _, out = collect.advance_and_store(trainer.device_steps, rs, replay, fresh_stats(trainer), key)
     return rs, replay, out
 
 
@@ -51,21 +51,22 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     from mopa_jax.action_space import inverse_rescale_action
     from mopa_jax.rollout import FOLLOW, WAIT
 
-    env, gamma = trainer.steps.env, trainer.steps.spec.gamma
+    env, gamma = trainer.device_steps.env, trainer.device_steps.spec.gamma
     key = jax.random.PRNGKey(3)
-    rs = trainer.steps.init_rollout(key)
-    params = trainer.steps.networks.init_policy(key)
+    rs = trainer.device_steps.init_rollout(key)
+    params = trainer.device_steps.networks.init_policy(key)
     # Force env 0 to the planner branch with a large action, the others direct.
-    rs, req = collect.decide(trainer.steps, rs, params, key, random_actions=True)
+    rs, req = collect.decide(trainer.device_steps, rs, params, key, random_actions=True)
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True),
                     option_action=rs.option_action.at[0].set(jnp.full((4,), 0.9)))
     q0 = np.asarray(rs.path[0, 0])
     n_way = 6
-    path = np.zeros((4, trainer.steps.spec.max_path_len + 1, 4), np.float32)
+    path = np.zeros((4, trainer.device_steps.spec.max_path_len + 1, 4), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.0, 0.0, 0.0, 0.5])
-    rs = trainer.steps.decide.receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path), jnp.array([n_way, 1, 1, 1]))
+    rs = trainer.device_steps.decide.receive(rs, jnp.array([0, 4, 4, 4]), jnp.asarray(path),
+                                             jnp.array([n_way, 1, 1, 1]))
     assert int(rs.mode[0]) == FOLLOW
-    replay = replay_lib.init(trainer.steps.buffer)
+    replay = replay_lib.init(trainer.device_steps.buffer)
     outs, own_rewards, own_obs = [], [], [np.asarray(rs.env.obs[0])]
     for k in range(n_way):
         rs, replay, out = advance(trainer, rs, replay, jax.random.fold_in(key, k))
@@ -86,7 +87,7 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
     # 0.01 rad of the path's end after 6 steps of 0.083 rad (reach2d's servo does ~87% of a step in one env step).
     np.testing.assert_allclose(_joints(own_obs[-1]), path[0, n_way], atol=0.01)
     # Reused sub-segments come only from env 0 (the planner path), each with 1 <= H <= 6.
-    m = trainer.steps.spec.reused_per_path
+    m = trainer.device_steps.spec.reused_per_path
     mask = np.asarray(last.reused_mask).reshape(4, m)
     assert mask[0].any() and not mask[1:].any()
     reused = jax.tree.map(lambda x: np.asarray(x).reshape((4, m) + x.shape[1:])[0][mask[0]], last.reused)
@@ -98,8 +99,8 @@ def test_a_planned_path_becomes_one_smdp_transition_plus_reused_segments(trainer
         assert 0 <= n < k <= n_way and steps == k - n
         np.testing.assert_allclose(_joints(obs), path[0, n], atol=0.01)  # the arm was at waypoint n
         np.testing.assert_allclose(reward, sum(gamma ** (i - n) * own_rewards[i] for i in range(n, k)), rtol=1e-5)
-        np.testing.assert_allclose(action, inverse_rescale_action(path[0, k] - path[0, n], trainer.steps.spec.space),
-                                   atol=1e-5)
+        np.testing.assert_allclose(action, inverse_rescale_action(path[0, k] - path[0, n],
+                                                                  trainer.device_steps.spec.space), atol=1e-5)
     # The replay holds what the steps stored (`advance` stores into the replay it is given; each call counted
     # its own transitions from fresh statistics): every option and reused segment of the 6 steps.
     assert int(replay.size) == sum(int(np.sum(o.option_mask)) + int(np.sum(o.reused_mask)) for o in outs) > 0
@@ -110,7 +111,7 @@ def placed_like_the_trainer(trainer, rs):
     again for other input shardings (the physics step is the costly one)."""
     import jax
 
-    ref = trainer.steps.init_rollout(jax.random.PRNGKey(0))
+    ref = trainer.device_steps.init_rollout(jax.random.PRNGKey(0))
     return jax.device_put(rs, jax.tree.map(lambda x: x.sharding, ref))
 
 
@@ -121,7 +122,7 @@ def _all_holding(trainer, rs, step_count=None):
     from mopa_jax.rollout import FOLLOW
 
     n = rs.mode.shape[0]
-    q = rs.env.mjx_data.qpos[:, trainer.steps.env.robot_qpos_ids]
+    q = rs.env.mjx_data.qpos[:, trainer.device_steps.env.robot_qpos_ids]
     env = rs.env if step_count is None else rs.env.replace(step_count=jnp.full((n,), step_count, jnp.int32))
     rs = rs.replace(env=env, mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
                     path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
@@ -140,13 +141,13 @@ def test_contact_budget_overflows_are_counted_for_stepping_envs_only(trainer):
     from mopa_jax.rollout import WAIT
 
     key = jax.random.PRNGKey(6)
-    rs = _all_holding(trainer, trainer.steps.init_rollout(key))
+    rs = _all_holding(trainer, trainer.device_steps.init_rollout(key))
     rs = placed_like_the_trainer(trainer, rs.replace(mode=rs.mode.at[3].set(WAIT)))  # env 3 waits for a plan
-    target, stepping, q_ref = trainer.steps.advance.step_targets(rs)
+    target, stepping, q_ref = trainer.device_steps.advance.step_targets(rs)
     assert np.asarray(stepping).tolist() == [True, True, True, False]
-    env_state, stepped = trainer.steps.advance.step_envs(rs.env, target, stepping, q_ref)
+    env_state, stepped = trainer.device_steps.advance.step_envs(rs.env, target, stepping, q_ref)
     stepped = stepped.replace(contact_overflow=jnp.array([True, False, True, True]))
-    _, _, stats, out = trainer.steps.advance.finish_and_store(rs, replay_lib.init(trainer.steps.buffer),
+    _, _, stats, out = trainer.device_steps.advance.finish_and_store(rs, replay_lib.init(trainer.device_steps.buffer),
                                                               fresh_stats(trainer), env_state, stepped, key)
     assert int(out.contact_overflow) == 2
     # ... and the device statistics count them with the step's env steps.
@@ -166,12 +167,12 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
     from mopa_jax.rollout import finish_step
 
     key = jax.random.PRNGKey(5)
-    rs = _all_holding(trainer, trainer.steps.init_rollout(key), step_count=trainer.steps.env.horizon - 1)
-    target, stepping, q_ref = trainer.steps.advance.step_targets(rs)
-    env_state, stepped = trainer.steps.advance.step_envs(rs.env, target, stepping, q_ref)
+    rs = _all_holding(trainer, trainer.device_steps.init_rollout(key), step_count=trainer.device_steps.env.horizon - 1)
+    target, stepping, q_ref = trainer.device_steps.advance.step_targets(rs)
+    env_state, stepped = trainer.device_steps.advance.step_envs(rs.env, target, stepping, q_ref)
     assert np.all(np.asarray(stepped.done)) and np.all(np.asarray(stepped.truncated))
     assert not np.any(np.asarray(stepped.success))
-    _, _, _, out = trainer.steps.advance.finish_and_store(rs, replay_lib.init(trainer.steps.buffer),
+    _, _, _, out = trainer.device_steps.advance.finish_and_store(rs, replay_lib.init(trainer.device_steps.buffer),
                                                           fresh_stats(trainer), env_state, stepped, key)
     assert np.all(np.asarray(out.option_mask)) and np.all(np.asarray(out.episodes.mask))
     np.testing.assert_array_equal(np.asarray(out.option.done), 0.0)
@@ -182,10 +183,11 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
     np.testing.assert_allclose(np.asarray(y), 0.5 * np.asarray(out.option.reward) + 0.99 * 2.0, rtol=1e-6)
 
     terminal = train.Trainer(resolve_config(TINY + ["--timeout-terminal", "--log-dir", "unused"]), planner_pool=False)
-    assert terminal.steps.spec.timeout_terminal
+    assert terminal.device_steps.spec.timeout_terminal
     # The same bookkeeping with the flag (reuse off: a smaller program to compile; no planner path here).
-    spec = dataclasses.replace(trainer.steps.spec, timeout_terminal=terminal.steps.spec.timeout_terminal, reuse_m=0)
-    _, out_t = jax.jit(functools.partial(finish_step, trainer.steps.env, spec))(rs, env_state, stepped, key)
+    spec = dataclasses.replace(trainer.device_steps.spec, timeout_terminal=terminal.device_steps.spec.timeout_terminal,
+                               reuse_m=0)
+    _, out_t = jax.jit(functools.partial(finish_step, trainer.device_steps.env, spec))(rs, env_state, stepped, key)
     np.testing.assert_array_equal(np.asarray(out_t.option.done), 1.0)
     np.testing.assert_allclose(np.asarray(out_t.option.reward), np.asarray(out.option.reward))
 
@@ -203,9 +205,9 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     from mopa_jax.planner.planner import PlanResult, PlanStatus
     from mopa_jax.rollout import FOLLOW, WAIT
 
-    env = trainer.steps.env
+    env = trainer.device_steps.env
     key = jax.random.PRNGKey(8)
-    rs = trainer.steps.init_rollout(key)
+    rs = trainer.device_steps.init_rollout(key)
     u = jnp.array([[0.95, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, -0.9]] + [[0.0] * 4] * 2)
     rs = _all_holding(trainer, rs).replace(
         mode=jnp.array([WAIT, WAIT, FOLLOW, FOLLOW]), from_planner=jnp.array([True, True, False, False]),
@@ -216,7 +218,7 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     failed = MotionPlanner(env.planner_spec(), invalid_target="naive").plan(qpos[0], q[0] + [0.4, 0, 0, 0])
     assert failed.status is PlanStatus.FAILED
     # Env 1: a (made-up) plan of more waypoints than the buffer (= the 60-step horizon) holds.
-    length = trainer.steps.spec.max_path_len
+    length = trainer.device_steps.spec.max_path_len
     assert length == env.horizon == 60
     long_path = q[1] + np.linspace(0.0, 1.0, length + 3)[:, None] * np.array([0.0, 0.0, 0.0, -0.3])
     too_long = PlanResult(path=long_path, status=PlanStatus.PLANNED, goal=long_path[-1])
@@ -228,7 +230,7 @@ def test_failed_and_too_long_plans_through_the_delivery_path(trainer):
     assert counters.plan_status == {"failed": 1, "planned": 1} and counters.plans_too_long == 1
     assert np.asarray(rs.mode).tolist() == [FOLLOW] * 4 and np.asarray(rs.path_len).tolist() == [1, length, 1, 1]
     np.testing.assert_allclose(np.asarray(rs.path[1]), long_path[: length + 1], atol=1e-6)
-    rs1, _, out = advance(trainer, rs, replay_lib.init(trainer.steps.buffer), key)
+    rs1, _, out = advance(trainer, rs, replay_lib.init(trainer.device_steps.buffer), key)
     assert np.asarray(out.option_mask).tolist() == [True, False, True, True]
     assert not np.any(np.asarray(out.reused_mask))
     assert float(out.option.steps[0]) == 1.0 and int(out.stored_planner) == 1
@@ -264,7 +266,7 @@ def _lift_hold(t, rs, gripper):
     from mopa_jax.rollout import FOLLOW
 
     n = N_LIFT
-    q = rs.env.mjx_data.qpos[:, t.steps.env.robot_qpos_ids]
+    q = rs.env.mjx_data.qpos[:, t.device_steps.env.robot_qpos_ids]
     rs = rs.replace(mode=jnp.full((n,), FOLLOW, jnp.int32), path=rs.path.at[:, 0].set(q).at[:, 1].set(q),
                     path_len=jnp.ones((n,), jnp.int32), path_pos=jnp.zeros((n,), jnp.int32),
                     from_planner=jnp.zeros((n,), bool), gripper=jnp.asarray(gripper, jnp.float32)[:, None],
@@ -281,11 +283,11 @@ def test_lift_collector_follows_a_planned_path_with_the_lag_compensation(lift_tr
     from mopa_jax.rollout import FOLLOW
 
     t = lift_trainer
-    rs = t.steps.init_rollout(jax.random.PRNGKey(23))
+    rs = t.device_steps.init_rollout(jax.random.PRNGKey(23))
     n, n_way = N_LIFT, 8
-    q0 = np.asarray(rs.env.mjx_data.qpos[:, t.steps.env.robot_qpos_ids])
+    q0 = np.asarray(rs.env.mjx_data.qpos[:, t.device_steps.env.robot_qpos_ids])
     delta = np.array([0.2, 0, 0, 0.25, 0, 0.2, 0])
-    path = np.repeat(q0[:, None], t.steps.spec.max_path_len + 1, 1)
+    path = np.repeat(q0[:, None], t.device_steps.spec.max_path_len + 1, 1)
     path[:, : n_way + 1] = q0[:, None] + np.linspace(0, 1, n_way + 1)[None, :, None] * delta
     path[:, n_way + 1:] = path[:, n_way: n_way + 1]
     rs = rs.replace(mode=jnp.full((n,), FOLLOW, jnp.int32), path=jnp.asarray(path, jnp.float32),
@@ -294,7 +296,7 @@ def test_lift_collector_follows_a_planned_path_with_the_lag_compensation(lift_tr
                     q_des=jnp.asarray(q0, jnp.float32), option_obs=rs.env.obs,
                     option_action=jnp.zeros_like(rs.option_action))
     rs = placed_like_the_trainer(t, rs)
-    replay = replay_lib.init(t.steps.buffer)
+    replay = replay_lib.init(t.device_steps.buffer)
     for k in range(n_way):
         rs, replay, out = advance(t, rs, replay, jax.random.fold_in(jax.random.PRNGKey(23), k))
     assert bool(out.option_mask[0]) and float(out.option.steps[0]) == n_way
@@ -312,23 +314,23 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
 
     t = lift_trainer
     key = jax.random.PRNGKey(21)
-    rs = _lift_hold(t, t.steps.init_rollout(key), [1.0] * N_LIFT)
+    rs = _lift_hold(t, t.device_steps.init_rollout(key), [1.0] * N_LIFT)
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True),
                     option_action=rs.option_action.at[0].set(jnp.array([0.9, 0, 0, 0, 0, 0, 0, 1.0])))
     q0 = np.asarray(rs.path[0, 0])
-    n_way, length = 6, t.steps.spec.max_path_len
+    n_way, length = 6, t.device_steps.spec.max_path_len
     path = np.zeros((N_LIFT, length + 1, 7), np.float32)
     path[0, : n_way + 1] = q0 + np.linspace(0, 1, n_way + 1)[:, None] * np.array([0.27, 0, 0, 0, 0, 0, 0])
     ids = np.full(N_LIFT, N_LIFT)  # one result (env 0); the other rows are padding (`pack_plans`)
     ids[0] = 0
-    rs = t.steps.decide.receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
-    replay = replay_lib.init(t.steps.buffer)
+    rs = t.device_steps.decide.receive(rs, jnp.asarray(ids), jnp.asarray(path), jnp.array([n_way] + [1] * (N_LIFT - 1)))
+    replay = replay_lib.init(t.device_steps.buffer)
     for k in range(n_way):
         rs, replay, out = advance(t, rs, replay, jax.random.fold_in(key, k))
     assert bool(out.option_mask[0]) and float(out.option.steps[0]) == n_way
     fingers = np.asarray(out.option.next_obs[0, 14:16])
     assert np.all(fingers > 0.015), f"the closing command was executed along the path: {fingers}"
-    m = t.steps.spec.reused_per_path
+    m = t.device_steps.spec.reused_per_path
     mask = np.asarray(out.reused_mask).reshape(N_LIFT, m)[0]
     action = np.asarray(out.reused.action).reshape(N_LIFT, m, 8)[0][mask]
     steps = np.asarray(out.reused.steps).reshape(N_LIFT, m)[0][mask]
@@ -337,7 +339,7 @@ def test_lift_reused_segments_carry_the_executed_gripper_command(lift_trainer):
     # The joint part is f^-1 of the planned displacement (0.045 rad per waypoint on joint 0).
     for a, h in zip(action, steps):
         delta = np.concatenate([[0.045 * h], np.zeros(6), [1.0]])
-        np.testing.assert_allclose(a, inverse_rescale_action(delta, t.steps.spec.space), atol=1e-4)
+        np.testing.assert_allclose(a, inverse_rescale_action(delta, t.device_steps.spec.space), atol=1e-4)
 
 
 def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
@@ -348,7 +350,7 @@ def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
 
     t = lift_trainer
     key = jax.random.PRNGKey(22)
-    rs = _lift_hold(t, t.steps.init_rollout(key), [1.0] * N_LIFT)
+    rs = _lift_hold(t, t.device_steps.init_rollout(key), [1.0] * N_LIFT)
     u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 1.0]] + [[0.0] * 8] * (N_LIFT - 1))
     rs = rs.replace(mode=rs.mode.at[0].set(WAIT), from_planner=rs.from_planner.at[0].set(True), option_action=u)
     obs0 = np.asarray(rs.env.obs[0])
@@ -356,7 +358,7 @@ def test_lift_failed_plan_moves_neither_arm_nor_fingers(lift_trainer):
     waiting = {(0, -1)}
     t.link.stash[(0, -1)] = failed_result(q0, q0 + 0.45, "no exact solution (test)")
     rs = t.link.deliver(Lane(TRAIN_ID_OFFSET, waiting), rs, Counters(), block=False)
-    rs, _, out = advance(t, rs, replay_lib.init(t.steps.buffer), key)
+    rs, _, out = advance(t, rs, replay_lib.init(t.device_steps.buffer), key)
     assert bool(out.option_mask[0]) and float(out.option.steps[0]) == 1.0
     np.testing.assert_allclose(np.asarray(out.option.action[0]), np.asarray(u[0]))
     after = np.asarray(out.option.next_obs)
@@ -388,14 +390,14 @@ def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     planner request must not attach the can (it lies in the bin, far from the new episode's gripper). Env 1
     holds it on the bin floor: still grasped, so its request attaches the can. Envs 2 and 3 repeat 0 and 1."""
     t = lift_trainer
-    env = t.steps.env
+    env = t.device_steps.env
     key = jax.random.PRNGKey(23)
-    rs = t.steps.init_rollout(key)
+    rs = t.device_steps.init_rollout(key)
     qpos = np.stack([_grasped_can_qpos(env, 1.25), _grasped_can_qpos(env, 0.8603)] * 2).astype(np.float32)
     data = rs.env.mjx_data.replace(qpos=jnp.asarray(qpos), qvel=jnp.zeros_like(rs.env.mjx_data.qvel))
     rs = rs.replace(env=rs.env.replace(mjx_data=data))
     rs = _lift_hold(t, rs, [1.0] * N_LIFT)
-    rs, _, out = advance(t, rs, replay_lib.init(t.steps.buffer), key)
+    rs, _, out = advance(t, rs, replay_lib.init(t.device_steps.buffer), key)
     for e in (0, 2):
         assert bool(out.episodes.success[e]) and bool(out.option.done[e]), f"env {e} succeeded: a new episode began"
         assert not bool(out.episodes.mask[e + 1])
@@ -403,6 +405,6 @@ def test_lift_grasp_flag_is_reset_with_the_episode(lift_trainer):
     assert grasped.tolist() == [0.0, 1.0] * 2
     assert np.asarray(rs.env.step_count).tolist() == [0, 1] * 2
     u = jnp.array([[0.9, 0, 0, 0, 0, 0, 0, 0.0]] * N_LIFT)  # joint 0 beyond omega: every env calls the planner
-    rs, requests = t.steps.decide.route(rs, jax.device_put(u, rs.option_action.sharding))
+    rs, requests = t.device_steps.decide.route(rs, jax.device_put(u, rs.option_action.sharding))
     assert np.asarray(requests.mask).tolist() == [True] * N_LIFT
     assert np.asarray(requests.attach).tolist() == [False, True] * 2

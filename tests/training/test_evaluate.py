@@ -109,13 +109,14 @@ def test_load_agent_reads_the_agent_alone(tiny_run):
 
     ckpt_dir = tiny_run / "checkpoint"
     other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--replay-capacity", "30000",
-                                                 "--log-dir", "unused"]), planner_pool=False).steps
+                                                 "--log-dir", "unused"]), planner_pool=False).device_steps
     agent, meta = evaluate.load_agent(other, ckpt_dir)
     assert meta["counters"]["env_steps"] >= 400
     with pytest.raises(ckpt_lib.CheckpointError, match="replay"):  # the whole tree of this config does not fit
         ckpt_lib.load(ckpt_dir, {train.AGENT_KEY: jax.eval_shape(other.init_agent, jax.random.PRNGKey(0)),
                                  "replay": jax.eval_shape(other.init_replay), "key": jax.random.PRNGKey(0)})
-    same = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--log-dir", "unused"]), planner_pool=False).steps
+    same = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--log-dir", "unused"]),
+                         planner_pool=False).device_steps
     template = {train.AGENT_KEY: jax.eval_shape(same.init_agent, jax.random.PRNGKey(0)),
                 "replay": jax.eval_shape(same.init_replay), "key": jax.random.PRNGKey(0)}
     want = ckpt_lib.load(ckpt_dir, template)["tree"][train.AGENT_KEY]

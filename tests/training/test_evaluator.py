@@ -60,7 +60,7 @@ def test_a_fixed_policy_scores_what_it_scored_before_evaluation_batches(sac_trai
     """Same measure: the first episode of each of `episodes` fresh envs, the same envs as before (the batch's first
     `episodes` rows), deterministic SAC; the other rows of the batch take no step."""
     t = sac_trainers[episodes]
-    agent = fixed_policy(t.steps.init_agent(jax.random.PRNGKey(0)), u0)
+    agent = fixed_policy(t.device_steps.init_agent(jax.random.PRNGKey(0)), u0)
     m = t.evaluator.run(agent, jax.random.PRNGKey(3))
     ret, force = PINNED[(episodes, u0)]
     assert m["success_rate"] == 0.0 and m["episode_length"] == 60.0 and m["mp_fraction"] == 0.0
@@ -74,7 +74,7 @@ def test_two_policies_share_one_batch_and_each_scores_as_if_alone(sac_trainers):
     runs the 2 x 2 episodes' env steps."""
     t = sac_trainers[2]
     assert t.evaluator.policies == 2
-    base = t.steps.init_agent(jax.random.PRNGKey(0))
+    base = t.device_steps.init_agent(jax.random.PRNGKey(0))
     a, b = fixed_policy(base, 0.3), fixed_policy(base, -0.6)
     alone = t.evaluator.run(a, jax.random.PRNGKey(3))
     first, second = t.evaluator.run_many([a, b], jax.random.PRNGKey(3))
@@ -93,7 +93,7 @@ def test_a_mopa_evaluation_steps_each_env_through_its_first_episode_only(tmp_pat
     cfg = resolve_config(TINY + ["--eval-episodes", "2", "--log-dir", str(tmp_path / "run")])
     t = train.Trainer(cfg)
     try:
-        agent = t.steps.init_agent(jax.random.PRNGKey(1))
+        agent = t.device_steps.init_agent(jax.random.PRNGKey(1))
         results = t.evaluator.run_many([agent, agent], jax.random.PRNGKey(5))
     finally:
         t.close()
@@ -109,7 +109,7 @@ def test_an_evaluation_batch_of_its_own_size_holds_more_policies(tmp_path):
     t = train.Trainer(cfg, planner_pool=False)
     try:
         assert t.evaluator.num_envs == 8 and t.evaluator.policies == 2
-        base = t.steps.init_agent(jax.random.PRNGKey(0))
+        base = t.device_steps.init_agent(jax.random.PRNGKey(0))
         first, second = t.evaluator.run_many([fixed_policy(base, 0.3), fixed_policy(base, -0.6)],
                                              jax.random.PRNGKey(3))
     finally:

@@ -23,17 +23,20 @@ def test_trainers_of_the_same_shapes_share_their_compiled_steps(trainer):
     host_only = ["--seed", "7", "--start-steps", "10", "--eval-episodes", "8", "--planner-workers", "3"]
     other = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", *host_only, "--log-dir", "x"]),
                           planner_pool=False)
-    assert other.steps is trainer.steps and other.steps.learn.update is trainer.steps.learn.update
+    assert other.device_steps is trainer.device_steps
+    assert other.device_steps.learn.update is trainer.device_steps.learn.update
     wider = train.Trainer(resolve_config(TINY + ["--algo", "mopa_sac", "--update-chunk", "8", "--log-dir", "x"]),
                           planner_pool=False)
-    assert wider.steps is not trainer.steps and wider.steps.learn.update is not trainer.steps.learn.update
-    assert wider.steps.env is trainer.steps.env and wider.steps.advance.step_envs is trainer.steps.advance.step_envs
+    assert wider.device_steps is not trainer.device_steps
+    assert wider.device_steps.learn.update is not trainer.device_steps.learn.update
+    assert wider.device_steps.env is trainer.device_steps.env
+    assert wider.device_steps.advance.step_envs is trainer.device_steps.advance.step_envs
     # Built first by a config whose host-only planner settings differ, the shared steps hold the same Env (a
     # preset's planner workers used to key the Env, so the order of the Trainers decided which one it was).
     assert programs._env_preset(other.config.preset) == programs._env_preset(trainer.config.preset)
     assert other.config.preset != trainer.config.preset
     # ... and the same compiled reset (`rollout.compile_reset`) under its rollout zeros.
-    assert wider.steps.init_rollout.args[0] is trainer.steps.init_rollout.args[0]
+    assert wider.device_steps.init_rollout.args[0] is trainer.device_steps.init_rollout.args[0]
 
 
 def test_init_rollout_is_the_compiled_reset_and_the_rollout_zeros(trainer):
@@ -43,13 +46,13 @@ def test_init_rollout_is_the_compiled_reset_and_the_rollout_zeros(trainer):
     from mopa_jax.rollout import init_rollout
 
     key = jax.random.PRNGKey(5)
-    rs = trainer.steps.init_rollout(key)
+    rs = trainer.device_steps.init_rollout(key)
     rs_key, reset_key = jax.random.split(key)
-    reset = trainer.steps.init_rollout.args[0]
+    reset = trainer.device_steps.init_rollout.args[0]
     np.testing.assert_array_equal(rs.key, rs_key)
     np.testing.assert_array_equal(rs.env.obs, reset(jax.random.split(reset_key, 4)).obs)
-    assert not np.allclose(rs.env.obs, trainer.steps.init_rollout(jax.random.PRNGKey(6)).env.obs)
-    ref = jax.eval_shape(lambda k: init_rollout(trainer.steps.env, trainer.steps.spec, k, 4), key)
+    assert not np.allclose(rs.env.obs, trainer.device_steps.init_rollout(jax.random.PRNGKey(6)).env.obs)
+    ref = jax.eval_shape(lambda k: init_rollout(trainer.device_steps.env, trainer.device_steps.spec, k, 4), key)
     assert jax.tree.structure(rs) == jax.tree.structure(ref)
     assert [(a.shape, a.dtype) for a in jax.tree.leaves(rs)] == [(a.shape, a.dtype) for a in jax.tree.leaves(ref)]
     assert (np.asarray(rs.mode) == 0).all() and (np.asarray(rs.path_len) == 1).all()
@@ -66,7 +69,7 @@ def test_every_system_traces_on_every_task(task):
     small = ["--env", task, "--num-envs", "2", "--replay-capacity", "64", "--batch-size", "8", "--update-chunk", "2",
              "--start-steps", "8", "--log-dir", "unused"]
     for algo in ALGORITHMS:
-        steps = train.Trainer(resolve_config(small + ["--algo", algo]), planner_pool=False).steps
+        steps = train.Trainer(resolve_config(small + ["--algo", algo]), planner_pool=False).device_steps
         agent = jax.eval_shape(steps.init_agent, key)
         rs = jax.eval_shape(steps.init_rollout, key)
         replay = jax.eval_shape(steps.init_replay)

@@ -30,7 +30,7 @@ def load_run(trainer, ckpt_dir: Path):
     """(agent, replay, meta) of the checkpoint in `ckpt_dir`, in the structure of `trainer`'s steps."""
     import jax
 
-    steps = trainer.steps
+    steps = trainer.device_steps
     template = {train.AGENT_KEY: jax.eval_shape(steps.init_agent, jax.random.PRNGKey(0)),
                 "replay": jax.eval_shape(steps.init_replay), "key": jax.random.PRNGKey(0)}
     restored = ckpt_lib.load(ckpt_dir, template)
@@ -259,8 +259,8 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
     assert meta["best"] == {"env_steps": int(rows[2]["env_steps"]), "success_rate": 0.5}
     assert meta["counters"]["env_steps"] == int(rows[2]["env_steps"])
-    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
-    final, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / "checkpoint")
+    best, _ = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / train.BEST_DIR)
+    final, _ = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / "checkpoint")
     assert 0 < int(jax.device_get(best.step)) < int(jax.device_get(final.step))
     assert evaluate.find_run(tmp_path / "run" / train.BEST_DIR) == (tmp_path / "run", tmp_path / "run" / "best")
     # best/ keeps its last two agents too (0.5 and 0.25); with the newest damaged, evaluate takes the other, in a line.
@@ -268,7 +268,7 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     assert [m["best"]["success_rate"] for _, m in kept] == [0.5, 0.25]
     damage(kept[0][0], "no_metadata")
     lines = []
-    older, meta = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR, log=lines.append)
+    older, meta = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / train.BEST_DIR, log=lines.append)
     assert meta["best"] == {"env_steps": int(rows[1]["env_steps"]), "success_rate": 0.25}
     assert 0 < int(jax.device_get(older.step)) < int(jax.device_get(best.step))
     assert lines == [f"warning: evaluate: skipped the checkpoint of env step {rows[2]['env_steps']}: cannot read "
@@ -306,7 +306,7 @@ def test_evaluation_points_wait_for_a_full_batch_and_keep_their_own_counters(tmp
     assert [len(b) for b in batches] == [2, 2] and batches[0][0] < batches[0][1] < batches[1][0] < batches[1][1]
     meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
     assert meta["best"] == {"env_steps": 152, "success_rate": 0.5} and meta["counters"]["env_steps"] == 152
-    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
+    best, _ = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / train.BEST_DIR)
     assert int(jax.device_get(best.step)) == batches[1][0]
     assert float(rows[0]["time_eval"]) == 0.0 and "time_other" in rows[0]  # no evaluation ran in the first window
 
