@@ -20,7 +20,7 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 # run on one worker, so a program is compiled once and then served by the session fixtures and the persistent
 # cache; everything else is spread over the workers.
 _PLANAR_FAMILY = {"test_train.py", "test_algos.py", "test_collect.py", "test_programs.py", "test_run_dir.py",
-                  "test_evaluate.py", "test_evaluator.py", "test_benchmarks.py",
+                  "test_evaluate.py", "test_evaluator.py", "test_video.py", "test_benchmarks.py",
                   "test_push2d.py", "test_registry.py", "test_gym.py"}
 _SAWYER_FAMILY = {"test_sawyer_tasks.py", "test_lean.py", "test_plan_following.py"}
 

@@ -1,4 +1,4 @@
-"""`python -m mopa_jax.evaluate` on a tiny reach2d MoPA-SAC run (real MJX, real OMPL pool), and the trainer's videos."""
+"""`python -m mopa_jax.evaluate` on a tiny reach2d MoPA-SAC run (real MJX, real OMPL pool; `tiny_run` in conftest)."""
 
 from __future__ import annotations
 
@@ -15,17 +15,6 @@ from tests.training.tiny import TINY, _cwd
 
 # imageio-ffmpeg starts ffmpeg through subprocess (fork + exec), which JAX's fork hook warns about.
 pytestmark = pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")
-
-
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A 400-step run with the TINY shapes (compiles shared with tests/training/test_train.py) and a video every eval,
-    trained as the README's quick start is: `--log-dir` relative to the working directory."""
-    base = tmp_path_factory.mktemp("eval")
-    with _cwd(base):
-        rc = train.main(TINY + ["--algo", "mopa_sac", "--total-steps", "400", "--log-dir", "run", "--video-every", "1"])
-    assert rc == 0
-    return base / "run"
 
 
 def _skip_without_gl(text: str) -> None:
@@ -58,14 +47,6 @@ def test_evaluate_accepts_the_checkpoint_folder_and_uses_the_planner(tiny_run):
     # Contact-budget overflows of the evaluation's env steps (issue 27): counted, at most one per env step.
     assert 0 <= metrics["eval_contact_overflow_steps"] <= metrics["episode_length"] * metrics["episodes"] * 16
     assert metrics["video"] is None
-
-
-def test_the_trainer_writes_an_eval_video_every_k_evals(tiny_run, capsys):
-    videos = sorted((tiny_run / "videos").glob("*.mp4")) if (tiny_run / "videos").exists() else []
-    if not videos:
-        pytest.skip("no eval video written (no headless OpenGL backend?)")
-    assert len(videos) == 1 and videos[0].name.startswith("eval_00000040")  # the one eval, at ~400 env steps
-    assert videos[0].stat().st_size > 1000
 
 
 def test_evaluate_rejects_bad_checkpoints(tiny_run, tmp_path, capsys):
