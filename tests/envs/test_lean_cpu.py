@@ -247,20 +247,3 @@ def test_cpu_twin_reset_holds_for_one_step(name):
     cpu_step(env, d, np.concatenate([q0, np.zeros(env.gripper_dim)]))
     assert np.abs(d.qpos[env.robot_qpos_ids] - q0).max() < 1e-4
 
-
-def test_physics_flag_is_saved_and_builds_the_full_model(tmp_path):
-    """`--physics full` (mopa_jax.train) lands in config.json and selects the full simulation model; evaluate's
-    `--physics` overrides the saved one."""
-    from mopa_jax.training.evaluate import build_parser as eval_parser
-    from mopa_jax.training.train_config import config_from_json, resolve_config, with_flags
-
-    config = resolve_config(["--env", "sawyer_push", "--physics", "full"])
-    assert config.physics == "full"
-    path = tmp_path / "config.json"
-    path.write_text(config.to_json())
-    saved = config_from_json(path)
-    assert saved.physics == "full" and with_flags(saved, physics="lean").physics == "lean"
-    assert make(saved.env, physics=saved.physics).physics is None and make(saved.env).physics is not None
-    assert eval_parser().parse_args(["--checkpoint", "x", "--physics", "full"]).physics == "full"
-    with pytest.raises(ValueError, match="physics"):
-        resolve_config(["--physics", "fast"])

@@ -229,4 +229,31 @@ def test_mopa_systems_use_the_preset_reward_scale_and_baselines_ten():
     assert resolve_config(["--env", "sawyer_lift", "--algo", "sac_large"]).sac.reward_scale == 10.0
 
 
-# ---- SAC Large -----------------------------------------------------------------------------------
+# ---- the Q bound and --physics -------------------------------------------------------------------
+
+
+def test_the_q_bound_of_a_run_in_config_json():
+    # Sawyer Assembly: 0.4 x reward scale 1.0 / (1 - 0.99) = 40; the SAC baseline's reward scale 10: 400.
+    assert resolve_config(["--env", "sawyer_assembly"]).q_bound == pytest.approx(40.0)
+    assert resolve_config(["--env", "sawyer_assembly", "--algo", "sac"]).q_bound == pytest.approx(400.0)
+    assert resolve_config(["--env", "sawyer_lift", "--gamma", "0.9"]).q_bound == pytest.approx(0.5 * 0.5 / 0.1)
+    assert resolve_config(["--env", "push2d", "--gamma", "1.0"]).q_bound is None
+
+
+def test_physics_flag_is_saved_and_builds_the_full_model(tmp_path):
+    """`--physics full` (mopa_jax.train) lands in config.json and selects the full simulation model; evaluate's
+    `--physics` overrides the saved one."""
+    from mopa_jax.envs import make
+    from mopa_jax.training.evaluate import build_parser as eval_parser
+    from mopa_jax.training.train_config import config_from_json, with_flags
+
+    config = resolve_config(["--env", "sawyer_push", "--physics", "full"])
+    assert config.physics == "full"
+    path = tmp_path / "config.json"
+    path.write_text(config.to_json())
+    saved = config_from_json(path)
+    assert saved.physics == "full" and with_flags(saved, physics="lean").physics == "lean"
+    assert make(saved.env, physics=saved.physics).physics is None and make(saved.env).physics is not None
+    assert eval_parser().parse_args(["--checkpoint", "x", "--physics", "full"]).physics == "full"
+    with pytest.raises(ValueError, match="physics"):
+        resolve_config(["--physics", "fast"])

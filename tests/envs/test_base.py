@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 from mopa_jax import envs
-from mopa_jax.training.train_config import resolve_config
 
 BOUNDS = {"push2d": 0.4, "reach2d": 0.0, "sawyer_push": 0.6, "sawyer_lift": 0.5, "sawyer_assembly": 0.4}
 SAMPLES = 4096
@@ -59,10 +58,3 @@ def test_no_step_earns_more_than_the_max_step_reward_before_the_bonus(name):
     assert shaped.max() <= env.max_step_reward + 1e-6
     assert shaped.max() >= env.max_step_reward - 0.02  # tight: the bound is the shaping's peak
 
-
-def test_the_q_bound_of_a_run_in_config_json():
-    # Sawyer Assembly: 0.4 x reward scale 1.0 / (1 - 0.99) = 40; the SAC baseline's reward scale 10: 400.
-    assert resolve_config(["--env", "sawyer_assembly"]).q_bound == pytest.approx(40.0)
-    assert resolve_config(["--env", "sawyer_assembly", "--algo", "sac"]).q_bound == pytest.approx(400.0)
-    assert resolve_config(["--env", "sawyer_lift", "--gamma", "0.9"]).q_bound == pytest.approx(0.5 * 0.5 / 0.1)
-    assert resolve_config(["--env", "push2d", "--gamma", "1.0"]).q_bound is None
