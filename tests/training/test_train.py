@@ -8,13 +8,16 @@ import multiprocessing as mp
 import os
 import signal
 import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mopa_jax import parallel
 from mopa_jax.training import checkpoint as ckpt_lib
 from mopa_jax.training import evaluate
+from mopa_jax.training import programs
 from mopa_jax.training import run_dir
 from mopa_jax.training import status as status_lib
 from mopa_jax.training import train
@@ -27,7 +30,7 @@ def load_run(trainer, ckpt_dir: Path):
     """(agent, replay, meta) of the checkpoint in `ckpt_dir`, in the structure of `trainer`'s steps."""
     import jax
 
-    steps = trainer.steps
+    steps = trainer.device_steps
     template = {train.AGENT_KEY: jax.eval_shape(steps.init_agent, jax.random.PRNGKey(0)),
                 "replay": jax.eval_shape(steps.init_replay), "key": jax.random.PRNGKey(0)}
     restored = ckpt_lib.load(ckpt_dir, template)
@@ -256,8 +259,8 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
     assert meta["best"] == {"env_steps": int(rows[2]["env_steps"]), "success_rate": 0.5}
     assert meta["counters"]["env_steps"] == int(rows[2]["env_steps"])
-    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
-    final, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / "checkpoint")
+    best, _ = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / train.BEST_DIR)
+    final, _ = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / "checkpoint")
     assert 0 < int(jax.device_get(best.step)) < int(jax.device_get(final.step))
     assert evaluate.find_run(tmp_path / "run" / train.BEST_DIR) == (tmp_path / "run", tmp_path / "run" / "best")
     # best/ keeps its last two agents too (0.5 and 0.25); with the newest damaged, evaluate takes the other, in a line.
@@ -265,7 +268,7 @@ def test_best_is_saved_when_an_evaluation_beats_every_earlier_one(tmp_path):
     assert [m["best"]["success_rate"] for _, m in kept] == [0.5, 0.25]
     damage(kept[0][0], "no_metadata")
     lines = []
-    older, meta = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR, log=lines.append)
+    older, meta = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / train.BEST_DIR, log=lines.append)
     assert meta["best"] == {"env_steps": int(rows[1]["env_steps"]), "success_rate": 0.25}
     assert 0 < int(jax.device_get(older.step)) < int(jax.device_get(best.step))
     assert lines == [f"warning: evaluate: skipped the checkpoint of env step {rows[2]['env_steps']}: cannot read "
@@ -303,7 +306,7 @@ def test_evaluation_points_wait_for_a_full_batch_and_keep_their_own_counters(tmp
     assert [len(b) for b in batches] == [2, 2] and batches[0][0] < batches[0][1] < batches[1][0] < batches[1][1]
     meta = ckpt_lib.read_meta(tmp_path / "run" / train.BEST_DIR)
     assert meta["best"] == {"env_steps": 152, "success_rate": 0.5} and meta["counters"]["env_steps"] == 152
-    best, _ = evaluate.load_agent(trainer.steps, tmp_path / "run" / train.BEST_DIR)
+    best, _ = evaluate.load_agent(trainer.device_steps, tmp_path / "run" / train.BEST_DIR)
     assert int(jax.device_get(best.step)) == batches[1][0]
     assert float(rows[0]["time_eval"]) == 0.0 and "time_other" in rows[0]  # no evaluation ran in the first window
 
@@ -391,6 +394,24 @@ def test_sac_baseline_never_plans(tmp_path, capsys):
     assert float(last["mp_fraction"]) == 0.0
 
 
+def test_main_resolves_the_device_count_once(tmp_path, monkeypatch, capsys):
+    """`main` resolves the device count before it claims the log dir and hands it to the steps' build, which does
+    not resolve it again (with the build cache emptied, so this run builds its steps)."""
+    calls = []
+    resolve = parallel.resolve_devices
+
+    def counted(*args):
+        calls.append(args)
+        return resolve(*args)
+
+    monkeypatch.setattr(parallel, "resolve_devices", counted)
+    monkeypatch.setattr(programs, "_DEVICE_STEPS", OrderedDict())  # restored after the test: the shared steps stay
+    rc = train.main(TINY + ["--algo", "sac", "--total-steps", "8", "--log-dir", str(tmp_path / "run")])
+    assert rc == 0, capsys.readouterr().err
+    assert calls == [(0, 4, 64, 20000)]
+    assert len(programs._DEVICE_STEPS) == 1
+
+
 def test_progress_bar_keeps_the_total_after_a_resume(capsys):
     bar = train._progress(1500, 1048, True)
     for _ in range(120):  # 4 envs per iteration: the last one passes the total
@@ -401,7 +422,7 @@ def test_progress_bar_keeps_the_total_after_a_resume(capsys):
 
 
 def test_ctrl_c_while_starting_up_is_one_line(tmp_path, monkeypatch, capsys):
-    def interrupted_build(config):  # Ctrl-C while the Trainer builds (before the loop's handler is set)
+    def interrupted_build(config, **_):  # Ctrl-C while the Trainer builds (before the loop's handler is set)
         raise KeyboardInterrupt
 
     monkeypatch.setattr(train, "Trainer", interrupted_build)
