@@ -81,6 +81,7 @@ def test_resume_takes_the_saved_config_and_only_the_flags_given(tmp_path):
     (["--replay-capacity", "50000"], "--replay-capacity 50000 (it has --replay-capacity 20000)"),
     (["--hidden", "32", "32"], "--hidden 32 32 (it has --hidden 256 256)"),
     (["--algo", "sac"], "--algo sac (it has --algo mopa_sac)"),
+    (["--no-critic-layer-norm"], "--no-critic-layer-norm (it has --critic-layer-norm)"),
     (["--env", "sawyer_lift"], "--env sawyer_lift (it has --env reach2d)"),
     (["--batch-size", "128", "--reuse-m", "3"], "--reuse-m 3 (it has --reuse-m 15), --batch-size 128 (it has "
                                                 "--batch-size 64)"),
