@@ -124,7 +124,7 @@ class Evaluator:
         while not done.all():
             key, k_decide, k_advance = jax.random.split(key, 3)
             u = steps.decide.sample_policy_groups(rs.env.obs, stacked_params, k_decide, group_size=group,
-                                           deterministic=steps.eval_deterministic)
+                                                  deterministic=steps.eval_deterministic)
             rs, requests = steps.decide.route(rs, u)
             rs_before, _ = collect.plan(self.link, lane, rs, requests, active=int((~done).sum()))
             rs, episodes, step_overflow, stepped = collect.advance_episodes(steps, rs_before, k_advance)

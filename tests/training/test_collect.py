@@ -148,7 +148,7 @@ def test_contact_budget_overflows_are_counted_for_stepping_envs_only(trainer):
     env_state, stepped = trainer.device_steps.advance.step_envs(rs.env, target, stepping, q_ref)
     stepped = stepped.replace(contact_overflow=jnp.array([True, False, True, True]))
     _, _, stats, out = trainer.device_steps.advance.finish_and_store(rs, replay_lib.init(trainer.device_steps.buffer),
-                                                              fresh_stats(trainer), env_state, stepped, key)
+                                                                     fresh_stats(trainer), env_state, stepped, key)
     assert int(out.contact_overflow) == 2
     # ... and the device statistics count them with the step's env steps.
     assert int(stats.contact_overflow_steps) == 2 and int(stats.env_steps) == 3
@@ -173,7 +173,7 @@ def test_time_limit_truncation_bootstraps_unless_timeout_terminal(trainer):
     assert np.all(np.asarray(stepped.done)) and np.all(np.asarray(stepped.truncated))
     assert not np.any(np.asarray(stepped.success))
     _, _, _, out = trainer.device_steps.advance.finish_and_store(rs, replay_lib.init(trainer.device_steps.buffer),
-                                                          fresh_stats(trainer), env_state, stepped, key)
+                                                                 fresh_stats(trainer), env_state, stepped, key)
     assert np.all(np.asarray(out.option_mask)) and np.all(np.asarray(out.episodes.mask))
     np.testing.assert_array_equal(np.asarray(out.option.done), 0.0)
     np.testing.assert_array_equal(np.asarray(out.option.steps), 1.0)
